@@ -1,0 +1,3 @@
+from cftool.cli import main
+
+main()

@@ -1,0 +1,66 @@
+"""Mask requirements: how far a response is from meeting its spec.
+
+For every mask the violation of a grid point is its distance in dB to the wrong side of the level
+(0 where the point meets it). The environment's reward, the ``simulate`` table and the evaluation's
+failures per mask all come from :class:`MaskEvaluator`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cftool.sim.network import SParameters
+from cftool.spec import FilterSpec
+
+
+@dataclass(frozen=True)
+class MaskReport:
+    """Per-instance, per-mask results; arrays are ``[batch, n_masks]`` unless noted."""
+
+    worst_db: np.ndarray  # the mask's worst point (max for ≤ masks, min for ≥ masks)
+    margin_db: np.ndarray  # distance of the worst point to the level, > 0 when met
+    violation_db: np.ndarray  # summed point-to-level distances of the violating points
+    passed: np.ndarray  # bool
+
+    @property
+    def tuned(self) -> np.ndarray:
+        """``[batch]`` bool: every requirement met."""
+        return self.passed.all(axis=1)
+
+    @property
+    def total_violation_db(self) -> np.ndarray:
+        """``[batch]`` summed violation over all masks, dB."""
+        return self.violation_db.sum(axis=1)
+
+
+class MaskEvaluator:
+    """Evaluates a spec's masks on responses of that spec's grid."""
+
+    def __init__(self, spec: FilterSpec):
+        self.spec = spec
+        self.masks = spec.masks
+        self.point_masks = spec.mask_point_masks()  # [n_masks, F]
+        self.n_points = int(self.point_masks.sum())
+        self.labels = [m.label for m in self.masks]
+
+    def evaluate(self, s: SParameters) -> MaskReport:
+        n_masks = len(self.masks)
+        batch = s.batch_size
+        worst = np.empty((batch, n_masks))
+        violation = np.empty((batch, n_masks))
+        db = {name: s.db(name) for name in {m.parameter for m in self.masks}}
+        for k, (mask, points) in enumerate(zip(self.masks, self.point_masks)):
+            values = db[mask.parameter][:, points]
+            if mask.bound == "<=":
+                worst[:, k] = values.max(axis=1)
+                excess = values - mask.level_db
+            else:
+                worst[:, k] = values.min(axis=1)
+                excess = mask.level_db - values
+            violation[:, k] = np.maximum(excess, 0.0).sum(axis=1)
+        sign = np.array([1.0 if m.bound == "<=" else -1.0 for m in self.masks])
+        levels = np.array([m.level_db for m in self.masks])
+        margin = sign * (levels - worst)
+        return MaskReport(worst, margin, violation, margin >= 0.0)

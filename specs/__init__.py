@@ -1,0 +1,1 @@
+"""Built-in filter spec files (installed as the ``cftool.specs`` package data)."""
