@@ -123,9 +123,9 @@ def _thread_pool():
     return _POOL
 
 
-#: Instances per chunk of the fast path: small enough for the [chunk, freq, N] temporaries to stay
-#: in cache, large enough to amortise numpy's per-call overhead (measured best at 128–256).
-FAST_CHUNK = 192
+#: Largest chunk of the fast path: small enough for the [chunk, freq, N] temporaries to stay in
+#: cache, large enough to amortise numpy's per-call overhead (measured best at 128–256).
+FAST_CHUNK = 256
 
 
 def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParameters:
@@ -145,10 +145,15 @@ def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParam
     lam = lowpass_frequency(freq_hz, f0_hz, bw_hz)
     ports = np.stack([m_s, m_l], axis=-1).astype(complex)
     out = np.empty((4, B.shape[0], lam.size), dtype=complex)
-    starts = range(0, B.shape[0], FAST_CHUNK)
+    # Equal chunks, a multiple of the pool's workers, so both cores finish together.
+    batch = B.shape[0]
+    workers = _thread_pool()._max_workers if batch >= 2 * 32 else 1
+    n_chunks = workers * max(1, -(-batch // (FAST_CHUNK * workers)))
+    size = -(-batch // n_chunks)
+    starts = range(0, batch, size)
 
     def work(start: int) -> np.ndarray:
-        sl = slice(start, start + FAST_CHUNK)
+        sl = slice(start, start + size)
         forms, condition = _pole_residue_chunk(B[sl], ports[sl], lam)
         out[:, sl] = _forms_to_s(forms)
         ok = np.isfinite(condition) & (condition <= EIG_CONDITION_LIMIT) & np.isfinite(forms).all(axis=(0, 2))

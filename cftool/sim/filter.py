@@ -118,15 +118,26 @@ class FilterModel:
             np.zeros(batch),
         )
 
-    def jitter(self, rng: np.random.Generator, nt: NonTunables) -> NonTunables:
-        """One step's small random walk of the non-tunables (the transition's stochasticity)."""
+    @property
+    def n_jitter_normals(self) -> int:
+        """How many standard normals one step's :meth:`jitter` consumes per instance."""
+        return self.n_resonators + 2 + 1
+
+    def jitter(self, nt: NonTunables, normals: np.ndarray) -> NonTunables:
+        """One step's small random walk of the non-tunables (part of the transition's stochasticity).
+
+        Args:
+            nt: current non-tunables, batch B.
+            normals: standard normals ``[B, n_jitter_normals]``, drawn by the caller so that each
+                instance can use its own generator (batched and single environments agree).
+        """
         noise = self.spec.noise
-        batch = nt.qu.shape[0]
-        qu = nt.qu * (1.0 + noise.qu_jitter_rel * rng.standard_normal((batch, self.n_resonators)))
+        n = self.n_resonators
+        qu = nt.qu * (1.0 + noise.qu_jitter_rel * normals[:, :n])
         port = nt.port_scale
         if not self.spec.screws.tunable_ports:
-            port = port * (1.0 + noise.port_jitter_rel * rng.standard_normal((batch, 2)))
-        drift = nt.drift_mhz + noise.drift_jitter_mhz * rng.standard_normal(batch)
+            port = port * (1.0 + noise.port_jitter_rel * normals[:, n : n + 2])
+        drift = nt.drift_mhz + noise.drift_jitter_mhz * normals[:, n + 2]
         return replace(nt, qu=qu, port_scale=port, drift_mhz=drift)
 
     # --- the model --------------------------------------------------------------------------
