@@ -79,7 +79,10 @@ class CavityFilterVectorEnv(VectorEnv):
         obs = result.obs
         if done.any():
             idx = np.flatnonzero(done)
-            infos["final_obs"] = np.array([obs[i] if done[i] else None for i in range(self.num_envs)], dtype=object)
+            final_obs = np.empty(self.num_envs, dtype=object)  # gymnasium's layout: one entry per sub-env
+            for i in idx:
+                final_obs[i] = obs[i].copy()
+            infos["final_obs"] = final_obs
             infos["_final_obs"] = done.copy()
             infos["final_info"] = {k: v.copy() for k, v in infos.items() if not k.startswith("_") and k != "final_obs"}
             infos["_final_info"] = done.copy()
@@ -118,9 +121,9 @@ def make_sb3_vec_env(
             self.filter_spec = spec_from_kwargs(filter_name, spec_file, spec)
             self.core = TuningCore(self.filter_spec, num_envs=num_envs)
             obs_space, act_space = make_spaces(self.filter_spec)
+            self.render_mode = None
             super().__init__(num_envs, obs_space, act_space)
             self._actions = np.zeros((num_envs, self.filter_spec.n_screws))
-            self.render_mode = None
             if seed is not None:
                 self.seed(seed)
 

@@ -1,0 +1,276 @@
+"""The one evaluation engine every agent uses.
+
+:func:`run_episodes` plays one episode per seed on the batched core; :func:`evaluate_policy` turns
+that into a success rate with a 95 % Wilson interval, the mean return, the mean number of steps of
+the successful episodes and the failures per mask. Episode ``j`` of an evaluation with seed ``s``
+draws its filter from ``np.random.default_rng(evaluation_seeds(s, n)[j])`` — the same filter
+``CavityFilterEnv.reset(seed=...)`` would draw — so results do not depend on ``num_envs`` and the
+same seed gives the same evaluation filters for every agent.
+
+Seed ranges: training environments are seeded below 2**31 (:func:`training_seeds`), evaluation
+episodes at 2**31 and above (:func:`evaluation_seeds`), so they never overlap.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from cftool.envs.core import TuningCore
+from cftool.spec import FilterSpec
+
+_SEEDS_PER_RUN = 10_000_000
+_EVAL_BASE = 2**31
+
+
+def training_seeds(seed: int, n: int) -> np.ndarray:
+    """``n`` environment seeds for training run ``seed`` (all below 2**31)."""
+    if not 0 <= seed < _EVAL_BASE // _SEEDS_PER_RUN or n > _SEEDS_PER_RUN:
+        raise ValueError(f"training seed must be in 0..{_EVAL_BASE // _SEEDS_PER_RUN - 1}")
+    return seed * _SEEDS_PER_RUN + np.arange(n, dtype=np.int64)
+
+
+def evaluation_seeds(seed: int, n: int) -> np.ndarray:
+    """``n`` episode seeds of evaluation ``seed`` (all at or above 2**31, disjoint from training)."""
+    if seed < 0 or n > _SEEDS_PER_RUN:
+        raise ValueError("evaluation seed must be >= 0 and n <= 1e7")
+    return _EVAL_BASE + seed * _SEEDS_PER_RUN + np.arange(n, dtype=np.int64)
+
+
+@dataclass
+class EpisodeSummary:
+    seed: int
+    success: bool
+    length: int  # steps taken
+    episode_return: float
+    final_violation_db: np.ndarray  # [n_masks] at the last step
+
+
+@dataclass
+class EpisodeRecord:
+    """A full trajectory, passed to ``on_episode`` when ``record=True``."""
+
+    seed: int
+    observations: np.ndarray  # (T+1, obs_dim) float32
+    actions: np.ndarray  # (T, m) float32
+    rewards: np.ndarray  # (T,) float64
+    terminations: np.ndarray  # (T,) bool
+    truncations: np.ndarray  # (T,) bool
+    success: np.ndarray  # (T,) bool
+    violation_db: np.ndarray  # (T, n_masks)
+
+
+def run_episodes(
+    policy,
+    spec: FilterSpec,
+    seeds: Sequence[int],
+    num_envs: int = 256,
+    record: bool = False,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
+    progress: Callable[[EpisodeSummary], None] | None = None,
+    deterministic: bool = True,
+) -> list[EpisodeSummary]:
+    """Play one episode per seed with ``policy`` on ``min(num_envs, len(seeds))`` batched filters.
+
+    Returns the summaries in seed order; ``on_episode`` (recorded trajectories) and ``progress``
+    are called as episodes finish.
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        return []
+    k = max(1, min(num_envs, len(seeds)))
+    core = TuningCore(spec, num_envs=k)
+    uses_true_state = getattr(policy, "uses_true_state", False)
+    summaries: list[EpisodeSummary | None] = [None] * len(seeds)
+    next_episode = 0
+    slot_episode = np.full(k, -1)
+    returns = np.zeros(k)
+    traj: list[dict[str, list]] = [dict() for _ in range(k)]
+
+    def start(slots: np.ndarray):
+        nonlocal next_episode
+        assigned = []
+        for i in slots:
+            if next_episode >= len(seeds):
+                slot_episode[i] = -1
+                continue
+            core.seed(i, seeds[next_episode])
+            slot_episode[i] = next_episode
+            next_episode += 1
+            assigned.append(i)
+        return np.asarray(assigned, dtype=int)
+
+    slots = start(np.arange(k))
+    obs, report = core.reset()
+    returns[:] = 0.0
+    if record:
+        for i in slots:
+            traj[i] = {"obs": [obs[i]], "act": [], "rew": [], "term": [], "trunc": [], "succ": [], "viol": []}
+    episode_start = np.ones(k, dtype=bool)
+    state: Any = None
+    while (slot_episode >= 0).any():
+        if uses_true_state:
+            policy.observe_true_state(core.batch_info(report))
+        actions, state = policy.predict(obs, state, episode_start, deterministic)
+        actions = np.clip(np.asarray(actions, dtype=np.float32).reshape(k, spec.n_screws), -1.0, 1.0)
+        result = core.step(actions)
+        report = result.report
+        returns += result.reward
+        done = result.terminated | result.truncated
+        obs = result.obs
+        active = slot_episode >= 0
+        if record:
+            for i in np.flatnonzero(active):
+                t = traj[i]
+                t["obs"].append(obs[i])
+                t["act"].append(actions[i])
+                t["rew"].append(result.reward[i])
+                t["term"].append(result.terminated[i])
+                t["trunc"].append(result.truncated[i])
+                t["succ"].append(report.tuned[i])
+                t["viol"].append(report.violation_db[i])
+        finished = np.flatnonzero(done & active)
+        for i in finished:
+            j = int(slot_episode[i])
+            summary = EpisodeSummary(seeds[j], bool(result.terminated[i]), int(core.steps[i]), float(returns[i]), report.violation_db[i].copy())
+            summaries[j] = summary
+            if record and on_episode is not None:
+                t = traj[i]
+                on_episode(
+                    EpisodeRecord(
+                        seed=seeds[j],
+                        observations=np.asarray(t["obs"], dtype=np.float32),
+                        actions=np.asarray(t["act"], dtype=np.float32),
+                        rewards=np.asarray(t["rew"], dtype=np.float64),
+                        terminations=np.asarray(t["term"], dtype=bool),
+                        truncations=np.asarray(t["trunc"], dtype=bool),
+                        success=np.asarray(t["succ"], dtype=bool),
+                        violation_db=np.asarray(t["viol"], dtype=np.float64),
+                    )
+                )
+            if progress is not None:
+                progress(summary)
+        episode_start = np.zeros(k, dtype=bool)
+        new_slots = start(finished)  # finished slots take the next seed, or go idle when none is left
+        restart = np.flatnonzero(done)  # idle slots keep stepping (cheap, ignored) and reset when done
+        if restart.size:
+            new_obs, new_report = core.reset(restart)
+            obs = obs.copy()
+            obs[restart] = new_obs
+            report = _merge_report(report, new_report, restart)
+            returns[restart] = 0.0
+            episode_start[restart] = True
+            if record:
+                for i in new_slots:
+                    traj[i] = {"obs": [obs[i]], "act": [], "rew": [], "term": [], "trunc": [], "succ": [], "viol": []}
+    return [s for s in summaries if s is not None]
+
+
+def _merge_report(report, new_report, rows):
+    from cftool.sim.masks import MaskReport
+
+    fields = {}
+    for name in ("worst_db", "margin_db", "violation_db", "passed"):
+        value = getattr(report, name).copy()
+        value[rows] = getattr(new_report, name)
+        fields[name] = value
+    return MaskReport(**fields)
+
+
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a binomial proportion (scipy's implementation)."""
+    if n == 0:
+        return 0.0, 1.0
+    from scipy.stats import binomtest
+
+    ci = binomtest(int(successes), int(n)).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+@dataclass
+class EvaluationResult:
+    """Success statistics of one evaluation (per-episode arrays in seed order)."""
+
+    n: int
+    successes: int
+    success_rate: float
+    ci_low: float
+    ci_high: float
+    mean_return: float
+    mean_steps: float  # over successful episodes (nan if none)
+    failures_per_mask: dict[str, int]
+    returns: np.ndarray = field(repr=False)
+    lengths: np.ndarray = field(repr=False)
+    success: np.ndarray = field(repr=False)
+    seed: int = 0
+
+    def metrics(self, prefix: str = "eval/") -> dict[str, float]:
+        """The numbers tracked during training, keyed as ``eval/success_rate`` etc."""
+        return {
+            f"{prefix}success_rate": self.success_rate,
+            f"{prefix}success_ci_low": self.ci_low,
+            f"{prefix}success_ci_high": self.ci_high,
+            f"{prefix}mean_return": self.mean_return,
+            f"{prefix}mean_steps": self.mean_steps,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "n": self.n,
+            "successes": self.successes,
+            "success_rate": self.success_rate,
+            "ci_low": self.ci_low,
+            "ci_high": self.ci_high,
+            "mean_return": self.mean_return,
+            "mean_steps": self.mean_steps,
+            "failures_per_mask": dict(self.failures_per_mask),
+            "seed": self.seed,
+        }
+
+
+def summarise(spec: FilterSpec, summaries: list[EpisodeSummary], seed: int = 0) -> EvaluationResult:
+    n = len(summaries)
+    success = np.array([s.success for s in summaries], dtype=bool)
+    returns = np.array([s.episode_return for s in summaries], dtype=float)
+    lengths = np.array([s.length for s in summaries], dtype=int)
+    k = int(success.sum())
+    low, high = wilson_interval(k, n)
+    labels = [m.label for m in spec.masks]
+    failures = {label: 0 for label in labels}
+    for s in summaries:
+        if not s.success:
+            for label, v in zip(labels, s.final_violation_db):
+                failures[label] += int(v > 0)
+    return EvaluationResult(
+        n=n,
+        successes=k,
+        success_rate=k / n if n else float("nan"),
+        ci_low=low,
+        ci_high=high,
+        mean_return=float(returns.mean()) if n else float("nan"),
+        mean_steps=float(lengths[success].mean()) if k else float("nan"),
+        failures_per_mask=failures,
+        returns=returns,
+        lengths=lengths,
+        success=success,
+        seed=seed,
+    )
+
+
+def evaluate_policy(
+    policy,
+    spec: FilterSpec,
+    n: int = 1000,
+    seed: int = 0,
+    num_envs: int = 256,
+    progress: Callable[[EpisodeSummary], None] | None = None,
+    record: bool = False,
+    on_episode: Callable[[EpisodeRecord], None] | None = None,
+) -> EvaluationResult:
+    """Success rate (95 % Wilson interval) of ``policy`` on ``n`` i.i.d. detuned evaluation filters."""
+    summaries = run_episodes(
+        policy, spec, evaluation_seeds(seed, n), num_envs=num_envs, record=record, on_episode=on_episode, progress=progress
+    )
+    return summarise(spec, summaries, seed=seed)

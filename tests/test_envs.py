@@ -1,0 +1,152 @@
+"""The tuning MDP: spaces, checkers, reproducibility, batched == single, SB3 compatibility."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import cftool  # noqa: F401  (registers the ids)
+from cftool.envs import ENV_IDS, CavityFilterEnv, make_sb3_vec_env
+from cftool.spec import resolve_spec
+
+SHAPES = {"6p2z": ((808,), (13,)), "8p4z": ((968,), (19,))}
+
+
+@pytest.mark.parametrize("name", ["6p2z", "8p4z"])
+def test_spaces_and_checkers(name):
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
+
+    env = gym.make(ENV_IDS[name])
+    assert env.observation_space.shape == SHAPES[name][0]
+    assert env.action_space.shape == SHAPES[name][1]
+    assert env.observation_space.dtype == np.float32
+    gym_check(env.unwrapped, skip_render_check=True)
+    sb3_check(env.unwrapped, warn=True)
+
+
+def test_spec_file_kwarg_and_reset_reproducible(tmp_path):
+    path = tmp_path / "mine.yaml"
+    path.write_text((cftool.spec.SPEC_DIR / "6p2z.yaml").read_text().replace("name: 6p2z", "name: mine"))
+    env = gym.make(ENV_IDS["6p2z"], spec_file=str(path)).unwrapped
+    assert env.filter_spec.name == "mine"
+    o1, i1 = env.reset(seed=5)
+    o2, i2 = env.reset(seed=5)
+    o3, _ = env.reset(seed=6)
+    np.testing.assert_array_equal(o1, o2)
+    np.testing.assert_array_equal(i1["offsets"], i2["offsets"])
+    assert not np.array_equal(o1, o3)
+
+
+def test_same_seed_same_instance_as_filter_model():
+    """env.reset(seed=s) draws exactly FilterModel.sample(default_rng(s), 1) (simulate --detuned uses it)."""
+    from cftool.sim.filter import FilterModel
+
+    spec = resolve_spec("8p4z")
+    env = CavityFilterEnv(spec=spec)
+    _, info = env.reset(seed=3)
+    offsets, nt = FilterModel(spec).sample(np.random.default_rng(3), 1)
+    np.testing.assert_array_equal(info["offsets"], offsets[0])
+    np.testing.assert_array_equal(info["qu"], nt.qu[0])
+
+
+def test_reward_termination_and_truncation():
+    spec = resolve_spec("6p2z")
+    env = CavityFilterEnv(spec=spec)
+    obs, info = env.reset(seed=0)
+    assert obs.dtype == np.float32 and np.all(np.abs(obs) <= 1.0)
+    assert not info["is_success"]
+    total = 0
+    for t in range(spec.episode.horizon):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(spec.n_screws, dtype=np.float32))
+        # Untuned: reward is minus the scaled total violation of the measured response.
+        assert reward == pytest.approx(-info["violation_db"].sum() * env.core.reward_scale)
+        assert reward < 0 and not terminated
+        total += 1
+        if truncated:
+            break
+    assert truncated and total == spec.episode.horizon
+
+
+def test_tuned_filter_gets_bonus_and_terminates():
+    """Putting the screws back on θ* with nominal non-tunables meets the spec: +100, terminated."""
+    spec = resolve_spec("6p2z")
+    env = CavityFilterEnv(spec=spec)
+    env.reset(seed=1)
+    core = env.core
+    core.non_tunables = core.model.nominal_non_tunables(1)
+    core.offsets[:] = 0.0
+    if not core.masks.evaluate(core.model.nominal_response()).tuned[0]:
+        pytest.skip("nominal design does not meet the spec")
+    _, reward, terminated, truncated, info = env.step(np.zeros(spec.n_screws, dtype=np.float32))
+    assert terminated and not truncated and info["is_success"] and reward == spec.episode.success_bonus
+
+
+def test_end_stops_limit_screw_travel():
+    spec = resolve_spec("6p2z")
+    env = CavityFilterEnv(spec=spec)
+    env.reset(seed=0)
+    for _ in range(int(spec.screws.end_stop) + 3):
+        _, _, _, _, info = env.step(np.ones(spec.n_screws, dtype=np.float32))
+    np.testing.assert_allclose(info["offsets"], spec.screws.end_stop)
+
+
+@pytest.mark.parametrize("name", ["6p2z", "8p4z"])
+def test_batched_sb3_and_single_envs_agree(name):
+    """The gymnasium VectorEnv, the SB3 VecEnv and K single envs: the same transitions, resets included."""
+    k, seed, steps = 3, 11, 230  # > 2 horizons: truncation autoresets happen
+    singles = [gym.make(ENV_IDS[name]).unwrapped for _ in range(k)]
+    s_obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(singles)])
+    venv = gym.make_vec(ENV_IDS[name], num_envs=k, vectorization_mode="vector_entry_point")
+    assert type(venv.unwrapped).__name__ == "CavityFilterVectorEnv"
+    assert venv.metadata["autoreset_mode"] == gym.vector.AutoresetMode.SAME_STEP
+    v_obs, _ = venv.reset(seed=seed)
+    sb3 = make_sb3_vec_env(k, filter_name=name)
+    sb3.seed(seed)
+    b_obs = sb3.reset()
+    np.testing.assert_allclose(v_obs, s_obs, atol=1e-6)
+    np.testing.assert_allclose(b_obs, s_obs, atol=1e-6)
+    rng = np.random.default_rng(0)
+    dones = 0
+    for t in range(steps):
+        a = rng.uniform(-0.2, 0.2, (k, singles[0].action_space.shape[0])).astype(np.float32)
+        expect_obs, expect_rew, expect_done, final = [], [], [], []
+        for e, ai in zip(singles, a):
+            o, r, term, trunc, _ = e.step(ai)
+            final.append(o)
+            if term or trunc:
+                o, _ = e.reset()
+            expect_obs.append(o)
+            expect_rew.append(r)
+            expect_done.append(term or trunc)
+        v_obs, v_rew, v_term, v_trunc, v_info = venv.step(a)
+        b_obs, b_rew, b_done, b_info = sb3.step(a)
+        np.testing.assert_allclose(v_obs, np.stack(expect_obs), atol=1e-6)
+        np.testing.assert_allclose(b_obs, np.stack(expect_obs), atol=1e-6)
+        np.testing.assert_allclose(v_rew, expect_rew, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(b_rew, expect_rew, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(v_term | v_trunc, expect_done)
+        np.testing.assert_array_equal(b_done, expect_done)
+        for i in np.flatnonzero(expect_done):
+            dones += 1
+            np.testing.assert_allclose(b_info[i]["terminal_observation"], final[i], atol=1e-6)
+            np.testing.assert_allclose(v_info["final_obs"][i], final[i], atol=1e-6)
+            assert b_info[i]["TimeLimit.truncated"] == bool(v_trunc[i] and not v_term[i])
+    assert dones >= k  # every sub-env went through at least one autoreset
+
+
+def test_render_rgb_array():
+    env = gym.make(ENV_IDS["6p2z"], render_mode="rgb_array")
+    env.reset(seed=0)
+    frame = env.render()
+    assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
+
+
+def test_sac_smoke_on_sb3_vec_env():
+    from stable_baselines3 import SAC
+
+    env = make_sb3_vec_env(2, filter_name="6p2z", seed=0)
+    model = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, buffer_size=1000, policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    model.learn(total_timesteps=300)
+    assert model.num_timesteps >= 300
+    actions, _ = model.predict(env.reset(), deterministic=True)
+    assert actions.shape == (2, 13)
