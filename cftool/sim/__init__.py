@@ -1,6 +1,12 @@
 """Simulator: coupling matrix → S-parameters, batched (see :mod:`cftool.sim.circuit`)."""
 
-from cftool.sim.circuit import lowpass_frequency, s_parameters, s_parameters_direct, s_parameters_loop
+from cftool.sim.circuit import (
+    lowpass_frequency,
+    s_parameters,
+    s_parameters_direct,
+    s_parameters_loop,
+    s_parameters_numpy,
+)
 from cftool.sim.network import PARAMETERS, SParameters
 
 __all__ = [
@@ -10,4 +16,5 @@ __all__ = [
     "s_parameters",
     "s_parameters_direct",
     "s_parameters_loop",
+    "s_parameters_numpy",
 ]

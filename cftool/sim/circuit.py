@@ -14,8 +14,9 @@ Three solvers with the same signature:
 
 * :func:`s_parameters` (fast path): one eigendecomposition ``B = V·diag(μ)·V⁻¹`` per instance turns
   every S-parameter into a pole–residue sum ``c + Σ_k r_k/(λ + μ_k)``: O(N³) per instance plus O(N)
-  per frequency point. Instances whose eigenvector matrix is ill-conditioned fall back to the direct
-  solve.
+  per frequency point, in a compiled kernel (:mod:`cftool.sim._kernels`). Instances whose
+  eigenvalues are ill-conditioned (near-defective B) fall back to the direct solve.
+* :func:`s_parameters_numpy`: the same method on numpy's batched LAPACK ``eig`` (the kernel's baseline).
 * :func:`s_parameters_direct`: one batched linear solve per (instance, frequency).
 * :func:`s_parameters_loop`: a Python loop of per-frequency solves; the reference the tests and the
   benchmark compare against.
@@ -129,7 +130,35 @@ FAST_CHUNK = 256
 
 
 def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParameters:
-    """S-parameters by eigendecomposition and pole–residue sums (the fast path).
+    """S-parameters by eigendecomposition and pole–residue sums (the fast path, compiled).
+
+    Args:
+        M: coupling matrix, real symmetric, ``[batch, N, N]`` or ``[N, N]`` (normalised units).
+        m_s, m_l: source / load coupling vectors, ``[batch, N]`` or ``[N]``.
+        qu: unloaded Q per resonator, ``[batch, N]``, ``[N]`` or scalar; ``inf`` for lossless.
+        f0_hz, bw_hz: centre frequency and bandwidth the matrix is normalised to, in Hz.
+        freq_hz: frequency grid ``[freq]`` in Hz.
+
+    Returns:
+        :class:`SParameters` with ``[batch, freq]`` complex arrays.
+    """
+    from cftool.sim._kernels import pole_residue_batch
+
+    B, m_s, m_l = _prepare(M, m_s, m_l, qu, f0_hz, bw_hz)
+    lam = lowpass_frequency(freq_hz, f0_hz, bw_hz)
+    out = np.empty((4, B.shape[0], lam.size), dtype=complex)
+    condition = np.empty(B.shape[0])
+    pole_residue_batch(np.ascontiguousarray(B), np.ascontiguousarray(m_s), np.ascontiguousarray(m_l), lam, out, condition)
+    bad = np.flatnonzero(~(condition <= EIG_CONDITION_LIMIT) | ~np.isfinite(out).all(axis=(0, 2)))
+    if bad.size:
+        out[:, bad] = _forms_to_s(_direct_forms(B[bad], m_s[bad], m_l[bad], lam))
+    return _to_sparameters(freq_hz, out)
+
+
+def s_parameters_numpy(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParameters:
+    """The same pole–residue method as :func:`s_parameters` with numpy's (LAPACK) batched ``eig``.
+
+    Kept as the reference the compiled kernel is measured against (``benchmarks/simulator.py``).
 
     Args:
         M: coupling matrix, real symmetric, ``[batch, N, N]`` or ``[N, N]`` (normalised units).
