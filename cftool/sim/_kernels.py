@@ -154,54 +154,75 @@ def _schur_eig(A, V, mu):
     return True
 
 
+@njit(cache=True, fastmath=_FASTMATH)
+def _instance(b, B, m_s, m_l, lam, out, condition):
+    """S-parameters of instance ``b`` into ``out[:, b]``; its eigenvalue condition into ``condition[b]``."""
+    n = B.shape[1]
+    n_freq = lam.shape[0]
+    A = B[b].copy()
+    V = np.empty((n, n), dtype=np.complex128)
+    mu = np.empty(n, dtype=np.complex128)
+    if not _schur_eig(A, V, mu):
+        condition[b] = np.inf
+        return
+    # Complex symmetric B: V⁻¹ = diag(1/(v_kᵀ v_k))·Vᵀ; residues of m_aᵀ (λ + B)⁻¹ m_b.
+    r = np.empty((n, 3), dtype=np.complex128)  # columns: S11, S21 (= S12), S22
+    worst = 0.0
+    for k in range(n):
+        ps = 0.0j
+        pl = 0.0j
+        vv = 0.0j
+        for i in range(n):
+            ps += V[i, k] * m_s[b, i]
+            pl += V[i, k] * m_l[b, i]
+            vv += V[i, k] * V[i, k]
+        if abs(vv) == 0.0:
+            condition[b] = np.inf
+            return
+        worst = max(worst, 1.0 / abs(vv))
+        r[k, 0] = ps * ps / vv
+        r[k, 1] = ps * pl / vv
+        r[k, 2] = pl * pl / vv
+    condition[b] = worst
+    for f in range(n_freq):
+        q0 = 0.0j
+        q1 = 0.0j
+        q2 = 0.0j
+        for k in range(n):
+            zr = lam[f] + mu[k].real
+            zi = mu[k].imag
+            scale = 1.0 / (zr * zr + zi * zi)
+            h = complex(zr * scale, -zi * scale)  # 1/(λ + μ_k) without a complex division
+            q0 += r[k, 0] * h
+            q1 += r[k, 1] * h
+            q2 += r[k, 2] * h
+        out[0, b, f] = 1.0 + 2j * q0
+        out[1, b, f] = -2j * q1  # S12 = S21: B is complex symmetric (reciprocal network)
+        out[2, b, f] = -2j * q1
+        out[3, b, f] = 1.0 + 2j * q2
+
+
 @njit(parallel=True, cache=True, fastmath=_FASTMATH)
-def pole_residue_batch(B, m_s, m_l, lam, out, condition):
+def _batch_parallel(B, m_s, m_l, lam, out, condition):
+    for b in prange(B.shape[0]):
+        _instance(b, B, m_s, m_l, lam, out, condition)
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _batch_serial(B, m_s, m_l, lam, out, condition):
+    for b in range(B.shape[0]):
+        _instance(b, B, m_s, m_l, lam, out, condition)
+
+
+#: Below this batch size the serial loop wins: starting the worker threads costs more than it saves.
+PARALLEL_MIN_BATCH = 32
+
+
+def pole_residue_batch(B, m_s, m_l, lam, out, condition) -> None:
     """Fill ``out`` ``[4, batch, F]`` with (S11, S12, S21, S22) of every instance of ``B`` ``[batch, N, N]``.
 
     ``condition[b]`` receives the worst eigenvalue condition number (``inf`` when the QR iteration
     failed); the caller redoes instances above its limit with the direct solve.
     """
-    batch, n, _ = B.shape
-    n_freq = lam.shape[0]
-    for b in prange(batch):
-        A = B[b].copy()
-        V = np.empty((n, n), dtype=np.complex128)
-        mu = np.empty(n, dtype=np.complex128)
-        if not _schur_eig(A, V, mu):
-            condition[b] = np.inf
-            continue
-        # Complex symmetric B: V⁻¹ = diag(1/(v_kᵀ v_k))·Vᵀ; residues of m_aᵀ (λ + B)⁻¹ m_b.
-        r = np.empty((n, 4), dtype=np.complex128)  # columns: S11, S21 (= S12), unused, S22
-        worst = 0.0
-        for k in range(n):
-            ps = 0.0j
-            pl = 0.0j
-            vv = 0.0j
-            for i in range(n):
-                ps += V[i, k] * m_s[b, i]
-                pl += V[i, k] * m_l[b, i]
-                vv += V[i, k] * V[i, k]
-            if abs(vv) == 0.0:
-                worst = np.inf
-                vv = 1.0
-            worst = max(worst, 1.0 / abs(vv))
-            r[k, 0] = ps * ps / vv
-            r[k, 1] = ps * pl / vv
-            r[k, 3] = pl * pl / vv
-        condition[b] = worst
-        for f in range(n_freq):
-            q0 = 0.0j
-            q1 = 0.0j
-            q3 = 0.0j
-            for k in range(n):
-                zr = lam[f] + mu[k].real
-                zi = mu[k].imag
-                scale = 1.0 / (zr * zr + zi * zi)
-                h = complex(zr * scale, -zi * scale)  # 1/(λ + μ_k) without a complex division
-                q0 += r[k, 0] * h
-                q1 += r[k, 1] * h
-                q3 += r[k, 3] * h
-            out[0, b, f] = 1.0 + 2j * q0
-            out[1, b, f] = -2j * q1  # S12 = S21: B is complex symmetric (reciprocal network)
-            out[2, b, f] = -2j * q1
-            out[3, b, f] = 1.0 + 2j * q3
+    kernel = _batch_parallel if B.shape[0] >= PARALLEL_MIN_BATCH else _batch_serial
+    kernel(B, m_s, m_l, lam, out, condition)

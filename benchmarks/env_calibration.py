@@ -1,0 +1,112 @@
+"""Calibration of the tuning MDP: is the task meaningful, reachable and fast to simulate?
+
+Per filter: success rate of the zero action, of a random policy, of returning the screws to their
+tuned angles θ*, and of the optimising oracle (knows the true parameters, non-tunables included,
+and solves for a screw setting that meets every mask); the mean initial reward; env steps/s of one
+``CavityFilterEnv`` against the batched core with 256 sub-envs, measured in the same run.
+
+    python benchmarks/env_calibration.py [--filters 6p2z,8p4z] [--n 1000] [--n-oracle 200]
+
+The last lines are ``<filter> oracle_success=<f> random_success=<f> zero_success=<f> batched_speedup=<f>``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from cftool.agents.base import make_policy
+from cftool.envs import CavityFilterEnv
+from cftool.envs.core import TuningCore
+from cftool.evaluation import evaluate_policy, evaluation_seeds
+from cftool.spec import resolve_spec
+
+
+def steps_per_second(spec, batched: int, seconds: float = 3.0) -> float:
+    """Random-action env steps/s: one env (``batched == 0``) or the batched core with that many sub-envs."""
+    rng = np.random.default_rng(0)
+    if batched == 0:
+        env = CavityFilterEnv(spec=spec)
+        env.reset(seed=0)
+        actions = rng.uniform(-1, 1, (256, spec.n_screws)).astype(np.float32)
+        env.step(actions[0])  # warm-up (JIT compile, caches)
+        steps, start = 0, time.perf_counter()
+        while time.perf_counter() - start < seconds:
+            _, _, term, trunc, _ = env.step(actions[steps % 256])
+            if term or trunc:
+                env.reset()
+            steps += 1
+        return steps / (time.perf_counter() - start)
+    core = TuningCore(spec, num_envs=batched)
+    core.reset()
+    actions = rng.uniform(-1, 1, (batched, spec.n_screws))
+    core.step(actions)
+    steps, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        result = core.step(actions)
+        done = np.flatnonzero(result.terminated | result.truncated)
+        if done.size:
+            core.reset(done)
+        steps += batched
+    return steps / (time.perf_counter() - start)
+
+
+def mean_initial_reward(spec, n: int) -> float:
+    core = TuningCore(spec, num_envs=n)
+    for i, s in enumerate(evaluation_seeds(0, n)):
+        core.seed(i, int(s))
+    _, report = core.reset()
+    return float(np.mean(-core.reward_scale * report.total_violation_db))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--filters", default="6p2z,8p4z")
+    parser.add_argument("--n", type=int, default=1000, help="episodes for the zero, random and θ* policies")
+    parser.add_argument("--n-oracle", type=int, default=200, help="instances for the oracle")
+    parser.add_argument("--seconds", type=float, default=3.0, help="timing window per speed measurement")
+    args = parser.parse_args()
+    console = Console()
+    lines = []
+    for name in args.filters.split(","):
+        spec = resolve_spec(name)
+        table = Table(title=f"{name}: calibration (evaluation seeds 0..)")
+        for col in ("policy", "episodes", "success", "95 % CI", "mean steps (succ.)", "mean return", "time s"):
+            table.add_column(col, justify="right")
+        rates = {}
+        for policy, n in (("zero", args.n), ("random", args.n), ("tuned-angles", args.n), ("oracle", args.n_oracle)):
+            start = time.perf_counter()
+            res = evaluate_policy(make_policy(policy, spec, seed=0), spec, n=n, seed=0, num_envs=min(256, n))
+            rates[policy] = res.success_rate
+            table.add_row(
+                policy,
+                str(res.n),
+                f"{100 * res.success_rate:.2f} %",
+                f"{100 * res.ci_low:.2f}–{100 * res.ci_high:.2f} %",
+                f"{res.mean_steps:.2f}",
+                f"{res.mean_return:.1f}",
+                f"{time.perf_counter() - start:.1f}",
+            )
+            if policy == "oracle":
+                table.caption = "oracle failures per mask: " + ", ".join(f"{k}: {v}" for k, v in res.failures_per_mask.items())
+        console.print(table)
+        single = steps_per_second(spec, 0, args.seconds)
+        batched = steps_per_second(spec, 256, args.seconds)
+        console.print(
+            f"{name}: mean initial reward {mean_initial_reward(spec, 1000):.2f}; env steps/s single {single:,.0f}, "
+            f"batched (256 sub-envs) {batched:,.0f}, speedup {batched / single:.1f}×"
+        )
+        lines.append(
+            f"{name} oracle_success={rates['oracle']:.4f} random_success={rates['random']:.4f} "
+            f"zero_success={rates['zero']:.4f} batched_speedup={batched / single:.2f}"
+        )
+    for line in lines:
+        print(line)
+
+
+if __name__ == "__main__":
+    main()
