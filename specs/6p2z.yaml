@@ -1,6 +1,29 @@
 # 6p2z: six resonators as two cascaded triplets (cross couplings 1-3 and 4-6), 13 screws.
 # Units: MHz, dB; couplings normalised (M_ij = BW_ij/BW); screw steps per unit action (1080°).
-# NOTE: nominal values below are a provisional all-pole start; `cftool design` replaces them.
+# --- nominal design (written by `python -m cftool.design --filter 6p2z --write`; do not edit by hand) ---
+# Method: generalised Chebyshev synthesis (6 poles, 2 transmission zeros, 26 dB) by
+#   Levenberg-Marquardt on the coupling values, then at Qu = 3000 on a 10x finer grid: max worst
+#   stopband margin s.t. return loss >= 26 dB, S21 >= mask + 0.2 dB and S21 >= mask at Qu = 2400
+#   (bisection of least-squares fits), best of 2 zero guess(es).
+# At nominal Qu = 3000 (fine grid): return loss 26.00 dB (mask margin +6.00 dB; ripple peaks between
+#   26.00 and 26.00 dB); rejection -42.44 dB on 850-884 MHz, -42.44 dB on 916-950 MHz (mask -35 dB,
+#   worst margin +7.44 dB); insertion loss -0.976 dB (margin +0.52 dB), -1.213 dB at the lowest
+#   drawn Qu = 2400.
+# Transmission zeros: 883.23, 916.72 MHz.
+# All-pole filter of the same order (cross couplings 0), same method and margins, 26 dB return loss:
+#   best rejection -23.83 dB on 850-884 MHz, -23.13 dB on 916-950 MHz, worst margin -11.87 dB: fails
+#   the rejection masks.
+# Best all-pole filter against the masks alone (no margins), 20 dB return loss: best rejection
+#   -29.92 dB on 850-884 MHz, -29.21 dB on 916-950 MHz, worst margin -5.79 dB: fails the rejection
+#   masks.
+# Single-screw tolerances: the smallest offset of one screw alone (others tuned, nominal
+#   non-tunables, either direction) at which the spec fails, in unit actions (1 = 1080 deg) and
+#   degrees:
+#   R1 0.4272 (461 deg), R2 0.0830 (90 deg), R3 0.1060 (115 deg), R4 0.1009 (109 deg),
+#   R5 0.0967 (104 deg), R6 0.4475 (483 deg), K1-2 0.5808 (627 deg), K2-3 0.4084 (441 deg),
+#   K3-4 0.4723 (510 deg), K4-5 0.3754 (405 deg), K5-6 0.6524 (705 deg), K1-3 1.3874 (1498 deg),
+#   K4-6 1.7232 (1861 deg)
+# --- end of nominal design ---
 name: 6p2z
 description: Six-pole, two-zero cavity filter (two cascaded triplets), 890-910 MHz.
 grid: {start_mhz: 850.0, stop_mhz: 950.0, step_mhz: 1.0}
@@ -15,10 +38,10 @@ topology:
   source: 1
   load: 6
 nominal:
-  resonators: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-  couplings: [0.9619, 0.6564, 0.6184, 0.6564, 0.9619, 0.05, 0.05]
-  source_coupling: 1.1237
-  load_coupling: 1.1237
+  resonators: [-0.000725975, -0.569408, 0.0658636, -0.0452849, 0.542094, 0.00161885]
+  couplings: [0.853444, 0.54972, 0.61103, 0.551105, 0.824666, 0.429174, -0.396901]
+  source_coupling: 1.1229
+  load_coupling: 1.08741
   qu: 3000.0
 screws:
   resonator_step: 0.3
@@ -28,6 +51,10 @@ screws:
   nonlinearity: 0.05
   end_stop: 4.0
 detuning: {resonator: 0.8, coupling: 0.15}
-non_tunable: {qu_rel: 0.2, port_rel: 0.01, parasitic: 0.003, drift_mhz: 0.1}
+# Non-tunables, calibrated (benchmarks/env_calibration.py, seeds 0..): with Qu ±20 %, ports ±1 %,
+# parasitics 0.003 and drift ±0.1 MHz, returning every screw to θ* tuned 100 % of instances, so the
+# agent had nothing to infer. Ports ±3 %, parasitics ±0.01 and drift ±0.5 MHz: θ* tunes 44 %,
+# the optimising oracle still 100 % (200/200, 2.9 steps).
+non_tunable: {qu_rel: 0.2, port_rel: 0.03, parasitic: 0.01, drift_mhz: 0.5}
 noise: {measurement: 0.001, qu_jitter_rel: 0.002, port_jitter_rel: 0.0002, drift_jitter_mhz: 0.005}
 episode: {horizon: 100, success_bonus: 100.0}
