@@ -178,7 +178,7 @@ class FilterSpec(_Strict):
     def _consistent(self):
         n = len(self.nominal.resonators)
         if n < 2:
-            raise ValueError("nominal.resonators: a filter needs at least two resonators")
+            raise _field_error("nominal.resonators", "a filter needs at least two resonators")
         seen = set()
         for k, (i, j) in enumerate(self.topology.couplings):
             if not (1 <= i <= n and 1 <= j <= n) or i == j:
@@ -306,8 +306,6 @@ def _tuples(value):
         return {k: _tuples(v) for k, v in value.items()}
     if isinstance(value, list):
         return tuple(_tuples(v) for v in value)
-    if isinstance(value, int) and not isinstance(value, bool):
-        return value
     return value
 
 

@@ -183,6 +183,16 @@ def _instance(b, B, m_s, m_l, lam, out, condition):
         r[k, 0] = ps * ps / vv
         r[k, 1] = ps * pl / vv
         r[k, 2] = pl * pl / vv
+    # Nearly equal eigenvalues: each may be well-conditioned while their eigenvectors are not
+    # complex-orthogonal, and then V⁻¹ ≠ diag(1/vᵀv)·Vᵀ. Flag any pair with |v_iᵀ v_j| above 1e-8.
+    for i in range(n):
+        for j in range(i + 1, n):
+            vij = 0.0j
+            for l in range(n):
+                vij += V[l, i] * V[l, j]
+            if abs(vij) > 1e-8:
+                condition[b] = np.inf
+                return
     condition[b] = worst
     for f in range(n_freq):
         q0 = 0.0j

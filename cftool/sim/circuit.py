@@ -28,8 +28,9 @@ import numpy as np
 
 from cftool.sim.network import SParameters
 
-#: Instances whose worst eigenvalue condition number exceeds this use the direct solve instead.
-EIG_CONDITION_LIMIT = 1e6
+#: Instances whose worst eigenvalue condition number exceeds this use the direct solve instead; the
+#: fast path's error grows with its square, and sampled environment instances stay below ~30.
+EIG_CONDITION_LIMIT = 1e3
 
 
 def lowpass_frequency(freq_hz: np.ndarray, f0_hz: float, bw_hz: float) -> np.ndarray:
@@ -106,6 +107,10 @@ def _pole_residue_chunk(B, ports, lam):
             axis=-1,
         )  # [b, N, 4] in (S11, S12, S21, S22) order
         condition = np.max(1.0 / np.abs(norm), axis=1)
+        # Nearly equal eigenvalues: eigenvectors that are not complex-orthogonal break V⁻¹ = diag·Vᵀ.
+        gram = np.abs(np.einsum("bnk,bnl->bkl", V, V))
+        gram[:, np.arange(V.shape[1]), np.arange(V.shape[1])] = 0.0
+        condition[gram.max(axis=(1, 2)) > 1e-8] = np.inf
     h = np.reciprocal(lam[None, :, None] + mu[:, None, :])  # [b, F, N]
     return np.moveaxis(h @ residues, -1, 0), condition  # [4, b, F], [b]
 
