@@ -76,11 +76,20 @@ class TuningCore:
             for field in ("qu", "port_scale", "parasitic", "drift_mhz"):
                 getattr(self.non_tunables, field)[indices] = getattr(nt_new, field)
 
+    def _draw_normals(self, indices: np.ndarray, count: int) -> np.ndarray:
+        """``count`` standard normals per listed sub-env, each from its own generator, ``[len, count]``."""
+        z = np.empty((len(indices), count))
+        for row, i in enumerate(indices):
+            self.rngs[i].standard_normal(out=z[row])
+        return z
+
+    def _noise_from_normals(self, z: np.ndarray) -> np.ndarray:
+        """Complex measurement noise ``[k, 4, F]`` from ``[k, 8·F]`` standard normals (real parts first)."""
+        z = z.reshape(-1, 2, 4, self.n_freq)
+        return self.spec.noise.measurement * (z[:, 0] + 1j * z[:, 1])
+
     def _measurement_noise(self, indices: np.ndarray) -> np.ndarray:
-        """Complex noise ``[len(indices), 4, F]`` (each sub-env from its own generator)."""
-        std = self.spec.noise.measurement
-        z = np.stack([self.rngs[i].standard_normal((2, 4, self.n_freq)) for i in indices]) if len(indices) else np.zeros((0, 2, 4, self.n_freq))
-        return std * (z[:, 0] + 1j * z[:, 1])
+        return self._noise_from_normals(self._draw_normals(indices, 8 * self.n_freq))
 
     # --- the MDP ---------------------------------------------------------------------------------
     def _measure(self, indices: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, MaskReport, SParameters]:
@@ -107,13 +116,10 @@ class TuningCore:
         actions = np.clip(np.asarray(actions, dtype=np.float64).reshape(self.num_envs, self.n_screws), -1.0, 1.0)
         self.offsets = self.model.clip_offsets(self.offsets + actions)
         all_idx = np.arange(self.num_envs)
-        normals = np.empty((self.num_envs, self.model.n_jitter_normals))
-        noise = np.empty((self.num_envs, 4, self.n_freq), dtype=complex)
-        std = self.spec.noise.measurement
-        for i, rng in enumerate(self.rngs):  # per-env draw order: jitter, then measurement noise
-            normals[i] = rng.standard_normal(self.model.n_jitter_normals)
-            z = rng.standard_normal((2, 4, self.n_freq))
-            noise[i] = std * (z[0] + 1j * z[1])
+        n_jitter = self.model.n_jitter_normals
+        z = self._draw_normals(all_idx, n_jitter + 8 * self.n_freq)  # per env: jitter, then measurement noise
+        normals = z[:, :n_jitter]
+        noise = self._noise_from_normals(z[:, n_jitter:])
         self.non_tunables = self.model.jitter(self.non_tunables, normals)
         self.steps += 1
         obs, report, measured = self._measure(all_idx, noise)
