@@ -48,31 +48,351 @@ def simulate(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
     detuned: bool = typer.Option(False, "--detuned", help="Simulate an i.i.d. detuned instance, as the environment draws it."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the detuned instance (same seed, same instance as env.reset(seed=...))."),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", min=0, help="Seed of the detuned instance (same seed, same instance as env.reset(seed=...)); default 0. Needs --detuned."
+    ),
     plot: Optional[Path] = typer.Option(None, "--plot", help="Write a network-analyser style plot (PNG).", dir_okay=False),
     touchstone: Optional[Path] = typer.Option(None, "--touchstone", help="Write the response as a Touchstone .s2p file.", dir_okay=False),
     json_output: bool = typer.Option(False, "--json", help="Print the results as JSON instead of a table."),
 ) -> None:
     """Simulate a filter's response and check it against its masks."""
-    _not_built("simulate")
+    spec = load_filter_spec(filter_name, spec_file)
+    if seed is not None and not detuned:
+        fail("--seed selects a detuned instance: add --detuned (the nominal filter has no seed)")
+    if touchstone is not None and touchstone.suffix.lower() != ".s2p":
+        fail(f"--touchstone {touchstone}: a two-port Touchstone file must end in .s2p")
+    if plot is not None and plot.suffix.lower().lstrip(".") not in _PLOT_FORMATS:
+        fail(f"--plot {plot}: unsupported image format; use one of {', '.join('.' + f for f in _PLOT_FORMATS)}")
+
+    from cftool import simulate as sim
+
+    result = sim.simulate(spec, detuned=detuned, seed=seed)
+    if touchstone is not None:
+        _write_output("Touchstone file", touchstone, lambda: sim.write_touchstone(result, touchstone))
+    if plot is not None:
+        _write_output("plot", plot, lambda: sim.write_plot(result, plot))
+
+    if json_output:
+        import json
+
+        tolerances = None
+        try:
+            tolerances = sim.single_screw_tolerances(spec)
+        except Exception as exc:  # noqa: BLE001 - report, keep the rest of the JSON usable
+            typer.echo(f"Warning: single-screw tolerances unavailable ({type(exc).__name__}: {exc})", err=True)
+        typer.echo(json.dumps(result.to_dict(tolerances), allow_nan=False))
+        return
+    _print_mask_table(result, written=[p for p in (touchstone, plot) if p is not None])
+
+
+#: Image formats ``--plot`` writes (all handled by matplotlib's Agg canvas).
+_PLOT_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
+
+
+def _write_output(what: str, path: Path, write) -> None:
+    """Run ``write()``; an unwritable path ends the command with one line and exit code 1."""
+    try:
+        write()
+    except (OSError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else " ".join(str(exc).split())
+        fail(f"cannot write {what} {path}: {reason}", code=1)
+
+
+def _print_mask_table(result, written: list[Path]) -> None:
+    """The ``simulate`` report: one row per mask requirement, then the verdict."""
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{result.spec.name} ({result.status})", title_justify="left")
+    table.add_column("Mask", no_wrap=True)
+    table.add_column("Worst dB", justify="right")
+    table.add_column("Threshold", justify="right")
+    table.add_column("Margin dB", justify="right")
+    table.add_column("Result", justify="center")
+    for row in result.mask_rows():
+        worst = "n/a" if row["worst_db"] is None else f"{row['worst_db']:.2f}"
+        margin = "n/a" if row["margin_db"] is None else f"{row['margin_db']:+.2f}"
+        verdict = "[green]PASS[/green]" if row["passed"] else "[red]FAIL[/red]"
+        table.add_row(row["label"], worst, f"{row['bound']} {row['level_db']:g}", margin, verdict)
+    console = Console()
+    console.print(table)
+    failed = sum(not row["passed"] for row in result.mask_rows())
+    if result.tuned:
+        console.print(f"[bold green]Tuned[/bold green]: all {len(result.spec.masks)} requirements met.")
+    else:
+        console.print(f"[bold red]Not tuned[/bold red]: {failed} of {len(result.spec.masks)} requirements fail.")
+    for path in written:
+        console.print(f"Wrote {path}")
 
 
 @app.command()
-def collect() -> None:
+def collect(
+    filter_name: Optional[str] = FilterOption,
+    spec_file: Optional[Path] = SpecOption,
+    policy: Optional[str] = typer.Option(
+        None, "--policy", "-p", help="random, zero, oracle, tuned-angles, or a trained agent (checkpoint path or MLflow run id). With --resume: the stored one."
+    ),
+    episodes: int = typer.Option(..., "--episodes", "-n", min=1, help="Episodes the dataset should hold (with --resume: in total)."),
+    dataset_id: str = typer.Option(..., "--dataset-id", help="Minari dataset id namespace/name-vN (namespace optional), e.g. cftool/6p2z-random-v0."),
+    root: Optional[Path] = typer.Option(
+        None, "--root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."
+    ),
+    num_envs: int = typer.Option(256, "--num-envs", min=1, help="Filters simulated together in one batch."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed of the episode filters (episode j is played on training seed j of this seed); default 0."),
+    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted (or smaller) dataset up to --episodes."),
+) -> None:
     """Collect trajectories into an HDF5 (Minari layout) dataset."""
-    _not_built("collect")
+    from cftool.data import DatasetError, DatasetIdError, data_dir, parse_dataset_id
+
+    try:
+        parse_dataset_id(dataset_id)
+    except DatasetIdError as exc:
+        fail(str(exc))
+    spec = None
+    if filter_name is not None or spec_file is not None or not resume:
+        spec = load_filter_spec(filter_name, spec_file)
+
+    from cftool.collect import CollectError, collect as run_collect
+
+    path = data_dir(dataset_id, root)
+    with _CollectProgress() as bar:
+        try:
+            result = run_collect(
+                spec, policy, episodes, dataset_id, root=root, num_envs=num_envs, seed=seed, resume=resume, spec_file=spec_file, progress=bar.update
+            )
+        except CollectError as exc:
+            bar.stop()
+            fail(str(exc), code=2 if exc.usage else 1)
+        except DatasetError as exc:
+            bar.stop()
+            fail(str(exc), code=1)
+        except OSError as exc:
+            bar.stop()
+            reason = exc.strerror or " ".join(str(exc).split()) or type(exc).__name__
+            fail(f"cannot write dataset {dataset_id} at {path}: {reason}{_kept(path)}", code=1)
+        except KeyboardInterrupt:
+            bar.stop()
+            fail(f"interrupted{_kept(path)}", code=130)
+    for note in result.notes:
+        typer.echo(note)
+    if result.discarded:
+        typer.echo(f"Removed {result.discarded} partly written episode group(s) of the interrupted run.")
+    if result.new_episodes:
+        rate = result.successes / result.new_episodes
+        typer.echo(
+            f"Wrote {_plural(result.new_episodes, 'episode')} ({result.new_steps} steps, success {rate:.1%}) in {result.elapsed_s:.1f} s "
+            f"({result.steps_per_s:,.0f} steps/s)."
+        )
+    typer.echo(f"Dataset {result.dataset_id}: {_plural(result.total_episodes, 'episode')}, {result.total_steps} steps in {result.path}")
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}{'' if n == 1 else 's'}"
+
+
+def _kept(path: Path) -> str:
+    """'; the N episodes written so far are kept (...)' for a dataset that has metadata, else ''."""
+    from cftool.data import DatasetError, read_metadata
+
+    try:
+        n = read_metadata(path)["total_episodes"]
+    except DatasetError:
+        return ""
+    return f"; the {_plural(n, 'episode')} written so far {'is' if n == 1 else 'are'} kept (continue with --resume)"
+
+
+class _CollectProgress:
+    """Rich progress bar on stderr: episodes, steps/s, success so far."""
+
+    def __init__(self):
+        self._progress = None
+        self._task = None
+
+    def __enter__(self):
+        return self
+
+    def update(self, state) -> None:
+        if self._progress is None:
+            from rich.console import Console
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+            self._progress = Progress(
+                TextColumn("collect"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("episodes · {task.fields[rate]} steps/s · success {task.fields[success]}"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+                console=Console(stderr=True),
+                transient=False,
+            )
+            self._progress.start()
+            self._task = self._progress.add_task("collect", total=state.total, rate="0", success="-")
+        success = f"{state.successes / state.done:.1%}" if state.done else "-"
+        self._progress.update(self._task, completed=state.done, rate=f"{state.steps_per_s:,.0f}", success=success)
+
+    def stop(self) -> None:
+        if self._progress is not None:
+            self._progress.stop()
+            self._progress = None
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
 
 
 @app.command("train-dreamer")
-def train_dreamer() -> None:
-    """Train the Dreamer agent (learned-variance decoder)."""
-    _not_built("train-dreamer")
+def train_dreamer(
+    filter_name: Optional[str] = FilterOption,
+    spec_file: Optional[Path] = SpecOption,
+    steps: Optional[int] = typer.Option(
+        None, "--steps", min=1, help="The run's total environment steps (default: 32000 for 6p2z, 100000 for 8p4z); with --resume, its new total."
+    ),
+    decoder_std: Optional[str] = typer.Option(
+        None, "--decoder-std", help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) or a fixed value (1.0: original Dreamer; 0.01)."
+    ),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help="Training seed: networks, exploration and training filters (default 0)."),
+    num_envs: Optional[int] = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."),
+    prefill: Optional[int] = typer.Option(None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."),
+    train_every: Optional[int] = typer.Option(None, "--train-every", min=1, help="Env steps per update (default 5)."),
+    eval_every: Optional[int] = typer.Option(
+        None, "--eval-every", min=1, help="Evaluate and checkpoint every E env steps (default 4000 for 6p2z, 10000 for 8p4z)."
+    ),
+    eval_n: Optional[int] = typer.Option(None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 250)."),
+    milestone_every: Optional[int] = typer.Option(
+        None, "--milestone-every", min=1, help="Evaluate on --milestone-n filters at these multiples and at the end (default 16000 for 6p2z, 50000 for 8p4z)."
+    ),
+    milestone_n: Optional[int] = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000)."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+    ),
+    resume: Optional[str] = typer.Option(None, "--resume", metavar="RUN", help="Continue run RUN (id or name) from its last checkpoint up to --steps."),
+    dataset: Optional[str] = typer.Option(None, "--dataset", metavar="ID", help="Warm-start the replay from an HDF5 dataset written by 'cftool collect'."),
+    dataset_root: Optional[Path] = typer.Option(None, "--dataset-root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Torch threads (default: every core this process may use)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (else a line per log interval; evaluations are printed either way)."),
+) -> None:
+    """Train the Dreamer agent (learned-variance decoder), tracked in MLflow."""
+    from cftool.agents.dreamer import config as dcfg
+    from cftool.tracking import RunNotFound, TrackingError
+
+    options = {"--decoder-std": decoder_std, "--seed": seed, "--num-envs": num_envs, "--prefill": prefill, "--train-every": train_every,
+               "--eval-every": eval_every, "--eval-n": eval_n, "--milestone-every": milestone_every, "--milestone-n": milestone_n,
+               "--dataset": dataset, "--threads": threads}  # fmt: skip
+    try:
+        from cftool.agents.dreamer import train as dtrain
+
+        if resume is not None:
+            if spec_file is not None:
+                fail("--resume trains on the spec snapshot stored with the run: drop --spec")
+            given = [name for name, value in options.items() if value is not None]
+            if given:
+                fail(f"--resume continues the run with its own settings; only --steps may change: drop {', '.join(given)}")
+            result = dtrain.resume_dreamer(resume, total_steps=steps, filter_name=filter_name, tracking_uri=tracking_uri, progress=progress)
+        else:
+            spec = load_filter_spec(filter_name, spec_file)
+            from cftool.spec import SPEC_DIR
+
+            spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
+            overrides = {k: v for k, v in {"seed": seed, "num_envs": num_envs, "prefill": prefill, "train_every": train_every,
+                         "eval_n": eval_n, "milestone_n": milestone_n, "dataset": dataset, "threads": threads}.items() if v is not None}  # fmt: skip
+            if milestone_every is not None:
+                overrides["milestone_every"] = milestone_every
+            if dataset_root is not None:
+                overrides["dataset_root"] = str(dataset_root)
+            config = dcfg.default_config(spec.name, total_steps=steps, eval_every=eval_every,
+                                         spec_file=None if spec_file is None else str(spec_file), **overrides)  # fmt: skip
+            if decoder_std is not None:
+                config.model.decoder_std = dcfg.parse_decoder_std(decoder_std)
+            config.validate()
+            result = dtrain.train_dreamer(config, spec_path, tracking_uri=tracking_uri, progress=progress)
+    except (RunNotFound, ValueError) as exc:
+        fail(str(exc))
+    except TrackingError as exc:
+        fail(str(exc), code=1)
+    except OSError as exc:  # e.g. an unreadable dataset
+        fail(" ".join(str(exc).split()), code=1)
+    if result.interrupted:
+        typer.echo(
+            f"Interrupted at step {result.steps:,d} of {result.total_steps:,d}: checkpoint saved; "
+            f"continue with: cftool train-dreamer --resume {result.run_id}",
+            err=True,
+        )
+        raise typer.Exit(130)
+    ev = result.last_eval
+    score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
+    minutes, seconds = divmod(int(round(result.wall_seconds)), 60)
+    typer.echo(
+        f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps, {result.updates:,d} updates "
+        f"in {minutes}m {seconds:02d}s{score}"
+    )
 
 
 @app.command("train-sac")
-def train_sac() -> None:
-    """Train the stable-baselines3 SAC baseline."""
-    _not_built("train-sac")
+def train_sac(
+    filter_name: Optional[str] = FilterOption,
+    spec_file: Optional[Path] = SpecOption,
+    steps: Optional[int] = typer.Option(
+        None, "--steps", min=1, help="The run's total environment steps (default: 100000 for 6p2z, 1000000 for 8p4z); with --resume, its new total."
+    ),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help="Training seed: network, exploration and training filters (default 0)."),
+    num_envs: Optional[int] = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."),
+    eval_every: Optional[int] = typer.Option(
+        None, "--eval-every", min=1, help="Evaluate and checkpoint every E env steps (default 5000 for 6p2z, 25000 for 8p4z)."
+    ),
+    eval_n: Optional[int] = typer.Option(None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 500)."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+    ),
+    resume: Optional[str] = typer.Option(None, "--resume", metavar="RUN", help="Continue run RUN (id or name) from its last checkpoint up to --steps."),
+    net_arch: Optional[str] = typer.Option(None, "--net-arch", help="Hidden layers of actor and critics, e.g. 64,64 (default: SB3's 256,256)."),
+    learning_starts: Optional[int] = typer.Option(None, "--learning-starts", min=0, help="Random steps before learning starts (default: SB3's 100)."),
+    buffer_size: Optional[int] = typer.Option(None, "--buffer-size", min=1, help="Replay buffer size (default: SB3's 1000000)."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (evaluations are printed either way)."),
+    torch_threads: Optional[int] = typer.Option(None, "--torch-threads", min=1, help="CPU threads for torch (default: every core)."),
+) -> None:
+    """Train the stable-baselines3 SAC baseline (SB3's defaults), tracked in MLflow."""
+    from cftool.agents import sac
+    from cftool.tracking import RunNotFound, TrackingError
+
+    options = {"--seed": seed, "--num-envs": num_envs, "--eval-every": eval_every, "--eval-n": eval_n, "--net-arch": net_arch,
+               "--learning-starts": learning_starts, "--buffer-size": buffer_size}  # fmt: skip
+    try:
+        if resume is not None:
+            if spec_file is not None:
+                fail("--resume trains on the spec snapshot stored with the run: drop --spec")
+            attributes = {"--seed": "seed", "--num-envs": "num_envs", "--eval-every": "eval_every", "--eval-n": "eval_n",
+                          "--net-arch": "sac.net_arch", "--learning-starts": "sac.learning_starts", "--buffer-size": "sac.buffer_size"}  # fmt: skip
+            options["--net-arch"] = sac.parse_net_arch(net_arch)
+            expect = {name: (attributes[name], value) for name, value in options.items() if value is not None}
+            result = sac.resume_sac(
+                resume, total_steps=steps, filter_name=filter_name, tracking_uri=tracking_uri, progress=progress, expect=expect,
+                torch_threads=torch_threads,
+            )  # fmt: skip
+        else:
+            spec = load_filter_spec(filter_name, spec_file)
+            from cftool.spec import SPEC_DIR
+
+            spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
+            config = sac.config_from_options(
+                spec.name, steps=steps, spec_file=None if spec_file is None else str(spec_file), seed=seed, num_envs=num_envs,
+                eval_every=eval_every, eval_n=eval_n, net_arch=net_arch, learning_starts=learning_starts, buffer_size=buffer_size,
+            )  # fmt: skip
+            result = sac.train_sac(config, spec_path, tracking_uri=tracking_uri, progress=progress, torch_threads=torch_threads)
+    except (RunNotFound, ValueError) as exc:
+        fail(str(exc))
+    except TrackingError as exc:
+        fail(str(exc), code=1)
+    if result.interrupted:
+        typer.echo(
+            f"Interrupted at step {result.steps:,d} of {result.total_steps:,d}: checkpoint saved; "
+            f"continue with: cftool train-sac --resume {result.run_id}" + (f" --tracking-uri {tracking_uri}" if tracking_uri else ""),
+            err=True,
+        )
+        raise typer.Exit(130)
+    ev = result.last_eval
+    score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
+    minutes, seconds = divmod(int(round(result.wall_seconds)), 60)
+    typer.echo(f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps in {minutes}m {seconds:02d}s{score}")
 
 
 @app.command()

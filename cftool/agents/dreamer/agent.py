@@ -1,0 +1,133 @@
+""":class:`DreamerAgent`: world model + actor–critic + replay, one object.
+
+``agent.predict(obs [K, obs_dim], state, episode_start [K], deterministic)`` follows the
+:class:`cftool.agents.base.Policy` protocol (SB3's signature), so the shared evaluation engine runs
+it: ``state`` carries the RSSM state and the previous action of each of the K filters and is reset
+where ``episode_start`` is true. :meth:`DreamerAgent.update` is one training update (world model,
+then actor and critic on imagination started from the batch's posterior states).
+
+Checkpoints (:meth:`state_dict` / :meth:`load_state_dict`): networks, the three optimisers, the
+update counter; the replay is saved separately in chunks (:mod:`.replay`).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from cftool.agents.dreamer.behavior import ActorCritic
+from cftool.agents.dreamer.config import DreamerConfig
+from cftool.agents.dreamer.replay import SequenceReplay
+from cftool.agents.dreamer.world_model import WorldModel
+
+
+class DreamerAgent:
+    uses_true_state = False
+    #: Torch threads to (re)apply before acting and updating (None: leave torch alone). numba's
+    #: parallel simulator kernel resets the OpenMP thread count that torch reads (measured: after
+    #: one 256-filter evaluation torch ran on 2 threads again, and a 1-second update took 26 s on
+    #: a loaded 2-core machine), so the trainer pins it here.
+    threads: int | None = None
+
+    def __init__(self, config: DreamerConfig, obs_dim: int, action_dim: int, num_envs: int | None = None, seed: int | None = None):
+        self.config = config
+        self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
+        if seed is not None:
+            torch.manual_seed(seed)
+        self.wm = WorldModel(self.obs_dim, self.action_dim, config.model)
+        self.ac = ActorCritic(self.wm.rssm.feat_dim, self.action_dim, config.model)
+        self.replay = SequenceReplay(self.obs_dim, self.action_dim, num_envs or config.num_envs)
+        self.rng = np.random.default_rng(seed)
+        self.updates = 0
+
+    # --- acting (the Policy protocol) -------------------------------------------------------------
+    @torch.no_grad()
+    def predict(self, observation, state: Any = None, episode_start=None, deterministic: bool = True, noise: float = 0.0):
+        self._pin_threads()
+        obs = torch.as_tensor(np.asarray(observation, np.float32))
+        k = obs.shape[0]
+        rssm = self.wm.rssm
+        if state is None or state[0]["deter"].shape[0] != k:
+            latent, prev_action = rssm.initial(k), torch.zeros(k, self.action_dim)
+            first = torch.ones(k, dtype=torch.bool)
+        else:
+            latent, prev_action = state
+            first = torch.zeros(k, dtype=torch.bool) if episode_start is None else torch.as_tensor(np.asarray(episode_start, bool))
+        embed = self.wm.encoder(obs)
+        post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=not deterministic)
+        feat = rssm.feat(post)
+        action = self.ac.actor(feat, deterministic=deterministic)
+        if noise > 0:
+            action = (action + noise * torch.randn_like(action)).clamp(-1, 1)
+        new_state = ({"deter": post["deter"], "stoch": post["stoch"]}, action)
+        return action.numpy().astype(np.float32), new_state
+
+    def _pin_threads(self) -> None:
+        if self.threads is not None and torch.get_num_threads() != self.threads:
+            torch.set_num_threads(self.threads)
+
+    # --- learning ----------------------------------------------------------------------------------
+    def sample_batch(self) -> dict[str, torch.Tensor]:
+        c = self.config
+        data = self.replay.sample(c.batch_size, c.batch_length, self.rng)
+        return {k: torch.as_tensor(v) for k, v in data.items()}
+
+    def update(self, batch: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
+        """One update of world model, actor and critic; returns the metrics."""
+        self._pin_threads()
+        batch = self.sample_batch() if batch is None else batch
+        post, metrics = self.wm.update(batch)
+        start = {k: post[k].reshape(-1, post[k].shape[-1]) for k in ("deter", "stoch")}
+        n = start["deter"].shape[0]
+        m = self.config.model.imag_starts
+        if m is not None and m < n:
+            idx = torch.as_tensor(self.rng.choice(n, size=m, replace=False))
+            start = {k: v[idx] for k, v in start.items()}
+        metrics.update(self.ac.update(self.wm, start))
+        self.updates += 1
+        return metrics
+
+    # --- checkpoints -------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "world_model": self.wm.state_dict(),
+            "model_opt": self.wm.opt.state_dict(),
+            "actor_critic": self.ac.state_dict(),
+            "actor_opt": self.ac.actor_opt.state_dict(),
+            "critic_opt": self.ac.critic_opt.state_dict(),
+            "ac_updates": self.ac.updates,
+            "updates": self.updates,
+            "rng": self.rng.bit_generator.state,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.wm.load_state_dict(state["world_model"])
+        self.wm.opt.load_state_dict(state["model_opt"])
+        self.ac.load_state_dict(state["actor_critic"])
+        self.ac.actor_opt.load_state_dict(state["actor_opt"])
+        self.ac.critic_opt.load_state_dict(state["critic_opt"])
+        self.ac.updates = int(state["ac_updates"])
+        self.updates = int(state["updates"])
+        self.rng.bit_generator.state = state["rng"]
+
+    def save(self, path: str | Path) -> None:
+        """Networks + optimisers + config in one torch file (no replay)."""
+        from cftool.config import config_to_dict
+
+        torch.save({"config": config_to_dict(self.config), **self.state_dict()}, path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> DreamerAgent:
+        """An agent from :meth:`save`'s file (a trained policy for evaluation)."""
+        from cftool.config import config_from_dict
+
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        config = config_from_dict(DreamerConfig, state["config"])
+        agent = cls(config, state["obs_dim"], state["action_dim"])
+        agent.load_state_dict(state)
+        return agent

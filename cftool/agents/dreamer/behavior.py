@@ -1,0 +1,190 @@
+"""Actor–critic trained on imagined latent rollouts (DreamerV2's behaviour learning).
+
+From ``N`` start states (posterior states of a replay batch, detached) the actor imagines
+``horizon`` steps with the RSSM prior. With features s_0 … s_H, predicted rewards r(s_1) … r(s_H)
+(the reward of arriving in a state, the replay convention) and slow-critic values v(s_t):
+
+    R_H = v(s_H),   R_t = r(s_{t+1}) + γ_{t+1} · ((1 − λ) · v(s_{t+1}) + λ · R_{t+1})
+
+with γ_t = ``discount`` (times the predicted continue probability when the termination head is
+on). The actor maximises Σ_t w_t R_t + η · H[π(·|s_t)], w_t = Π_{k<t} γ_k, either by backpropagating
+through the learned dynamics (``actor_grad = "dynamics"``, DreamerV1/V2 continuous control) or by
+REINFORCE with the critic as baseline; the critic regresses R_t (in symlog space with
+``critic_symlog``) and its slow copy, refreshed every ``slow_target_every`` updates, gives the targets.
+
+The actor is a tanh-squashed Gaussian: ``a = tanh(μ + σ·ε)``; the deterministic action is
+``tanh(μ)``; the entropy bonus uses the pre-squash Gaussian's entropy.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cftool.agents.dreamer.networks import ScalarHead, mlp, symexp, symlog
+
+
+class Actor(nn.Module):
+    def __init__(self, feat_dim: int, action_dim: int, units: int, layers: int, init_std: float = 1.0,
+                 min_std: float = 0.05, max_std: float = 2.0, layer_norm: bool = True):  # fmt: skip
+        super().__init__()
+        self.net = mlp(feat_dim, units, layers, 2 * action_dim, layer_norm)
+        self.min_std, self.max_std = min_std, max_std
+        frac = (init_std - min_std) / (max_std - min_std)
+        self._std_bias = math.log(frac / (1 - frac))
+
+    def dist(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Pre-tanh (mean, std)."""
+        mean, raw = self.net(feat).chunk(2, -1)
+        std = self.min_std + (self.max_std - self.min_std) * torch.sigmoid(raw + self._std_bias)
+        return mean, std
+
+    def forward(self, feat: torch.Tensor, deterministic: bool = False) -> torch.Tensor:
+        mean, std = self.dist(feat)
+        if deterministic:
+            return torch.tanh(mean)
+        return torch.tanh(mean + std * torch.randn_like(std))
+
+    def sample(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(action, log π(a|s) with the tanh correction, pre-squash entropy)."""
+        mean, std = self.dist(feat)
+        eps = torch.randn_like(std)
+        u = mean + std * eps
+        action = torch.tanh(u)
+        log_prob = (-0.5 * eps.detach() ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(std)).sum(-1)
+        return action, log_prob, entropy
+
+    def log_prob(self, feat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        mean, std = self.dist(feat)
+        a = action.clamp(-0.999999, 0.999999)
+        u = torch.atanh(a)
+        lp = (-0.5 * ((u - mean) / std) ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+        return lp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+
+
+class Critic(ScalarHead):
+    """State value; with ``use_symlog`` it predicts symlog(v) (decoded by :meth:`value`)."""
+
+    def __init__(self, feat_dim: int, units: int, layers: int, layer_norm: bool = True, use_symlog: bool = True):
+        super().__init__(feat_dim, units, layers, layer_norm)
+        self.use_symlog = use_symlog
+
+    def value(self, feat: torch.Tensor) -> torch.Tensor:
+        pred = self(feat)
+        return symexp(pred) if self.use_symlog else pred
+
+    def loss(self, feat: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        pred = self(feat)
+        return 0.5 * (pred - (symlog(target) if self.use_symlog else target)) ** 2
+
+
+def lambda_returns(reward: torch.Tensor, value: torch.Tensor, discount: torch.Tensor, lam: float) -> torch.Tensor:
+    """λ-returns ``[H, N]`` from ``reward[t] = r(s_{t+1})``, ``value[t] = v(s_{t+1})``, ``discount[t] = γ_{t+1}``
+    (all ``[H, N]``); the last value bootstraps."""
+    horizon = reward.shape[0]
+    out = [None] * horizon
+    nxt = value[-1]
+    for t in reversed(range(horizon)):
+        nxt = reward[t] + discount[t] * ((1 - lam) * value[t] + lam * nxt)
+        out[t] = nxt
+    return torch.stack(out, 0)
+
+
+class _FrozenParams:
+    """Turn off ``requires_grad`` for some modules (gradients still flow through their activations)."""
+
+    def __init__(self, *modules: nn.Module):
+        self.params = [p for m in modules for p in m.parameters()]
+
+    def __enter__(self):
+        self.flags = [p.requires_grad for p in self.params]
+        for p in self.params:
+            p.requires_grad_(False)
+
+    def __exit__(self, *exc):
+        for p, f in zip(self.params, self.flags):
+            p.requires_grad_(f)
+
+
+class ActorCritic(nn.Module):
+    def __init__(self, feat_dim: int, action_dim: int, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.actor = Actor(feat_dim, action_dim, cfg.actor_units, cfg.actor_layers, cfg.actor_init_std, cfg.actor_min_std,
+                           cfg.actor_max_std, cfg.layer_norm)  # fmt: skip
+        self.critic = Critic(feat_dim, cfg.actor_units, cfg.critic_layers, cfg.layer_norm, cfg.critic_symlog)
+        self.slow_critic = copy.deepcopy(self.critic)
+        for p in self.slow_critic.parameters():
+            p.requires_grad_(False)
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.ac_eps)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
+        self.updates = 0
+
+    def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int):
+        """Features ``[H+1, N, F]``, log-probs and entropies ``[H, N]`` of an imagined rollout."""
+        rssm = world_model.rssm
+        state = {"deter": start["deter"], "stoch": start["stoch"]}
+        feats = [rssm.feat(state)]
+        log_probs, entropies, actions = [], [], []
+        for _ in range(horizon):
+            feat = feats[-1]
+            inp = feat if self.cfg.actor_grad == "dynamics" else feat.detach()
+            action, log_prob, entropy = self.actor.sample(inp)
+            if self.cfg.actor_grad != "dynamics":
+                action = action.detach()
+            state = rssm.img_step(state, action)
+            feats.append(rssm.feat(state))
+            log_probs.append(log_prob)
+            entropies.append(entropy)
+            actions.append(action)
+        return torch.stack(feats), torch.stack(log_probs), torch.stack(entropies), torch.stack(actions)
+
+    def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
+        cfg = self.cfg
+        with _FrozenParams(world_model, self.critic):
+            feats, log_probs, entropies, _ = self.imagine(world_model, start, cfg.horizon)
+            reward = world_model.reward(feats[1:])  # [H, N]
+            discount = torch.full_like(reward, cfg.discount)
+            if world_model.termination is not None:
+                discount = discount * torch.sigmoid(world_model.termination(feats[1:]))
+            value = self.slow_critic.value(feats[1:])
+            returns = lambda_returns(reward, value, discount, cfg.lambda_)  # [H, N]
+            weights = torch.cat([torch.ones_like(discount[:1]), torch.cumprod(discount[:-1], 0)], 0).detach()
+            if cfg.actor_grad == "dynamics":
+                objective = returns
+            else:
+                baseline = self.critic.value(feats[:-1])
+                objective = log_probs * (returns - baseline).detach()
+            actor_loss = -(weights * (objective + cfg.actor_entropy * entropies)).mean()
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.ac_clip)
+        self.actor_opt.step()
+
+        critic_loss = (weights * self.critic.loss(feats[:-1].detach(), returns.detach())).mean()
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.ac_clip)
+        self.critic_opt.step()
+
+        self.updates += 1
+        if self.updates % cfg.slow_target_every == 0:
+            frac = cfg.slow_target_fraction
+            with torch.no_grad():
+                for s, p in zip(self.slow_critic.parameters(), self.critic.parameters()):
+                    s.mul_(1 - frac).add_(frac * p)
+        return {
+            "train/actor_loss": float(actor_loss.detach()),
+            "train/critic_loss": float(critic_loss.detach()),
+            "train/actor_entropy": float(entropies.detach().mean()),
+            "train/actor_grad_norm": float(actor_norm),
+            "train/imag_return": float(returns.detach()[0].mean()),
+            "train/imag_reward": float(reward.detach().mean()),
+            "train/value_mean": float(value.detach().mean()),
+        }

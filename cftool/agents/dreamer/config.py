@@ -1,0 +1,191 @@
+"""The Dreamer configuration: one dataclass, logged whole as the run's MLflow params.
+
+Defaults follow DreamerV2's public ``dmc_proprio`` configuration (RSSM deter 200 / hidden 200,
+discrete 32×32 latents, KL balance 0.8, free nats 1, model lr 3e-4, actor/critic lr 8e-5,
+batch 16 × 50, one update every 5 env steps, imagination horizon 15, γ 0.99, λ 0.95, actor
+entropy 1e-4, gradient clip 100), made leaner for 2-core CPUs (measured, one thread on a loaded
+2-core machine: the DreamerV2 sizes take ~3.5 s per update, these ~0.7 s): 3 × 256 encoder/decoder
+layers, 32 latents of 16 classes, 2 × 256 actor/critic, batch 16 × 32, imagination horizon 12 from
+128 of the batch's posterior states, with the paper's changes: fully
+connected encoder/decoder, no termination head, and ``decoder_std = "learned"``.
+
+The learned decoder σ is per observation dimension and state dependent, bounded in log space:
+``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
+A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
+NLL is ``1 − (x−μ)²/σ²`` per dimension), so σ follows the reconstruction error down to the
+measurement-noise floor (1e-3). The plain NLL stalls the decoder *mean* at the data mean (measured;
+see :mod:`.networks`), so by default each dimension's NLL is weighted by ``stop_grad(σ^{2β})``,
+β = ``decoder_beta`` = 0.5 (β-NLL), and the σ head reads detached features.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any
+
+#: Per-filter defaults that fit the paper (Dreamer: 99.72 % on 6p2z at 32k steps, 93.69 % on 8p4z at 70k).
+DEFAULT_STEPS = {"6p2z": 32_000, "8p4z": 100_000}
+DEFAULT_EVAL_EVERY = {"6p2z": 4_000, "8p4z": 10_000}
+#: Large evaluations (``milestone_n`` filters) at these multiples, e.g. the paper's 16k and 32k.
+DEFAULT_MILESTONE_EVERY = {"6p2z": 16_000, "8p4z": 50_000}
+FALLBACK_STEPS = 32_000
+
+
+@dataclass
+class ModelConfig:
+    """World model and behaviour networks and their optimisation."""
+
+    # world model
+    units: int = 256  # encoder / decoder / heads hidden width
+    encoder_layers: int = 3
+    decoder_layers: int = 3
+    head_layers: int = 2  # reward / termination heads
+    deter: int = 200  # GRU state
+    rssm_hidden: int = 200
+    stoch: int = 32  # latent variables
+    discrete: int = 16  # classes per latent; 0 = Gaussian latents of size ``stoch``
+    unimix: float = 0.01  # uniform mix of the discrete latents' probabilities
+    gaussian_min_std: float = 0.1
+    layer_norm: bool = True
+    decoder_std: str | float = "learned"  # "learned" or a fixed σ (1.0: original Dreamer)
+    decoder_min_std: float = 1e-3
+    decoder_max_std: float = 1.0
+    decoder_init_std: float = 0.3
+    decoder_beta: float = 0.5  # β-NLL weight stop_grad(σ^{2β}) per dimension (0: the plain NLL); see networks.py
+    decoder_std_detach: bool = True  # the σ head reads detached decoder features (σ does not steer them)
+    symlog_obs: bool = False  # symlog on encoder inputs (the observation lies in [-1, 1] already)
+    reward_symlog: bool = True  # reward head regresses symlog(r) (the +100 bonus vs −1…−30 steps)
+    reward_loss_scale: float = 1.0
+    termination_head: bool = False  # the paper drops it: terminal states are goals
+    kl_balance: float = 0.8
+    kl_free: float = 1.0
+    kl_scale: float = 1.0
+    model_lr: float = 6e-4  # DreamerV1's; 3e-4 (V2) learned the decoder mean ~1.5x slower in 300 updates
+    model_eps: float = 1e-5
+    model_clip: float = 100.0
+    weight_decay: float = 0.0
+    # behaviour
+    actor_layers: int = 2
+    critic_layers: int = 2
+    actor_units: int = 256
+    actor_lr: float = 8e-5
+    critic_lr: float = 8e-5
+    ac_eps: float = 1e-5
+    ac_clip: float = 100.0
+    actor_grad: str = "dynamics"  # "dynamics" (backprop through the model) or "reinforce"
+    actor_entropy: float = 1e-4
+    actor_init_std: float = 1.0  # pre-tanh std at initialisation
+    actor_min_std: float = 0.05
+    actor_max_std: float = 2.0
+    critic_symlog: bool = True  # critic regresses symlog(λ-return)
+    slow_target_every: int = 100
+    slow_target_fraction: float = 1.0
+    horizon: int = 12
+    discount: float = 0.99
+    lambda_: float = 0.95
+    imag_starts: int | None = 128  # posterior states the imagination starts from (None: all B·L)
+
+
+@dataclass
+class DreamerConfig:
+    """One Dreamer training run (``config.json`` of the run rebuilds it on ``--resume``)."""
+
+    filter: str
+    total_steps: int
+    eval_every: int
+    spec_file: str | None = None
+    seed: int = 0
+    num_envs: int = 1
+    prefill: int = 1000  # random-policy env steps before the first update
+    pretrain: int = 100  # updates right after the prefill
+    train_every: int = 5  # env steps per update
+    batch_size: int = 16
+    batch_length: int = 32
+    expl_noise: float = 0.0  # extra Gaussian noise on the collected actions
+    eval_n: int = 250
+    eval_seed: int = 0  # the same evaluation filters for every run and agent
+    eval_num_envs: int = 256
+    milestone_every: int | None = None  # evaluate on ``milestone_n`` filters at these multiples
+    milestone_n: int = 1000
+    checkpoint_every: int | None = None  # None: at every evaluation
+    log_every: int = 500  # training losses and throughput
+    dataset: str | None = None  # warm-start the replay from this HDF5 (Minari layout) dataset id
+    dataset_root: str | None = None
+    variant_suffix: str | None = None  # appended to the variant tag and run name, for ablations
+    threads: int | None = None  # torch threads (None: the cores other processes leave free, see train.auto_threads)
+    model: ModelConfig = field(default_factory=ModelConfig)
+
+    @property
+    def checkpoint_interval(self) -> int:
+        return self.checkpoint_every or self.eval_every
+
+    @property
+    def variant(self) -> str:
+        std = self.model.decoder_std
+        base = "learned" if std == "learned" else f"fixed{float(std):g}"
+        return f"{base}-{self.variant_suffix}" if self.variant_suffix else base
+
+    def validate(self) -> None:
+        from cftool.evaluation import training_seeds
+
+        for name in ("total_steps", "eval_every", "eval_n", "num_envs", "eval_num_envs", "log_every", "train_every",
+                     "batch_size", "batch_length", "milestone_n"):  # fmt: skip
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1")
+        if self.prefill < 0 or self.pretrain < 0:
+            raise ValueError("prefill and pretrain must be >= 0")
+        for name in ("checkpoint_every", "milestone_every"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"{name} must be at least 1")
+        self.model.decoder_std = parse_decoder_std(self.model.decoder_std)
+        m = self.model
+        if not 0 < m.decoder_min_std < m.decoder_max_std:
+            raise ValueError("need 0 < decoder_min_std < decoder_max_std")
+        if not m.decoder_min_std < m.decoder_init_std < m.decoder_max_std:
+            raise ValueError("decoder_init_std must lie strictly between decoder_min_std and decoder_max_std")
+        if m.actor_grad not in ("dynamics", "reinforce"):
+            raise ValueError("actor_grad must be 'dynamics' or 'reinforce'")
+        if not 0.0 <= m.kl_balance <= 1.0:
+            raise ValueError("kl_balance must be in [0, 1]")
+        training_seeds(self.seed, self.num_envs)  # raises for seeds outside the training range
+
+
+def parse_decoder_std(value: Any) -> str | float:
+    """``"learned"`` or a positive float (``"1.0"``, ``0.01``)."""
+    if isinstance(value, str):
+        if value.strip().lower() == "learned":
+            return "learned"
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"--decoder-std {value!r}: give 'learned' or a positive number such as 1.0 or 0.01") from None
+    value = float(value)
+    if not value > 0:
+        raise ValueError(f"--decoder-std {value:g}: a fixed σ must be positive")
+    return value
+
+
+def default_config(filter_name: str, **overrides: Any) -> DreamerConfig:
+    """Paper-sized defaults (6p2z: 32k steps, eval every 4k, 1000 filters at 16k and 32k; 8p4z: 100k)."""
+    steps = overrides.pop("total_steps", None) or DEFAULT_STEPS.get(filter_name, FALLBACK_STEPS)
+    eval_every = overrides.pop("eval_every", None) or DEFAULT_EVAL_EVERY.get(filter_name, max(1, steps // 8))
+    if "milestone_every" not in overrides:
+        overrides["milestone_every"] = DEFAULT_MILESTONE_EVERY.get(filter_name, steps // 2 or None)
+    model = overrides.pop("model", None) or ModelConfig()
+    return DreamerConfig(filter=filter_name, total_steps=steps, eval_every=eval_every, model=model, **overrides)
+
+
+def tiny_config(filter_name: str = "6p2z", **overrides: Any) -> DreamerConfig:
+    """A model small enough for tests (a few milliseconds per update)."""
+    model = ModelConfig(units=32, encoder_layers=1, decoder_layers=1, head_layers=1, deter=16, rssm_hidden=16, stoch=4,
+                        discrete=4, actor_layers=1, critic_layers=1, actor_units=32, horizon=3, imag_starts=16,
+                        slow_target_every=2)  # fmt: skip
+    for key in list(overrides):
+        if key in {f.name for f in dataclasses.fields(ModelConfig)}:
+            setattr(model, key, overrides.pop(key))
+    base = dict(total_steps=60, eval_every=30, prefill=20, pretrain=2, train_every=5, batch_size=2, batch_length=8,
+                eval_n=4, eval_num_envs=4, milestone_every=None, log_every=10, num_envs=2, threads=1)  # fmt: skip
+    base.update(overrides)
+    return DreamerConfig(filter=filter_name, model=model, **base)

@@ -1,0 +1,148 @@
+"""Fully connected networks of the world model: encoder, Gaussian decoder, reward/termination heads.
+
+The decoder's σ (:class:`Decoder`): ``decoder_std = "learned"`` makes the last layer output a mean
+and a per-dimension raw σ, bounded in log space,
+``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``; a fixed float gives σ ≡ that value
+(1.0 is the original Dreamer). The NLL is the Gaussian negative log-likelihood summed over the
+observation dimensions, ``Σ_d [ (x_d − μ_d)² / (2σ_d²) + log σ_d + ½ log 2π ]``.
+
+Pitfall, measured on 3000 random-policy 6p2z observations (plain autoencoder, 3 × 256, Adam 3e-4,
+300 updates of 512): trained on the plain NLL, the learned σ fits each dimension's variance and
+the mean never leaves the data mean (MSE 0.081 = the data variance), which is what the DESIGN
+prototype saw; σ = 1 (MSE) reaches MSE 0.013. Weighting each dimension's NLL by
+``stop_grad(σ^{2β})`` (β-NLL) with β = 0.5 reaches 0.039 (0.032 when the σ head reads detached
+features, ``std_detach``; 0.027 at lr 1e-3) while σ keeps shrinking (mean 0.11 after 300 updates).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+LOG_2PI = math.log(2 * math.pi)
+
+
+def symlog(x: torch.Tensor) -> torch.Tensor:
+    return torch.sign(x) * torch.log1p(x.abs())
+
+
+def symexp(x: torch.Tensor) -> torch.Tensor:
+    return torch.sign(x) * torch.expm1(x.abs())
+
+
+def mlp(inp: int, units: int, layers: int, out: int | None = None, layer_norm: bool = True) -> nn.Sequential:
+    """``layers`` × (Linear → LayerNorm → SiLU), then an optional linear output layer."""
+    mods: list[nn.Module] = []
+    d = inp
+    for _ in range(layers):
+        mods.append(nn.Linear(d, units, bias=not layer_norm))
+        if layer_norm:
+            mods.append(nn.LayerNorm(units))
+        mods.append(nn.SiLU())
+        d = units
+    if out is not None:
+        mods.append(nn.Linear(d, out))
+    return nn.Sequential(*mods)
+
+
+class Encoder(nn.Module):
+    """Observation ``[..., obs_dim]`` → embedding ``[..., units]``."""
+
+    def __init__(self, obs_dim: int, units: int, layers: int, layer_norm: bool = True, use_symlog: bool = False):
+        super().__init__()
+        self.net = mlp(obs_dim, units, layers, None, layer_norm)
+        self.out_dim = units
+        self.use_symlog = use_symlog
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        if self.use_symlog:
+            obs = symlog(obs)
+        return self.net(obs)
+
+
+def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """Negative log-likelihood of ``x`` under ``N(mean, std²)``, summed over the last axis."""
+    return (0.5 * ((x - mean) / std) ** 2 + torch.log(std) + 0.5 * LOG_2PI).sum(-1)
+
+
+class Decoder(nn.Module):
+    """Latent features → Gaussian over the observation (mean, σ); see the module docstring."""
+
+    def __init__(self, feat_dim: int, obs_dim: int, units: int, layers: int, std: str | float = "learned",
+                 min_std: float = 1e-3, max_std: float = 1.0, init_std: float = 0.3, layer_norm: bool = True,
+                 beta: float = 0.0, std_detach: bool = False):  # fmt: skip
+        super().__init__()
+        self.learned = std == "learned"
+        self.beta = float(beta) if self.learned else 0.0
+        self.std_detach = std_detach
+        self.obs_dim = obs_dim
+        self.trunk = mlp(feat_dim, units, layers, None, layer_norm)
+        self.mean = nn.Linear(units, obs_dim)
+        if self.learned:
+            self.log_min, self.log_max = math.log(min_std), math.log(max_std)
+            self.std_head = nn.Linear(units, obs_dim)
+            frac = (math.log(init_std) - self.log_min) / (self.log_max - self.log_min)
+            nn.init.zeros_(self.std_head.weight)  # start at init_std everywhere; the weights learn from there
+            nn.init.constant_(self.std_head.bias, math.log(frac / (1 - frac)))
+        else:
+            self.fixed_std = float(std)
+
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.trunk(feat)
+        mean = self.mean(h)
+        if self.learned:
+            hs = h.detach() if self.std_detach else h
+            log_std = self.log_min + (self.log_max - self.log_min) * torch.sigmoid(self.std_head(hs))
+            std = log_std.exp()
+        else:
+            std = torch.full_like(mean, self.fixed_std)
+        return mean, std
+
+    def nll(self, feat: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(NLL ``[...]`` summed over dims, mean, σ)."""
+        mean, std = self(feat)
+        return gaussian_nll(obs, mean, std), mean, std
+
+    def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(training loss ``[...]``, NLL ``[...]``, mean, σ). The loss is the NLL itself for
+        ``beta = 0``; else β-NLL (Seitzer et al., ICLR 2022): each dimension's NLL weighted by
+        ``stop_grad(σ_d^{2β})``, so the mean's gradient is ``(μ−x)/σ^{2−2β}`` instead of ``(μ−x)/σ²``."""
+        mean, std = self(feat)
+        per_dim = 0.5 * ((obs - mean) / std) ** 2 + torch.log(std) + 0.5 * LOG_2PI
+        nll = per_dim.sum(-1)
+        if self.beta > 0:
+            return (std.detach() ** (2 * self.beta) * per_dim).sum(-1), nll, mean, std
+        return nll, nll, mean, std
+
+
+class ScalarHead(nn.Module):
+    """Features → one number (reward, value or a termination logit)."""
+
+    def __init__(self, feat_dim: int, units: int, layers: int, layer_norm: bool = True, zero_init: bool = True):
+        super().__init__()
+        self.net = mlp(feat_dim, units, layers, 1, layer_norm)
+        if zero_init:  # DreamerV3: start predicting 0 (no large early value/reward guesses)
+            nn.init.zeros_(self.net[-1].weight)
+            nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.net(feat).squeeze(-1)
+
+
+class RewardHead(ScalarHead):
+    """Reward predictor; with ``use_symlog`` it regresses ``symlog(r)`` (MSE) and decodes by symexp."""
+
+    def __init__(self, feat_dim: int, units: int, layers: int, layer_norm: bool = True, use_symlog: bool = True):
+        super().__init__(feat_dim, units, layers, layer_norm)
+        self.use_symlog = use_symlog
+
+    def loss(self, feat: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        pred = super().forward(feat)
+        target = symlog(reward) if self.use_symlog else reward
+        return 0.5 * (pred - target) ** 2
+
+    def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        pred = super().forward(feat)
+        return symexp(pred) if self.use_symlog else pred

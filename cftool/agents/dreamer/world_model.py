@@ -1,0 +1,93 @@
+"""The world model: encoder → RSSM → decoder / reward head (/ termination head), one optimiser.
+
+Loss per update on a replay batch ``[B, L]`` (rows as in :mod:`cftool.agents.dreamer.replay`):
+
+    recon      Σ_d Gaussian NLL of the observation under the decoder (``decoder_std``; logged as
+               ``train/recon_nll``), β-NLL-weighted with ``decoder_beta > 0`` (``train/recon_loss``)
+    reward     ½ (r̂ − symlog r)² (or raw r) — rows that start an episode carry no reward and are masked
+    kl         KL balancing with free nats (:meth:`RSSM.kl_loss`)
+    term       Bernoulli NLL of ``is_terminal`` (termination head only)
+
+    loss = recon + reward_loss_scale · reward + kl_scale · kl + term
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cftool.agents.dreamer.networks import Decoder, Encoder, RewardHead, ScalarHead
+from cftool.agents.dreamer.rssm import RSSM
+
+
+class WorldModel(nn.Module):
+    def __init__(self, obs_dim: int, action_dim: int, cfg):
+        super().__init__()
+        self.cfg = cfg
+        self.encoder = Encoder(obs_dim, cfg.units, cfg.encoder_layers, cfg.layer_norm, cfg.symlog_obs)
+        self.rssm = RSSM(self.encoder.out_dim, action_dim, cfg.deter, cfg.rssm_hidden, cfg.stoch, cfg.discrete, cfg.unimix,
+                         cfg.gaussian_min_std, cfg.layer_norm)  # fmt: skip
+        feat = self.rssm.feat_dim
+        self.decoder = Decoder(feat, obs_dim, cfg.units, cfg.decoder_layers, cfg.decoder_std, cfg.decoder_min_std,
+                               cfg.decoder_max_std, cfg.decoder_init_std, cfg.layer_norm, cfg.decoder_beta,
+                               cfg.decoder_std_detach)  # fmt: skip
+        self.reward_head = RewardHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, cfg.reward_symlog)
+        self.termination = ScalarHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, zero_init=False) if cfg.termination_head else None
+        if self.termination is not None:  # a continue logit, starting at "continue"
+            nn.init.zeros_(self.termination.net[-1].weight)
+            nn.init.constant_(self.termination.net[-1].bias, 5.0)
+        self.opt = torch.optim.AdamW(self.parameters(), lr=cfg.model_lr, eps=cfg.model_eps, weight_decay=cfg.weight_decay)
+
+    def reward(self, feat: torch.Tensor) -> torch.Tensor:
+        return self.reward_head(feat)
+
+    def loss(self, batch: dict[str, torch.Tensor]):
+        """(total loss, posterior states ``[B, L, ...]``, metrics)."""
+        cfg = self.cfg
+        obs = batch["obs"]
+        embed = self.encoder(obs)
+        post, prior = self.rssm.observe(embed, batch["action"], batch["is_first"])
+        feat = self.rssm.feat(post)
+        recon_loss, nll, mean, std = self.decoder.loss(feat, obs)
+        recon = recon_loss.mean()
+        mask = (~batch["is_first"]).to(obs.dtype)
+        reward_err = self.reward_head.loss(feat, batch["reward"])
+        reward_loss = (reward_err * mask).sum() / mask.sum().clamp(min=1)
+        kl_loss, kl_value = self.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.kl_free)
+        loss = recon + cfg.reward_loss_scale * reward_loss + cfg.kl_scale * kl_loss
+        metrics = {}
+        if self.termination is not None:
+            cont_logit = self.termination(feat)
+            term_loss = F.binary_cross_entropy_with_logits(cont_logit, (~batch["is_terminal"]).to(obs.dtype))
+            loss = loss + term_loss
+            metrics["train/termination_loss"] = term_loss
+        with torch.no_grad():
+            pred_r = self.reward_head(feat)
+            mse_obs = ((mean - obs) ** 2).mean()
+            reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
+        metrics.update({
+            "train/model_loss": loss,
+            "train/recon_nll": nll.mean(),
+            "train/recon_loss": recon,
+            "train/recon_mse": mse_obs,
+            "train/reward_loss": reward_loss,
+            "train/reward_mae": reward_mae,
+            "train/kl": kl_value,
+            "train/kl_loss": kl_loss,
+            "train/decoder_std_mean": std.mean(),
+            "train/decoder_std_min": std.min(),
+            "train/decoder_std_max": std.max(),
+        })  # fmt: skip
+        return loss, post, metrics
+
+    def update(self, batch: dict[str, torch.Tensor]):
+        """One optimiser step; returns (detached posterior states, metrics as floats)."""
+        loss, post, metrics = self.loss(batch)
+        self.opt.zero_grad(set_to_none=True)
+        loss.backward()
+        norm = nn.utils.clip_grad_norm_(self.parameters(), self.cfg.model_clip)
+        self.opt.step()
+        out = {k: float(v.detach()) for k, v in metrics.items()}
+        out["train/model_grad_norm"] = float(norm)
+        return {k: v.detach() for k, v in post.items()}, out

@@ -1,0 +1,159 @@
+"""Configuration dataclasses ↔ plain data: one helper for every agent's config.
+
+Every training command describes its run with a (possibly nested) dataclass. These functions turn
+such a dataclass into
+
+* :func:`config_to_dict`: nested plain data (dicts, lists, str/int/float/bool/None) for YAML/JSON
+  artifacts,
+* :func:`flatten_config`: a flat ``{"a.b.c": "value"}`` mapping of strings for MLflow params
+  (nested dataclasses and dicts joined with ``.``, sequences written as JSON),
+* :func:`config_from_dict`: the dataclass back from :func:`config_to_dict`'s output (used by
+  ``--resume`` to rebuild the exact configuration of a run), tolerating keys added to the
+  dataclass later (they take their defaults).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+import types
+import typing
+from pathlib import PurePath
+from typing import Any, Mapping, TypeVar
+
+T = TypeVar("T")
+
+#: MLflow 3 stores param values of up to 6000 characters (older servers: 500); longer values are cut.
+MAX_PARAM_VALUE_LENGTH = 6000
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple, set, frozenset)):
+        items = sorted(value, key=repr) if isinstance(value, (set, frozenset)) else value
+        return [_plain(v) for v in items]
+    if isinstance(value, enum.Enum):
+        return _plain(value.value)
+    if isinstance(value, PurePath):
+        return str(value)
+    if isinstance(value, (bool, int, str)) or value is None:
+        return value
+    if isinstance(value, float):
+        return value
+    if hasattr(value, "item") and callable(value.item):  # numpy scalars
+        return _plain(value.item())
+    return str(value)
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """A dataclass (nested dataclasses, dicts, sequences, paths, enums) as plain nested data."""
+    if not (dataclasses.is_dataclass(config) and not isinstance(config, type)):
+        raise TypeError(f"expected a dataclass instance, got {type(config).__name__}")
+    return _plain(config)
+
+
+def _param_text(value: Any) -> str:
+    if value is None:
+        return "None"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value) if math.isfinite(value) else str(value)
+    if isinstance(value, str):
+        return value
+    return json.dumps(value, sort_keys=False)
+
+
+def flatten_config(config: Any, sep: str = ".", prefix: str = "") -> dict[str, str]:
+    """Flat ``{"section.key": "text"}`` params of a dataclass (or mapping), e.g. for MLflow.
+
+    Nested dataclasses and mappings become dotted keys; lists/tuples are written as JSON
+    (``[256, 256]``), ``None`` as ``"None"``, booleans as ``true``/``false``. Values longer than
+    :data:`MAX_PARAM_VALUE_LENGTH` are truncated (ending in ``...``).
+    """
+    data = config_to_dict(config) if dataclasses.is_dataclass(config) and not isinstance(config, type) else _plain(config)
+    if not isinstance(data, dict):
+        raise TypeError("flatten_config needs a dataclass instance or a mapping")
+    out: dict[str, str] = {}
+
+    def walk(node: Mapping[str, Any], path: str) -> None:
+        for key, value in node.items():
+            name = f"{path}{sep}{key}" if path else str(key)
+            if isinstance(value, dict) and value:
+                walk(value, name)
+            else:
+                text = _param_text(value if not isinstance(value, dict) else {})
+                if len(text) > MAX_PARAM_VALUE_LENGTH:
+                    text = text[: MAX_PARAM_VALUE_LENGTH - 3] + "..."
+                out[name] = text
+
+    walk(data, prefix)
+    return out
+
+
+def _convert(tp: Any, value: Any) -> Any:
+    """Rebuild ``value`` (plain data) as type ``tp`` where the annotation says how."""
+    if value is None:
+        return None
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        for arg in args:  # first alternative that fits
+            try:
+                converted = _convert(arg, value)
+            except (TypeError, ValueError):
+                continue
+            if _fits(arg, converted):
+                return converted
+        return value
+    if dataclasses.is_dataclass(tp) and isinstance(value, Mapping):
+        return config_from_dict(tp, value)
+    if origin in (tuple,) and isinstance(value, (list, tuple)):
+        args = typing.get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_convert(args[0], v) for v in value)
+        if args and len(args) == len(value):
+            return tuple(_convert(a, v) for a, v in zip(args, value))
+        return tuple(value)
+    if origin in (list,) and isinstance(value, (list, tuple)):
+        (arg,) = typing.get_args(tp) or (Any,)
+        return [_convert(arg, v) for v in value]
+    if origin in (dict,) and isinstance(value, Mapping):
+        return dict(value)
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        return tp(value)
+    if isinstance(tp, type) and issubclass(tp, PurePath):
+        return tp(value)
+    if tp is float and isinstance(value, int) and not isinstance(value, bool):
+        return float(value)
+    return value
+
+
+def _fits(tp: Any, value: Any) -> bool:
+    origin = typing.get_origin(tp) or tp
+    if tp is Any:
+        return True
+    if origin is float:
+        return isinstance(value, (int, float)) and not isinstance(value, bool)
+    if isinstance(origin, type):
+        return isinstance(value, origin)
+    return True
+
+
+def config_from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
+    """The dataclass ``cls`` from :func:`config_to_dict` output; unknown keys are an error,
+    missing keys take the field defaults (so configs saved by older versions still load)."""
+    if not dataclasses.is_dataclass(cls):
+        raise TypeError(f"{cls!r} is not a dataclass")
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    unknown = set(data) - names
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}")
+    kwargs = {name: _convert(hints.get(name, Any), value) for name, value in data.items()}
+    return cls(**kwargs)

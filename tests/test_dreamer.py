@@ -1,0 +1,289 @@
+"""Dreamer: shapes, the learned-σ Gaussian NLL, σ bounds, a tiny tracked run, checkpoints and resume."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cftool.agents.dreamer.agent import DreamerAgent
+from cftool.agents.dreamer.config import default_config, parse_decoder_std, tiny_config
+from cftool.agents.dreamer.networks import Decoder, gaussian_nll
+from cftool.agents.dreamer.replay import SequenceReplay
+from cftool.spec import SPEC_DIR, resolve_spec
+
+OBS, ACT = 808, 13
+
+
+def _agent(**overrides) -> DreamerAgent:
+    torch.set_num_threads(1)
+    cfg = tiny_config("6p2z", **overrides)
+    agent = DreamerAgent(cfg, OBS, ACT, num_envs=1, seed=0)
+    rng = np.random.default_rng(0)
+    for _ in range(2):
+        t = 20
+        agent.replay.add_episode(rng.uniform(-1, 1, (t + 1, OBS)), rng.uniform(-1, 1, (t, ACT)), -rng.uniform(0, 10, t),
+                                 np.r_[np.zeros(t - 1, bool), True], stream=0)  # fmt: skip
+    return agent
+
+
+@pytest.mark.parametrize("discrete", [4, 0])
+def test_shapes_through_world_model_and_imagination(discrete):
+    agent = _agent(discrete=discrete)
+    cfg, m = agent.config, agent.config.model
+    batch = agent.sample_batch()
+    b, length = cfg.batch_size, cfg.batch_length
+    assert batch["obs"].shape == (b, length, OBS) and batch["action"].shape == (b, length, ACT)
+    loss, post, metrics = agent.wm.loss(batch)
+    stoch_dim = m.stoch * m.discrete if m.discrete else m.stoch
+    assert post["deter"].shape == (b, length, m.deter)
+    assert post["stoch"].shape == (b, length, stoch_dim)
+    feat = agent.wm.rssm.feat(post)
+    assert feat.shape == (b, length, m.deter + stoch_dim)
+    mean, std = agent.wm.decoder(feat)
+    assert mean.shape == std.shape == (b, length, OBS)
+    assert agent.wm.reward(feat).shape == (b, length)
+    assert loss.ndim == 0 and torch.isfinite(loss)
+    start = {k: post[k].reshape(-1, post[k].shape[-1]).detach() for k in ("deter", "stoch")}
+    feats, log_probs, entropies, actions = agent.ac.imagine(agent.wm, start, m.horizon)
+    n = b * length
+    assert feats.shape == (m.horizon + 1, n, m.deter + stoch_dim)
+    assert log_probs.shape == entropies.shape == (m.horizon, n)
+    assert actions.shape == (m.horizon, n, ACT) and actions.abs().max() <= 1
+    metrics = agent.update()
+    for key in ("train/recon_nll", "train/reward_loss", "train/kl", "train/actor_loss", "train/critic_loss"):
+        assert math.isfinite(metrics[key])
+    # the Policy protocol: K filters at once, recurrent state carried, reset at episode starts
+    obs = np.random.default_rng(1).uniform(-1, 1, (5, OBS)).astype(np.float32)
+    actions, state = agent.predict(obs, None, np.ones(5, bool), deterministic=True)
+    assert actions.shape == (5, ACT) and actions.dtype == np.float32 and np.abs(actions).max() <= 1
+    again, state2 = agent.predict(obs, state, np.zeros(5, bool))
+    assert again.shape == (5, ACT) and state2[0]["deter"].shape == (5, m.deter)
+    fresh, _ = agent.predict(obs, state2, np.ones(5, bool))
+    np.testing.assert_allclose(fresh, actions, atol=1e-6)  # episode_start resets the recurrent state
+
+
+def test_learned_sigma_loss_is_the_closed_form_gaussian_nll():
+    x, mu, sigma = 0.5, 0.2, 0.1
+    closed = 0.5 * ((x - mu) / sigma) ** 2 + math.log(sigma) + 0.5 * math.log(2 * math.pi)  # 4.5 - 2.3026 + 0.9189
+    assert closed == pytest.approx(3.1163, abs=1e-4)
+    dims = 7
+    got = gaussian_nll(torch.full((dims,), x), torch.full((dims,), mu), torch.full((dims,), sigma))
+    assert float(got) == pytest.approx(dims * closed, rel=1e-6)
+    # The decoder itself: weights zero, biases set so that mean = μ and σ = 0.1 everywhere.
+    dec = Decoder(feat_dim=3, obs_dim=dims, units=4, layers=1, std="learned", min_std=1e-3, max_std=1.0, init_std=sigma)
+    torch.nn.init.zeros_(dec.mean.weight)
+    torch.nn.init.constant_(dec.mean.bias, mu)
+    nll, mean, std = dec.nll(torch.randn(2, 3), torch.full((2, dims), x))
+    np.testing.assert_allclose(std.detach().numpy(), sigma, rtol=1e-5)
+    np.testing.assert_allclose(nll.detach().numpy(), dims * closed, rtol=1e-5)
+    ref = -torch.distributions.Normal(mean, std).log_prob(torch.full((2, dims), x)).sum(-1)
+    np.testing.assert_allclose(nll.detach().numpy(), ref.detach().numpy(), rtol=1e-5)
+    # The training loss: the NLL itself with beta = 0; β-NLL weights each dimension by σ^{2β}.
+    loss0, nll0, _, _ = dec.loss(torch.randn(2, 3), torch.full((2, dims), x))
+    np.testing.assert_allclose(loss0.detach().numpy(), dims * closed, rtol=1e-5)
+    dec.beta = 0.5
+    loss_b, nll_b, _, _ = dec.loss(torch.randn(2, 3), torch.full((2, dims), x))
+    np.testing.assert_allclose(nll_b.detach().numpy(), dims * closed, rtol=1e-5)
+    np.testing.assert_allclose(loss_b.detach().numpy(), dims * sigma * closed, rtol=1e-5)
+    # A fixed σ = 1 is the original Dreamer's unit-variance decoder.
+    fixed = Decoder(3, dims, 4, 1, std=1.0)
+    nll1, mean1, std1 = fixed.nll(torch.randn(2, 3), torch.zeros(2, dims))
+    assert torch.all(std1 == 1.0)
+    np.testing.assert_allclose(nll1.detach().numpy(), (0.5 * mean1**2 + 0.5 * math.log(2 * math.pi)).sum(-1).detach().numpy(), rtol=1e-5)
+
+
+def test_sigma_stays_inside_its_bounds():
+    lo, hi = 1e-3, 1.0
+    dec = Decoder(feat_dim=5, obs_dim=11, units=8, layers=1, std="learned", min_std=lo, max_std=hi, init_std=0.3)
+    for scale in (1.0, 1e3, 1e6):
+        with torch.no_grad():
+            dec.std_head.weight.normal_(0, scale)
+            dec.std_head.bias.normal_(0, scale)
+        with torch.no_grad():
+            _, std = dec(torch.randn(64, 5) * scale)
+        assert float(std.min()) >= lo * (1 - 1e-5) and float(std.max()) <= hi * (1 + 1e-5)
+    with torch.no_grad():
+        dec.std_head.weight.zero_()
+        dec.std_head.bias.fill_(-1e4)
+    assert float(dec(torch.randn(3, 5))[1].max()) == pytest.approx(lo, rel=1e-4)
+    # Gradient descent on the NLL of perfectly reconstructed data drives σ to the floor, not below.
+    dec = Decoder(5, 11, 8, 1, std="learned", min_std=lo, max_std=hi, init_std=0.3)
+    opt = torch.optim.Adam(dec.parameters(), lr=0.05)
+    feat = torch.randn(32, 5)
+    target = torch.zeros(32, 11)
+    for _ in range(300):
+        nll, _, _ = dec.nll(feat, target)
+        opt.zero_grad()
+        nll.mean().backward()
+        opt.step()
+    with torch.no_grad():
+        _, std = dec(feat)
+    assert float(std.min()) >= lo * (1 - 1e-5) and float(std.mean()) < 0.05
+
+
+def test_parse_decoder_std_and_defaults():
+    assert parse_decoder_std("learned") == "learned" and parse_decoder_std("1.0") == 1.0 and parse_decoder_std(0.01) == 0.01
+    with pytest.raises(ValueError):
+        parse_decoder_std("wide")
+    with pytest.raises(ValueError):
+        parse_decoder_std("0")
+    assert default_config("6p2z").total_steps == 32_000 and default_config("8p4z").total_steps == 100_000
+    assert default_config("6p2z").model.decoder_std == "learned" and not default_config("6p2z").model.termination_head
+    assert default_config("6p2z", model=None).variant == "learned"
+
+
+def test_replay_rows_windows_and_chunks():
+    replay = SequenceReplay(3, 2, num_envs=2)
+    obs = np.zeros((2, 3), np.float32)
+    replay.add_first(obs)
+    for t in range(1, 6):
+        o = np.full((2, 3), t, np.float32)
+        term = np.array([t == 3, False])
+        final = np.array([o[0] + 100, None], dtype=object) if t == 3 else None
+        if t == 3:
+            o = o.copy()
+            o[0] = -1  # env 0 was reset: the next episode's first observation
+        replay.add_step(o, np.full((2, 2), t, np.float32), np.array([-t, -t], float), term, np.zeros(2, bool), final)
+    assert replay.sizes() == [7, 6]
+    s0 = replay.streams[0].view()
+    np.testing.assert_array_equal(s0["is_first"], [1, 0, 0, 0, 1, 0, 0])
+    np.testing.assert_array_equal(s0["is_terminal"], [0, 0, 0, 1, 0, 0, 0])
+    assert s0["obs"][3, 0] == 103 and s0["obs"][4, 0] == -1 and s0["action"][4].sum() == 0 and s0["reward"][3] == -3
+    batch = replay.sample(8, 4, np.random.default_rng(0))
+    assert batch["obs"].shape == (8, 4, 3) and batch["is_first"].shape == (8, 4)
+    chunk1 = replay.chunk_since([0, 0])
+    sizes1 = replay.sizes()
+    replay.add_step(np.ones((2, 3), np.float32), np.ones((2, 2), np.float32), np.zeros(2), np.zeros(2, bool), np.zeros(2, bool))
+    chunk2 = replay.chunk_since(sizes1)
+    rebuilt = SequenceReplay(3, 2, num_envs=2)
+    rebuilt.load_chunks([chunk1, chunk2])
+    assert rebuilt.sizes() == replay.sizes()
+    np.testing.assert_array_equal(rebuilt.streams[1].view()["obs"], replay.streams[1].view()["obs"])
+    cut = SequenceReplay(3, 2, num_envs=2)
+    cut.load_chunks([chunk1, chunk2], sizes1)
+    assert cut.sizes() == sizes1
+
+
+def _metric_steps(run, key):
+    return [s for s, _ in run.metric_history(key)]
+
+
+EVERY_METRIC = [
+    "train/recon_nll", "train/reward_loss", "train/kl", "train/actor_loss", "train/critic_loss", "train/decoder_std_mean",
+    "train/decoder_std_min", "train/decoder_std_max", "time/updates_per_second", "time/steps_per_second", "eval/success_rate",
+    "eval/success_ci_low", "eval/success_ci_high", "eval/mean_return", "eval/mean_steps", "train/imag_return",
+]  # fmt: skip
+
+
+def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_path, monkeypatch):
+    from cftool import tracking
+    from cftool.agents.dreamer.train import CHECKPOINT_STEP_TAG, resume_dreamer, train_dreamer
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cfg = tiny_config("6p2z")  # 2 envs, 60 steps, prefill 20, pretrain 2, an update every 5 steps
+    result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    assert result.steps == 60 and not result.interrupted
+    assert result.updates == 2 + (60 - 20) // 5
+    run = tracking.find_run(result.run_id, tracking_uri=uri)
+    for key in EVERY_METRIC:
+        assert run.metric_history(key), f"{key} was not logged"
+    assert _metric_steps(run, "eval/success_rate") == [30, 60]  # step = env steps
+    assert _metric_steps(run, "train/recon_nll")[-1] == 60
+    std_min = run.metric_history("train/decoder_std_min")[-1][1]
+    std_max = run.metric_history("train/decoder_std_max")[-1][1]
+    assert cfg.model.decoder_min_std <= std_min <= std_max <= cfg.model.decoder_max_std
+    params = run.params
+    assert params["model.decoder_std"] == "learned" and params["total_steps"] == "60" and params["train_every"] == "5"
+    tags = run.tags
+    assert tags["algorithm"] == "dreamer" and tags["variant"] == "learned" and tags[CHECKPOINT_STEP_TAG] == "60"
+    assert run.get().info.status == "FINISHED"
+
+    resumed = resume_dreamer(run.name, total_steps=100, filter_name="6p2z", tracking_uri=uri, progress=False)
+    assert resumed.run_id == result.run_id
+    assert resumed.steps == 100 and resumed.updates == 2 + (100 - 20) // 5  # the counters carried on
+    assert _metric_steps(run, "eval/success_rate") == [30, 60, 90, 100]
+    steps = _metric_steps(run, "train/recon_nll")
+    assert steps == sorted(steps) and steps[-1] == 100 and 70 in steps
+    assert run.tags[CHECKPOINT_STEP_TAG] == "100"
+    state = json.loads(run.fetch("checkpoints/step-000000100/state.json").read_text())
+    assert state["step"] == 100 and state["segment"] == 1 and len(state["chunks"]) == 4  # a checkpoint at every evaluation
+    with pytest.raises(ValueError, match="already at step"):
+        resume_dreamer(run.run_id, tracking_uri=uri, progress=False)
+
+    from cftool.agents.dreamer.train import load_dreamer_policy
+    from cftool.evaluation import evaluate_policy
+
+    policy = load_dreamer_policy(run.run_id, tracking_uri=uri)
+    assert policy.updates == resumed.updates
+    ev = evaluate_policy(policy, resolve_spec("6p2z"), n=3, seed=0, num_envs=3)
+    assert ev.n == 3
+
+
+def test_ctrl_c_checkpoints_and_resume_continues(tmp_path, monkeypatch):
+    from cftool import tracking
+    from cftool.agents.dreamer import train as dtrain
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    real_update = DreamerAgent.update
+
+    def update_then_interrupt(self, batch=None):
+        out = real_update(self, batch)
+        if self.updates == 4:
+            dtrain.signal.raise_signal(dtrain.signal.SIGINT)  # as Ctrl-C: the handler asks to stop
+        return out
+
+    monkeypatch.setattr(DreamerAgent, "update", update_then_interrupt)
+    cfg = tiny_config("6p2z", total_steps=80)
+    result = dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    assert result.interrupted and result.steps < 80
+    run = tracking.find_run(result.run_id, tracking_uri=uri)
+    assert run.get().info.status == "KILLED" and run.tags[dtrain.CHECKPOINT_STEP_TAG] == str(result.steps)
+    monkeypatch.setattr(DreamerAgent, "update", real_update)
+    resumed = dtrain.resume_dreamer(result.run_id, tracking_uri=uri, progress=False)
+    assert resumed.steps == 80 and not resumed.interrupted and resumed.updates == 2 + (80 - 20) // 5
+
+
+def test_dataset_warm_start(tmp_path):
+    from cftool.collect import collect
+
+    spec = resolve_spec("6p2z")
+    collect(spec, "random", 3, "cftool/dreamer-test-v0", root=tmp_path, num_envs=3, seed=0)
+    replay = SequenceReplay(spec.obs_dim, spec.n_screws, num_envs=1)
+    episodes, steps = replay.add_dataset("cftool/dreamer-test-v0", tmp_path)
+    assert episodes == 3 and steps == replay.rows - 3 and len(replay.streams) == 2
+    rows = replay.streams[1].view()
+    assert rows["is_first"].sum() == 3 and rows["is_last"].sum() == 3
+    assert replay.sample(2, 8, np.random.default_rng(0))["obs"].shape == (2, 8, spec.obs_dim)
+
+
+def test_cli_rejects_bad_options():
+    from typer.testing import CliRunner
+
+    from cftool.cli import app
+
+    runner = CliRunner()
+    out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--decoder-std", "wide"])
+    assert out.exit_code == 2 and "decoder-std" in out.output
+    out = runner.invoke(app, ["train-dreamer", "--resume", "x", "--seed", "1"])
+    assert out.exit_code == 2 and "--seed" in out.output
+
+
+def test_agent_pins_torch_threads_that_numba_resets():
+    agent = _agent()
+    agent.threads = 1
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)  # what numba's parallel simulator kernel leaves behind
+        agent.predict(np.zeros((2, OBS), np.float32))
+        assert torch.get_num_threads() == 1
+        torch.set_num_threads(2)
+        agent.update()
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
