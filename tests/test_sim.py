@@ -325,3 +325,19 @@ def test_touchstone_needs_the_s2p_suffix(tmp_path):
     assert isinstance(s, SParameters)
     with pytest.raises(ValueError, match="s2p"):
         s.write_touchstone(tmp_path / "filter.txt")
+
+
+def test_parallel_kernel_leaves_torch_threads_alone():
+    """numba's OpenMP layer would reset torch's thread count; the kernel uses the work-queue layer."""
+    import torch
+
+    from cftool.sim._kernels import PARALLEL_MIN_BATCH
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        M, m_s, m_l, qu = random_filters(np.random.default_rng(3), 2 * PARALLEL_MIN_BATCH, 6)
+        s_parameters(M, m_s, m_l, qu, F0, BW, FREQ)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)

@@ -23,8 +23,8 @@ previous one), so a 100k-step run writes its buffer once instead of twenty times
 mid-checkpoint leaves the previous one usable. ``--resume`` loads that checkpoint — model, replay
 buffer and random-generator states — and continues the same MLflow run with the same step counter
 (``reset_num_timesteps=False``). What is not restored: the episodes in progress (the environment
-starts new ones, from training seeds not used before in the run) and SB3's in-memory episode
-statistics window.
+starts new ones, from training seeds not used before in the run, so a resumed run is not bit-for-bit
+the uninterrupted one).
 """
 
 from __future__ import annotations

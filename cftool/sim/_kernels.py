@@ -10,8 +10,16 @@ converge, or whose eigenvalues are ill-conditioned, are flagged for the direct s
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
-from numba import njit, prange
+
+# numba's OpenMP layer shares libgomp with torch and resets torch's thread count on every parallel
+# call (measured: a pinned 1-thread Dreamer update went back to 2 threads and ran 25x slower on a
+# loaded machine). Its own work-queue layer leaves torch alone; a user's NUMBA_THREADING_LAYER wins.
+os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
+
+from numba import njit, prange  # noqa: E402
 
 _EPS = 2.220446049250313e-16
 #: Reassociation and fused multiply-adds, but IEEE inf/nan semantics kept (the caller checks them).
