@@ -388,7 +388,7 @@ def train_sac(
             f"continue with: cftool train-sac --resume {result.run_id}" + (f" --tracking-uri {tracking_uri}" if tracking_uri else ""),
             err=True,
         )
-        raise typer.Exit(130)
+        raise typer.Exit(128 + (result.signal or 2))  # 130 after Ctrl-C, 143 after SIGTERM
     ev = result.last_eval
     score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
     minutes, seconds = divmod(int(round(result.wall_seconds)), 60)

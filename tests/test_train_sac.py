@@ -205,7 +205,7 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
 
 
 def _interrupt_on_evaluation(monkeypatch, at_call: int, how: str):
-    """Make the ``at_call``-th evaluation press Ctrl-C (a SIGINT) or raise KeyboardInterrupt."""
+    """Make the ``at_call``-th evaluation press Ctrl-C (SIGINT), send SIGTERM, or raise KeyboardInterrupt."""
     import cftool.evaluation as evaluation
 
     real = evaluation.evaluate_policy
@@ -214,24 +214,24 @@ def _interrupt_on_evaluation(monkeypatch, at_call: int, how: str):
     def evaluate(*args, **kwargs):
         calls["n"] += 1
         if calls["n"] == at_call:
-            if how == "sigint":
-                os.kill(os.getpid(), signal.SIGINT)
-            else:
+            if how == "keyboardinterrupt":
                 raise KeyboardInterrupt
+            os.kill(os.getpid(), {"sigint": signal.SIGINT, "sigterm": signal.SIGTERM}[how])
         return real(*args, **kwargs)
 
     monkeypatch.setattr(evaluation, "evaluate_policy", evaluate)
 
 
-@pytest.mark.parametrize("how", ["sigint", "keyboardinterrupt"])
+@pytest.mark.parametrize("how", ["sigint", "keyboardinterrupt", "sigterm"])
 def test_ctrl_c_saves_a_checkpoint_and_resume_continues(in_store, monkeypatch, how):
+    """Ctrl-C and SIGTERM stop at the next step; a KeyboardInterrupt (a second Ctrl-C) right away."""
     from cftool import tracking
 
     _, uri = in_store
-    seed = {"sigint": "1", "keyboardinterrupt": "2"}[how]
+    seed = {"sigint": "1", "keyboardinterrupt": "2", "sigterm": "3"}[how]
     _interrupt_on_evaluation(monkeypatch, at_call=2, how=how)
     result = _train("--filter", "6p2z", "--steps", "400", "--eval-every", "100", "--seed", seed, "--tracking-uri", uri, *TINY)
-    assert result.exit_code == 130, result.output
+    assert result.exit_code == (143 if how == "sigterm" else 130), result.output
     lines = [line for line in result.stderr.splitlines() if line.startswith("Interrupted")]
     assert len(lines) == 1 and "checkpoint saved" in lines[0] and "--resume" in lines[0]
 
@@ -239,7 +239,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues(in_store, monkeypatch, h
     assert run.get().info.status == "KILLED"
     step = int(run.tags[sac.CHECKPOINT_STEP_TAG])
     # Either way the checkpoint is at step 200 and holds exactly 200 transitions.
-    if how == "sigint":  # the flag stops training at the next step: the evaluation at 200 completes
+    if how != "keyboardinterrupt":  # the signal stops training at the next step: the evaluation at 200 completes
         assert _eval_steps(run) == [100, 200] and step == 200
     else:  # the exception leaves the evaluation at 200 unfinished
         assert _eval_steps(run) == [100] and step == 200

@@ -208,6 +208,7 @@ class TrainResult:
     wall_seconds: float  # this invocation
     evaluations: list[tuple[int, float]]  # (step, success rate) of this invocation
     last_eval: Any = None  # EvaluationResult of the newest evaluation, if any
+    signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
 
 
 # --- replay buffer and checkpoints --------------------------------------------------------------
@@ -345,29 +346,36 @@ def _base_callback():
 
 
 class _StopFlag:
-    """First Ctrl-C asks the training to stop at the next step (then it checkpoints); a second one
-    raises KeyboardInterrupt as usual. Only installable from the main thread."""
+    """The first Ctrl-C (SIGINT) or SIGTERM asks the training to stop at the next step (it then
+    checkpoints); a second one raises KeyboardInterrupt (the checkpoint is still attempted).
+    Installable from the main thread only; elsewhere only KeyboardInterrupt stops the training."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
     def __init__(self, on_request: Callable[[], None] | None = None):
         self.requested = False
-        self._previous = None
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
         self._on_request = on_request
 
     def _handler(self, signum, frame):
         if self.requested:
             raise KeyboardInterrupt
         self.requested = True
+        self.signum = signum
         if self._on_request is not None:
             self._on_request()
 
     def __enter__(self):
         if threading.current_thread() is threading.main_thread():
-            self._previous = signal.signal(signal.SIGINT, self._handler)
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handler)
         return self
 
     def __exit__(self, *exc):
-        if self._previous is not None:
-            signal.signal(signal.SIGINT, self._previous)
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous = {}
         return False
 
 
@@ -433,7 +441,8 @@ class _Trainer:
 
     # --- progress display ---
     def _stop_requested(self):
-        self.console.print("[yellow]Stopping: saving a checkpoint (Ctrl-C again to abort without one)...[/yellow]", soft_wrap=True)
+        what = "Ctrl-C" if self.stop.signum == signal.SIGINT else signal.Signals(self.stop.signum).name
+        self.console.print(f"[yellow]{what}: stopping at the next step to save a checkpoint (again to abort)...[/yellow]", soft_wrap=True)
 
     def _success_text(self) -> str:
         return "–" if self.last_success is None else f"{100 * self.last_success:.1f} %"
@@ -603,6 +612,7 @@ class _Trainer:
             steps=model.num_timesteps,
             total_steps=c.total_steps,
             interrupted=interrupted,
+            signal=(self.stop.signum or int(signal.SIGINT)) if interrupted else None,
             wall_seconds=time.perf_counter() - t_start,
             evaluations=self.evaluations,
             last_eval=self.last_eval,
