@@ -134,6 +134,12 @@ def _thread_pool():
 FAST_CHUNK = 256
 
 
+def _redo_direct(out: np.ndarray, bad: np.ndarray, B, m_s, m_l, lam) -> None:
+    """Overwrite the instances ``bad`` of ``out`` ``[4, batch, F]`` with the direct solve (the fallback)."""
+    if bad.size:
+        out[:, bad] = _forms_to_s(_direct_forms(B[bad], m_s[bad], m_l[bad], lam))
+
+
 def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParameters:
     """S-parameters by eigendecomposition and pole–residue sums (the fast path, compiled).
 
@@ -155,25 +161,15 @@ def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParam
     condition = np.empty(B.shape[0])
     pole_residue_batch(np.ascontiguousarray(B), np.ascontiguousarray(m_s), np.ascontiguousarray(m_l), lam, out, condition)
     bad = np.flatnonzero(~(condition <= EIG_CONDITION_LIMIT) | ~np.isfinite(out).all(axis=(0, 2)))
-    if bad.size:
-        out[:, bad] = _forms_to_s(_direct_forms(B[bad], m_s[bad], m_l[bad], lam))
+    _redo_direct(out, bad, B, m_s, m_l, lam)
     return _to_sparameters(freq_hz, out)
 
 
 def s_parameters_numpy(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParameters:
     """The same pole–residue method as :func:`s_parameters` with numpy's (LAPACK) batched ``eig``.
 
-    Kept as the reference the compiled kernel is measured against (``benchmarks/simulator.py``).
-
-    Args:
-        M: coupling matrix, real symmetric, ``[batch, N, N]`` or ``[N, N]`` (normalised units).
-        m_s, m_l: source / load coupling vectors, ``[batch, N]`` or ``[N]``.
-        qu: unloaded Q per resonator, ``[batch, N]``, ``[N]`` or scalar; ``inf`` for lossless.
-        f0_hz, bw_hz: centre frequency and bandwidth the matrix is normalised to, in Hz.
-        freq_hz: frequency grid ``[freq]`` in Hz.
-
-    Returns:
-        :class:`SParameters` with ``[batch, freq]`` complex arrays.
+    Kept as the reference the compiled kernel is measured against (``benchmarks/simulator.py``);
+    same arguments and result as :func:`s_parameters`.
     """
     B, m_s, m_l = _prepare(M, m_s, m_l, qu, f0_hz, bw_hz)
     lam = lowpass_frequency(freq_hz, f0_hz, bw_hz)
@@ -195,8 +191,7 @@ def s_parameters_numpy(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> 
 
     pool = _thread_pool() if len(starts) > 1 else None
     bad = np.concatenate(list(pool.map(work, starts)) if pool else [work(0)])
-    if bad.size:
-        out[:, bad] = _forms_to_s(_direct_forms(B[bad], m_s[bad], m_l[bad], lam))
+    _redo_direct(out, bad, B, m_s, m_l, lam)
     return _to_sparameters(freq_hz, out)
 
 
