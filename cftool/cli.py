@@ -391,8 +391,14 @@ def train_sac(
         raise typer.Exit(128 + (result.signal or 2))  # 130 after Ctrl-C, 143 after SIGTERM
     ev = result.last_eval
     score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
-    minutes, seconds = divmod(int(round(result.wall_seconds)), 60)
-    typer.echo(f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps in {minutes}m {seconds:02d}s{score}")
+    def clock(seconds: float) -> str:
+        minutes, secs = divmod(int(round(seconds)), 60)
+        return f"{minutes // 60}h {minutes % 60:02d}m {secs:02d}s" if minutes >= 60 else f"{minutes}m {secs:02d}s"
+
+    took = clock(result.wall_seconds)
+    if result.run_wall_seconds > result.wall_seconds + 1:  # a resumed run
+        took += f" (the run: {clock(result.run_wall_seconds)})"
+    typer.echo(f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps in {took}{score}")
 
 
 @app.command()

@@ -209,6 +209,7 @@ class TrainResult:
     evaluations: list[tuple[int, float]]  # (step, success rate) of this invocation
     last_eval: Any = None  # EvaluationResult of the newest evaluation, if any
     signal: int | None = None  # the signal that interrupted the run (SIGINT for a KeyboardInterrupt)
+    run_wall_seconds: float = 0.0  # every invocation of the run so far
 
 
 # --- replay buffer and checkpoints --------------------------------------------------------------
@@ -614,6 +615,7 @@ class _Trainer:
             interrupted=interrupted,
             signal=(self.stop.signum or int(signal.SIGINT)) if interrupted else None,
             wall_seconds=time.perf_counter() - t_start,
+            run_wall_seconds=self.wall_seconds(),
             evaluations=self.evaluations,
             last_eval=self.last_eval,
         )
