@@ -18,8 +18,9 @@ What a run holds
     not necessarily unique — a name refers to the newest run of that name in the filter's
     experiment (:func:`find_run`). Params: the whole config dataclass, flattened
     (:func:`cftool.config.flatten_config`). Tags (:func:`standard_tags`): ``algorithm``,
-    ``variant``, ``filter``, ``seed``, ``cftool_version``, ``git_commit`` (when the package runs
-    from a git checkout; ``git_dirty`` says whether it had uncommitted changes). Metrics are logged
+    ``variant``, ``filter``, ``seed``, ``cftool_version``, ``run_kind`` (training, evaluation, parent
+    of a multi-seed training, comparison), ``git_commit`` (when the package runs from a git
+    checkout; ``git_dirty`` says whether it had uncommitted changes). Metrics are logged
     with ``step`` = environment steps. Artifacts: ``config.yaml``/``config.json``, the spec file the
     run trained on, checkpoints, plots.
 """
@@ -52,6 +53,21 @@ TRACKING_URI_ENV = "MLFLOW_TRACKING_URI"
 EXPERIMENT_PREFIX = "cftool-"
 #: Local copies of checkpoints of runs whose artifact store is remote (a tracking server).
 REMOTE_CACHE_DIR = Path("checkpoints")
+
+#: Tag naming what a run is: one of the RUN_KINDS. Runs without it are training runs (older stores).
+RUN_KIND_TAG = "run_kind"
+RUN_KIND_TRAINING = "training"
+RUN_KIND_EVALUATION = "evaluation"  # a `cftool evaluate` run; carries TRAINING_RUN_TAG when it evaluated one
+RUN_KIND_PARENT = "parent"  # the parent of a multi-seed (`--seeds`) training; its children are training runs
+RUN_KIND_COMPARISON = "comparison"  # a `cftool compare` run (tables and curves as artifacts)
+RUN_KINDS = (RUN_KIND_TRAINING, RUN_KIND_EVALUATION, RUN_KIND_PARENT, RUN_KIND_COMPARISON)
+#: On an evaluation run: the id of the training run whose checkpoint it evaluated.
+TRAINING_RUN_TAG = "training_run_id"
+
+
+def run_kind(tags: Mapping[str, str]) -> str:
+    """What a run is, from its tags (runs without the tag are training runs)."""
+    return tags.get(RUN_KIND_TAG, RUN_KIND_TRAINING)
 
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 _LOCK_RETRY_SECONDS = 60.0
@@ -117,6 +133,7 @@ def standard_tags(
         "filter": filter_name,
         "seed": str(seed),
         "cftool_version": __version__,
+        RUN_KIND_TAG: RUN_KIND_TRAINING,
     }
     commit, dirty = git_state()
     if commit:
