@@ -39,10 +39,6 @@ def load_filter_spec(filter_name: Optional[str], spec_file: Optional[Path]):
         fail(str(exc))
 
 
-def _not_built(command: str) -> None:
-    fail(f"'cftool {command}' is not built yet in this version of cftool", code=2)
-
-
 @app.command()
 def simulate(
     filter_name: Optional[str] = FilterOption,
@@ -130,7 +126,7 @@ def collect(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
     policy: Optional[str] = typer.Option(
-        None, "--policy", "-p", help="random, zero, oracle, tuned-angles, or a trained agent (checkpoint path or MLflow run id). With --resume: the stored one."
+        None, "--policy", "-p", help="random, zero, oracle, tuned-angles, extract (coupling-matrix extraction tuner), or a trained agent (checkpoint path or MLflow run id). With --resume: the stored one."
     ),
     episodes: int = typer.Option(..., "--episodes", "-n", min=1, help="Episodes the dataset should hold (with --resume: in total)."),
     dataset_id: str = typer.Option(..., "--dataset-id", help="Minari dataset id namespace/name-vN (namespace optional), e.g. cftool/6p2z-random-v0."),
@@ -240,6 +236,75 @@ class _CollectProgress:
         self.stop()
 
 
+def _check_seeds_options(seeds: Optional[str], seed: Optional[int], resume: Optional[str]) -> None:
+    """``--seeds`` starts new runs: not with ``--seed`` (one run) or ``--resume`` (an existing run)."""
+    if seeds is None:
+        return
+    if seed is not None:
+        fail("--seeds trains every seed it lists: drop --seed (or give --seeds alone, e.g. --seeds 0-9)")
+    if resume is not None:
+        fail("--seeds starts new runs: resume an interrupted seed with --resume RUN alone")
+
+
+def _train_seeds(command: str, algorithm: str, variant: str, config, seeds_text: str, tracking_uri: Optional[str], train) -> None:
+    """Train ``config`` for every seed of ``--seeds`` under one parent run (:mod:`cftool.multiseed`),
+    print the seeds' final success as a table, and exit 130/143 when a seed was interrupted."""
+    import dataclasses
+
+    from cftool.config import flatten_config
+    from cftool.multiseed import format_seeds, parse_seeds, train_seeds
+
+    seed_list = parse_seeds(seeds_text)  # ValueError: one line, exit 2
+    configs = {}
+    for s in seed_list:
+        configs[s] = dataclasses.replace(config, seed=s)
+        configs[s].validate()
+    params = {**flatten_config(config), "seed": format_seeds(seed_list)}
+    multi = train_seeds(algorithm, variant, config.filter, seed_list, lambda s, tags: train(configs[s], tags), tracking_uri, params=params)
+    _print_seeds_table(multi)
+    uri = f" --tracking-uri {tracking_uri}" if tracking_uri else ""
+    if multi.interrupted:
+        lines = []
+        if multi.interrupted_run_id is not None:
+            lines.append(f"Interrupted seed {multi.interrupted_seed}: checkpoint saved; continue it with: cftool {command} --resume {multi.interrupted_run_id}{uri}")
+        else:
+            lines.append("Interrupted before the seed in progress saved a checkpoint.")
+        if multi.remaining:
+            lines.append(f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} and the same options.")
+        for line in lines:
+            typer.echo(line, err=True)
+        raise typer.Exit(128 + (multi.signal or 2))
+
+
+def _print_seeds_table(multi) -> None:
+    """Seed, run, steps, final success [95 % interval] on n filters, time — one row per started seed."""
+    from rich.console import Console
+    from rich.table import Table
+
+    rows = multi.summary()
+    table = Table(title=f"{multi.parent_name} (parent run {multi.parent_run_id})", title_justify="left")
+    for name, justify in (("seed", "right"), ("run", "left"), ("steps", "right"), ("final success", "right"), ("95 % interval", "right"),
+                          ("n", "right"), ("time", "right")):  # fmt: skip
+        table.add_column(name, justify=justify, no_wrap=True)
+    rates = []
+    for row in rows:
+        rate = row["success_rate"]
+        steps = f"{row['steps']:,d}" + (" (interrupted)" if row["interrupted"] else "")
+        if rate is None:
+            success, interval, n = "–", "–", "–"
+        else:
+            rates.append(rate)
+            success, interval, n = f"{100 * rate:.1f} %", f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]", str(row["eval_n"])
+        minutes, secs = divmod(int(round(row["wall_seconds"])), 60)
+        table.add_row(str(row["seed"]), row["run_name"], steps, success, interval, n, f"{minutes // 60}h {minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m {secs:02d}s")
+    console = Console()
+    console.print(table)
+    if rates:
+        console.print(f"Mean final success over {len(rates)} seed(s): {100 * sum(rates) / len(rates):.1f} %", highlight=False)
+    ids = ", ".join(f"seed {row['seed']}: {row['run_id']}" for row in rows)
+    console.print(f"Run ids: {ids}", highlight=False, soft_wrap=True)
+
+
 @app.command("train-dreamer")
 def train_dreamer(
     filter_name: Optional[str] = FilterOption,
@@ -251,6 +316,9 @@ def train_dreamer(
         None, "--decoder-std", help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) or a fixed value (1.0: original Dreamer; 0.01)."
     ),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help="Training seed: networks, exploration and training filters (default 0)."),
+    seeds: Optional[str] = typer.Option(
+        None, "--seeds", metavar="SEEDS", help="Train several seeds one after another, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume)."
+    ),
     num_envs: Optional[int] = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."),
     prefill: Optional[int] = typer.Option(None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."),
     train_every: Optional[int] = typer.Option(None, "--train-every", min=1, help="Env steps per update (default 5)."),
@@ -278,6 +346,7 @@ def train_dreamer(
     options = {"--decoder-std": decoder_std, "--seed": seed, "--num-envs": num_envs, "--prefill": prefill, "--train-every": train_every,
                "--eval-every": eval_every, "--eval-n": eval_n, "--milestone-every": milestone_every, "--milestone-n": milestone_n,
                "--dataset": dataset, "--threads": threads}  # fmt: skip
+    _check_seeds_options(seeds, seed, resume)
     try:
         from cftool.agents.dreamer import train as dtrain
 
@@ -304,6 +373,10 @@ def train_dreamer(
             if decoder_std is not None:
                 config.model.decoder_std = dcfg.parse_decoder_std(decoder_std)
             config.validate()
+            if seeds is not None:
+                _train_seeds("train-dreamer", "dreamer", config.variant, config, seeds, tracking_uri,
+                             lambda c, tags: dtrain.train_dreamer(c, spec_path, tracking_uri=tracking_uri, progress=progress, extra_tags=tags))  # fmt: skip
+                return
             result = dtrain.train_dreamer(config, spec_path, tracking_uri=tracking_uri, progress=progress)
     except (RunNotFound, ValueError) as exc:
         fail(str(exc))
@@ -335,6 +408,9 @@ def train_sac(
         None, "--steps", min=1, help="The run's total environment steps (default: 100000 for 6p2z, 1000000 for 8p4z); with --resume, its new total."
     ),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help="Training seed: network, exploration and training filters (default 0)."),
+    seeds: Optional[str] = typer.Option(
+        None, "--seeds", metavar="SEEDS", help="Train several seeds one after another, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume)."
+    ),
     num_envs: Optional[int] = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."),
     eval_every: Optional[int] = typer.Option(
         None, "--eval-every", min=1, help="Evaluate and checkpoint every E env steps (default 5000 for 6p2z, 25000 for 8p4z)."
@@ -356,6 +432,7 @@ def train_sac(
 
     options = {"--seed": seed, "--num-envs": num_envs, "--eval-every": eval_every, "--eval-n": eval_n, "--net-arch": net_arch,
                "--learning-starts": learning_starts, "--buffer-size": buffer_size}  # fmt: skip
+    _check_seeds_options(seeds, seed, resume)
     try:
         if resume is not None:
             if spec_file is not None:
@@ -377,6 +454,11 @@ def train_sac(
                 spec.name, steps=steps, spec_file=None if spec_file is None else str(spec_file), seed=seed, num_envs=num_envs,
                 eval_every=eval_every, eval_n=eval_n, net_arch=net_arch, learning_starts=learning_starts, buffer_size=buffer_size,
             )  # fmt: skip
+            if seeds is not None:
+                _train_seeds("train-sac", "sac", sac.VARIANT, config, seeds, tracking_uri,
+                             lambda c, tags: sac.train_sac(c, spec_path, tracking_uri=tracking_uri, progress=progress,
+                                                           torch_threads=torch_threads, extra_tags=tags))  # fmt: skip
+                return
             result = sac.train_sac(config, spec_path, tracking_uri=tracking_uri, progress=progress, torch_threads=torch_threads)
     except (RunNotFound, ValueError) as exc:
         fail(str(exc))
@@ -402,15 +484,139 @@ def train_sac(
 
 
 @app.command()
-def evaluate() -> None:
-    """Evaluate an agent on i.i.d. detuned filters."""
-    _not_built("evaluate")
+def evaluate(
+    run: Optional[str] = typer.Option(None, "--run", metavar="RUN", help="A training run (id or name): its newest checkpoint, or the one at --step."),
+    checkpoint: Optional[Path] = typer.Option(
+        None, "--checkpoint", help="A checkpoint file or folder: SAC (model.zip) or Dreamer (agent.pt), detected from its content."
+    ),
+    policy: Optional[str] = typer.Option(
+        None, "--policy", "-p", help="A baseline policy by name, as cftool.agents.base.make_policy knows them (an unknown name lists them); needs --filter or --spec."
+    ),
+    filter_name: Optional[str] = typer.Option(
+        None, "--filter", "-f", help="Built-in filter (6p2z, 8p4z) to evaluate on; with --run or no source, only narrows the run search."
+    ),
+    spec_file: Optional[Path] = SpecOption,
+    n: int = typer.Option(10_000, "--n", "-n", help="Evaluation filters (one episode each)."),
+    seed: int = typer.Option(0, "--seed", help="Evaluation seed: the same seed gives the same filters (never training ones) and the same numbers."),
+    num_envs: int = typer.Option(256, "--num-envs", help="Filters simulated together in one batch."),
+    step: Optional[int] = typer.Option(None, "--step", help="With --run: the checkpoint at this environment step (default: the newest)."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+    ),
+    save_dataset: Optional[str] = typer.Option(
+        None, "--save-dataset", metavar="ID", help="Keep the trajectories as a Minari-layout HDF5 dataset namespace/name-vN."
+    ),
+    root: Optional[Path] = typer.Option(
+        None, "--root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."
+    ),
+    figure: Optional[Path] = typer.Option(
+        None, "--figure", dir_okay=False, help="Draw the first evaluation episodes step by step (the paper's Figure 3) into FILE.png."
+    ),
+    json_output: bool = typer.Option(False, "--json", help="Print the results as one JSON object (and nothing else) on stdout."),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar on stderr."),
+) -> None:
+    """Evaluate an agent on n i.i.d. detuned filters and log an evaluation run."""
+    import contextlib
+    import json
+
+    from cftool import evaluate as ev
+
+    try:
+        ev.check_options(n, seed, num_envs, figure, save_dataset)
+        target = ev.resolve_target(run, checkpoint, policy, filter_name, spec_file, step, seed, tracking_uri)
+    except ev.EvaluateError as exc:
+        fail(str(exc), code=2 if exc.usage else 1)
+    except KeyboardInterrupt:
+        fail("interrupted before the evaluation started; nothing was logged", code=130)
+    from cftool.data import DatasetError, data_dir
+    from cftool.tracking import TrackingError
+
+    bar = ev.EvaluationProgress(n, description=f"evaluate {target.label}") if progress else None
+    try:
+        with bar if bar is not None else contextlib.nullcontext():
+            outcome = ev.evaluate(target, n=n, seed=seed, num_envs=num_envs, tracking_uri=tracking_uri, dataset_id=save_dataset,
+                                  root=root, figure=figure, progress=bar.update if bar is not None else None)  # fmt: skip
+    except ev.EvaluateError as exc:
+        fail(str(exc), code=2 if exc.usage else 1)
+    except (DatasetError, TrackingError) as exc:
+        fail(str(exc), code=1)
+    except OSError as exc:
+        reason = exc.strerror or " ".join(str(exc).split()) or type(exc).__name__
+        where = f"dataset {save_dataset} at {data_dir(save_dataset, root)}" if save_dataset else "the evaluation"
+        fail(f"cannot write {where}: {reason}{_kept(data_dir(save_dataset, root)) if save_dataset else ''}", code=1)
+    except KeyboardInterrupt:
+        kept = _kept(data_dir(save_dataset, root)).replace(" (continue with --resume)", "") if save_dataset else ""
+        fail(f"interrupted; nothing was logged{kept}", code=130)
+    if json_output:
+        typer.echo(json.dumps(outcome.payload, allow_nan=False))
+    else:
+        ev.print_report(outcome)
+    if outcome.error is not None:
+        fail(outcome.error, code=1)
 
 
 @app.command()
-def compare() -> None:
+def compare(
+    filter_name: Optional[str] = typer.Option(
+        None, "--filter", "-f", help="The filter whose runs to compare: 6p2z, 8p4z, or the name of a spec file's filter (its experiment cftool-<filter>)."
+    ),
+    spec_file: Optional[Path] = typer.Option(None, "--spec", help="Compare the runs of this spec file's filter (instead of --filter).", dir_okay=False),
+    targets: str = typer.Option("0.9,0.99", "--targets", help="Success-rate targets for the steps-to-target columns, each in (0, 1]."),
+    out: Optional[Path] = typer.Option(
+        None, "--out", file_okay=False, help="Folder for summary.csv, summary.md, curves.csv, curves.png (default: compare-<filter>)."
+    ),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+    ),
+    log_x: bool = typer.Option(False, "--log-x", help="Logarithmic env-step axis in curves.png."),
+    no_log: bool = typer.Option(False, "--no-log", help="Write the files only; do not log a comparison run to MLflow."),
+) -> None:
     """Sample-complexity tables and learning curves from the tracked runs."""
-    _not_built("compare")
+    from cftool import compare as cmp
+
+    if filter_name is not None and spec_file is not None:
+        fail("give either --filter or --spec, not both")
+    if filter_name is None and spec_file is None:
+        fail("give --filter NAME (e.g. 6p2z) or --spec FILE")
+    if spec_file is not None:
+        filter_name = load_filter_spec(None, spec_file).name
+    try:
+        target_values = cmp.parse_targets(targets)
+    except cmp.CompareError as exc:
+        fail(str(exc))
+
+    import os
+    import sys
+
+    from rich.console import Console
+
+    from cftool import tracking
+
+    uri = tracking.resolve_tracking_uri(tracking_uri)
+    try:
+        data = cmp.load_store(filter_name, uri)
+        comparison = cmp.compare(data, target_values)
+    except cmp.CompareError as exc:
+        fail(f"{exc} in {tracking.describe_uri(uri)}", code=1)
+    except tracking.TrackingError as exc:
+        fail(str(exc), code=1)
+    except Exception as exc:  # noqa: BLE001 - an unreachable or broken store: one line, not a traceback
+        fail(f"cannot read tracking store {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1)
+    for note in comparison.notes:
+        typer.echo(f"Note: {note}", err=True)
+    wide = not sys.stdout.isatty() and not os.environ.get("COLUMNS")  # a file or pipe: do not wrap the table at 80
+    Console(width=200 if wide else None).print(cmp.rich_table(comparison))
+    out_dir = out if out is not None else Path(f"compare-{filter_name}")
+    paths: list[Path] = []
+    _write_output("comparison files in", out_dir, lambda: paths.extend(cmp.write_outputs(comparison, out_dir, log_x=log_x)))
+    typer.echo(f"Wrote {', '.join(p.name for p in paths)} to {out_dir}")
+    if no_log:
+        return
+    try:
+        run = cmp.log_comparison(comparison, paths, uri)
+    except Exception as exc:  # noqa: BLE001 - the files are written; say why the run is not
+        fail(f"cannot log the comparison run to {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1)
+    typer.echo(f"Logged comparison run {run.run_id} in experiment {tracking.experiment_name(filter_name)}")
 
 
 def main() -> None:

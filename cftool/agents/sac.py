@@ -57,6 +57,8 @@ FALLBACK_STEPS = 100_000
 
 CHECKPOINT_TAG = "cftool.checkpoint"
 CHECKPOINT_STEP_TAG = "cftool.checkpoint_step"
+#: The ``variant`` tag of every SAC run (SB3's defaults).
+VARIANT = "sb3-default"
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 
 
@@ -692,10 +694,12 @@ def train_sac(
     console=None,
     on_run: Callable[[Any], None] | None = None,
     torch_threads: int | None = None,
+    extra_tags: dict[str, Any] | None = None,
 ) -> TrainResult:
     """Train SAC from scratch into a new MLflow run (see the module docstring).
 
-    ``torch_threads``: None = every core (:func:`setup_torch`)."""
+    ``torch_threads``: None = every core (:func:`setup_torch`). ``extra_tags`` are added to the
+    run's tags when it is created (e.g. ``mlflow.parentRunId`` for a seed of ``--seeds``)."""
     config.validate()
     threads = setup_torch(torch_threads)  # before stable-baselines3 imports torch
     from stable_baselines3 import SAC
@@ -709,11 +713,12 @@ def train_sac(
         "sac",
         config.filter,
         config.seed,
-        variant="sb3-default",
+        variant=VARIANT,
         extra={
             "spec_sha256": hashlib.sha256(text.encode()).hexdigest(),
             "total_steps": config.total_steps,
             "torch_threads": threads,
+            **(extra_tags or {}),
         },
     )
     run = tracking.start_run(config.filter, tracking.run_name("sac", config.seed), tags=tags, config=config, tracking_uri=tracking_uri)

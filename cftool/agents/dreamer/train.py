@@ -430,8 +430,9 @@ def _finish_quietly(run, status: str) -> None:
 
 
 def train_dreamer(config: DreamerConfig, spec_path: str | Path, tracking_uri: str | None = None, progress: bool = True,
-                  console=None, on_run: Callable[[Any], None] | None = None) -> TrainResult:  # fmt: skip
-    """Train Dreamer from scratch into a new MLflow run (see the module docstring)."""
+                  console=None, on_run: Callable[[Any], None] | None = None, extra_tags: dict[str, Any] | None = None) -> TrainResult:  # fmt: skip
+    """Train Dreamer from scratch into a new MLflow run (see the module docstring). ``extra_tags`` are
+    added to the run's tags when it is created (e.g. ``mlflow.parentRunId`` for a seed of ``--seeds``)."""
     import torch
 
     from cftool import tracking
@@ -444,7 +445,7 @@ def train_dreamer(config: DreamerConfig, spec_path: str | Path, tracking_uri: st
     text = spec_path.read_text()
     tags = tracking.standard_tags("dreamer", config.filter, config.seed, variant=config.variant, extra={
         "spec_sha256": hashlib.sha256(text.encode()).hexdigest(), "total_steps": config.total_steps, "torch_threads": threads,
-        "decoder_std": config.model.decoder_std})  # fmt: skip
+        "decoder_std": config.model.decoder_std, **(extra_tags or {})})  # fmt: skip
     run = tracking.start_run(config.filter, tracking.run_name("dreamer", config.seed, config.variant), tags=tags, config=config,
                              tracking_uri=tracking_uri)  # fmt: skip
     if on_run is not None:

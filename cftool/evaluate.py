@@ -1,0 +1,832 @@
+"""``cftool evaluate``: load an agent, run the shared evaluation engine, log an evaluation run.
+
+What is evaluated (:func:`resolve_target`, exactly one source):
+
+* ``--run RUN`` — a training run (id or name, :func:`cftool.tracking.find_run`): its ``algorithm``
+  tag says SAC or Dreamer, its newest checkpoint (or the one at ``--step``) is loaded, and the filter
+  is the spec snapshot stored with the run (``spec_artifact`` tag). ``--filter`` only narrows the
+  search by name.
+* ``--checkpoint PATH`` — a SAC checkpoint (``model.zip`` or its ``checkpoints/step-N/`` folder) or a
+  Dreamer one (``agent.pt`` or its folder); the filter is ``--filter``/``--spec``, else the spec
+  snapshot stored next to the checkpoint (``<artifacts>/spec/*.yaml``). A checkpoint inside a run's
+  artifact folder (``…/<run id>/artifacts/checkpoints/step-N``) of the store is linked to that run.
+* ``--policy NAME`` — any policy :func:`cftool.agents.base.make_policy` builds (the baselines), on
+  ``--filter``/``--spec``, seeded with the evaluation seed.
+* none of them — the newest FINISHED training run with a checkpoint (of ``--filter`` if given).
+
+The numbers come from :func:`cftool.evaluation.evaluate_policy` — the engine training uses — on the
+filters of :func:`cftool.evaluation.evaluation_seeds` (disjoint from every training seed), so the same
+``--seed`` gives the same filters, and, for a deterministic agent, the same numbers whatever
+``--num-envs`` is (a random policy's draws depend on the batch size).
+
+The evaluation run (:func:`log_evaluation`) goes to the filter's experiment, named
+``eval-<training run name>`` (``eval-<policy>`` for baselines), tagged with :func:`standard_tags`
+(algorithm, variant and training seed copied from the training run; for a baseline, algorithm = the
+policy name and seed = the evaluation seed) plus ``run_kind=evaluation``, ``training_run_id``,
+``eval_seed``, ``checkpoint_step`` and ``policy``; params ``n``, ``seed``, ``num_envs``, ``step``;
+metrics ``eval/success_rate``, ``eval/success_ci_low``, ``eval/success_ci_high``,
+``eval/mean_return``, ``eval/mean_steps``, ``eval/n`` and ``time/eval_seconds`` at step = the
+checkpoint's environment step (0 for a baseline); artifacts ``evaluation.json`` (the ``--json``
+object), ``episodes.csv`` (seed, success, steps, return per episode), the spec file, and the
+``--figure`` plot under ``plots/``.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from cftool.spec import FilterSpec
+
+#: Episodes drawn by ``--figure`` (the first ones by evaluation seed) and panels per episode.
+FIGURE_EPISODES = 3
+FIGURE_STEPS = (0, 1, 2, 3)  # as the paper's Figure 3 (initial, after 1, 2 and 3 steps); the last step is added
+#: Image formats ``--figure`` writes.
+FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
+#: Trained agents the store knows: the ``algorithm`` tag of a training run.
+ALGORITHMS = ("sac", "dreamer")
+_RUN_ID = re.compile(r"^[0-9a-f]{32}$")
+_STEP_DIR = re.compile(r"^step-(\d+)$")
+
+
+class EvaluateError(Exception):
+    """An evaluation that cannot start or finish; one line. ``usage`` marks argument errors (exit 2)."""
+
+    def __init__(self, message: str, usage: bool = True):
+        super().__init__(message)
+        self.usage = usage
+
+
+@dataclass
+class Target:
+    """What one evaluation plays, on which filter, and where it came from."""
+
+    policy: Any  # a cftool.agents.base.Policy
+    spec: FilterSpec
+    policy_name: str  # the baseline's name, or the algorithm of a trained agent ("sac", "dreamer")
+    algorithm: str
+    variant: str
+    step: int = 0  # environment steps of the checkpoint (0 for a baseline)
+    training_seed: int | None = None
+    training_run_id: str | None = None
+    training_run_name: str | None = None
+    checkpoint: str | None = None  # the checkpoint (artifact folder of a run, or the path given)
+    spec_text: str | None = None  # the spec file the filter came from (an artifact of the evaluation)
+    spec_file_name: str | None = None
+
+    @property
+    def label(self) -> str:
+        """``sac-seed0 at step 300``, ``random``, ``sac checkpoint …/step-000000300 at step 300``."""
+        if self.training_run_name:
+            return f"{self.training_run_name} at step {self.step:,d}"
+        if self.checkpoint:
+            return f"{self.algorithm} checkpoint {self.checkpoint} at step {self.step:,d}"
+        return self.policy_name
+
+    @property
+    def run_name(self) -> str:
+        """The evaluation run's name: ``eval-<training run name>`` or ``eval-<policy>``."""
+        if self.training_run_name:
+            return f"eval-{self.training_run_name}"
+        if self.checkpoint:
+            return f"eval-{self.algorithm}-{Path(self.checkpoint).name}"
+        return f"eval-{self.policy_name}"
+
+
+@dataclass
+class EvaluateOutcome:
+    """What :func:`evaluate` did: the statistics, the ``--json`` object and the files written."""
+
+    target: Target
+    result: Any  # cftool.evaluation.EvaluationResult
+    num_envs: int
+    wall_seconds: float
+    payload: dict[str, Any]
+    run: Any = None  # the evaluation's TrackedRun (None with log=False)
+    dataset_path: Path | None = None
+    figure_path: Path | None = None
+    error: str | None = None  # the figure or the run could not be written (the numbers are still valid)
+
+    @property
+    def env_steps(self) -> int:
+        return int(self.result.lengths.sum())
+
+
+# --- what to evaluate ----------------------------------------------------------------------------
+
+
+def resolve_target(
+    run: str | None = None,
+    checkpoint: str | Path | None = None,
+    policy: str | None = None,
+    filter_name: str | None = None,
+    spec_file: str | Path | None = None,
+    step: int | None = None,
+    seed: int = 0,
+    tracking_uri: str | None = None,
+) -> Target:
+    """The :class:`Target` of one ``cftool evaluate`` (see the module docstring); raises
+    :class:`EvaluateError` with one line for anything that cannot be evaluated."""
+    given = [name for name, value in (("--run", run), ("--checkpoint", checkpoint), ("--policy", policy)) if value is not None]
+    if len(given) > 1:
+        raise EvaluateError(f"give one of --run, --checkpoint and --policy, not {' and '.join(given)}")
+    if filter_name is not None and spec_file is not None:
+        raise EvaluateError("give either --filter or --spec, not both")
+    if step is not None and step < 0:
+        raise EvaluateError("--step must be >= 0")
+    if step is not None and (checkpoint is not None or policy is not None):
+        raise EvaluateError("--step picks a checkpoint of a training run: use it with --run (or give that checkpoint's folder to --checkpoint)")
+    if policy is not None:
+        return _policy_target(policy, filter_name, spec_file, seed)
+    if checkpoint is not None:
+        return _checkpoint_target(Path(checkpoint), filter_name, spec_file, tracking_uri)
+    if spec_file is not None:
+        raise EvaluateError("a training run is evaluated on the spec snapshot stored with it: drop --spec (or give --checkpoint or --policy)")
+    from cftool import tracking
+
+    try:
+        tracked = tracking.find_run(run, filter_name, tracking_uri) if run is not None else _newest_training_run(filter_name, tracking_uri)
+    except tracking.RunNotFound as exc:
+        raise EvaluateError(str(exc)) from None
+    except tracking.TrackingError as exc:
+        raise EvaluateError(str(exc), usage=False) from None
+    return _run_target(tracked, step, filter_name)
+
+
+def _resolve_spec(filter_name: str | None, spec_file: str | Path | None) -> tuple[FilterSpec, str | None, str | None]:
+    """(spec, its file's text, its file name) for ``--filter``/``--spec``."""
+    from cftool.spec import SPEC_DIR, SpecError, resolve_spec
+
+    try:
+        spec = resolve_spec(filter_name, spec_file)
+    except SpecError as exc:
+        raise EvaluateError(str(exc)) from None
+    path = Path(spec_file) if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
+    try:
+        return spec, path.read_text(), path.name
+    except OSError:
+        return spec, None, None
+
+
+def _policy_target(name: str, filter_name: str | None, spec_file: str | Path | None, seed: int) -> Target:
+    from cftool.agents.base import make_policy
+
+    if filter_name is None and spec_file is None:
+        raise EvaluateError(f"--policy {name} needs the filter to evaluate on: add --filter or --spec")
+    spec, text, file_name = _resolve_spec(filter_name, spec_file)
+    try:
+        policy = make_policy(name, spec, seed=seed)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        raise EvaluateError(" ".join(str(exc).strip("'\"").split())) from None
+    return Target(policy, spec, policy_name=name, algorithm=name, variant="default", spec_text=text, spec_file_name=file_name)
+
+
+def _newest_training_run(filter_name: str | None, tracking_uri: str | None):
+    """The newest FINISHED training run with a checkpoint, of ``filter_name`` if given."""
+    from cftool import tracking
+    from cftool.agents.sac import CHECKPOINT_TAG
+
+    uri = tracking.resolve_tracking_uri(tracking_uri)
+    try:
+        runs = tracking.list_runs(filter_name, uri, filter_string="attributes.status = 'FINISHED'")
+    except Exception as exc:  # noqa: BLE001 - an unreachable or broken store
+        raise tracking.TrackingError(f"cannot search tracking store {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}") from None
+    for run in runs:
+        tags = run.data.tags
+        if tracking.run_kind(tags) == tracking.RUN_KIND_TRAINING and tags.get("algorithm") in ALGORITHMS and tags.get(CHECKPOINT_TAG):
+            return tracking.TrackedRun(run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri)
+    where = f"of filter {filter_name} " if filter_name else ""
+    raise tracking.RunNotFound(
+        f"no finished training run {where}with a checkpoint in {tracking.describe_uri(uri)}; give --run, --checkpoint or --policy"
+    )
+
+
+def _run_target(run, step: int | None, filter_name: str | None) -> Target:
+    from cftool import tracking
+    from cftool.agents.sac import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG
+    from cftool.spec import SpecError, load_spec
+
+    tags = run.tags
+    kind = tracking.run_kind(tags)
+    who = f"run {run.name} ({run.run_id})"
+    if kind == tracking.RUN_KIND_PARENT:
+        raise EvaluateError(f"{who} is the parent of a multi-seed training: evaluate one of its seeds (its child runs) instead")
+    if kind != tracking.RUN_KIND_TRAINING:
+        raise EvaluateError(f"{who} is {'an' if kind[0] in 'aeiou' else 'a'} {kind} run, not a training run")
+    algorithm = tags.get("algorithm")
+    if algorithm not in ALGORITHMS:
+        raise EvaluateError(f"{who} has algorithm {algorithm!r}; cftool evaluate loads {' and '.join(ALGORITHMS)} runs")
+    if filter_name is not None and tags.get("filter") != filter_name:
+        raise EvaluateError(f"{who} trained on filter {tags.get('filter')!r}, not {filter_name!r}")
+    newest = tags.get(CHECKPOINT_TAG)
+    if not newest:
+        raise EvaluateError(f"{who} has no checkpoint (it stopped before its first one)")
+    folder = f"checkpoints/step-{step:09d}" if step is not None else newest
+    model_file = "model.zip" if algorithm == "sac" else "agent.pt"
+    try:
+        run.fetch(f"{folder}/{model_file}")
+    except tracking.TrackingError:
+        if step is None:
+            raise EvaluateError(f"{who}: its checkpoint {folder}/{model_file} is missing from the run's artifacts", usage=False) from None
+        raise EvaluateError(f"{who} has no checkpoint at step {step:,d} (its newest is at step {int(tags.get(CHECKPOINT_STEP_TAG, 0)):,d})") from None
+    match = _STEP_DIR.match(Path(folder).name)
+    ckpt_step = step if step is not None else int(tags.get(CHECKPOINT_STEP_TAG) or (match.group(1) if match else 0))
+    spec_artifact = tags.get("spec_artifact") or f"spec/{tags.get('filter')}.yaml"
+    try:
+        spec_path = run.fetch(spec_artifact)
+        spec = load_spec(spec_path)
+    except (tracking.TrackingError, SpecError) as exc:
+        raise EvaluateError(f"{who}: cannot read the spec stored with the run ({exc})", usage=False) from None
+    threads = _setup_torch()
+    try:
+        if algorithm == "sac":
+            from cftool.agents.sac import load_sac_policy
+
+            policy = load_sac_policy(run.fetch(f"{folder}/{model_file}"))
+        else:
+            from cftool.agents.dreamer.train import load_dreamer_policy
+
+            policy = load_dreamer_policy(run.run_id, step=step, tracking_uri=run.tracking_uri)
+            policy.threads = threads
+    except tracking.TrackingError as exc:
+        raise EvaluateError(str(exc), usage=False) from None
+    except Exception as exc:  # noqa: BLE001 - a corrupt checkpoint
+        raise EvaluateError(f"{who}: cannot load the checkpoint {folder} ({type(exc).__name__}: {_one_line(exc)})", usage=False) from None
+    target = Target(
+        policy,
+        spec,
+        policy_name=algorithm,
+        algorithm=algorithm,
+        variant=tags.get("variant", "default"),
+        step=int(ckpt_step),
+        training_seed=_int_or_none(tags.get("seed")),
+        training_run_id=run.run_id,
+        training_run_name=run.name,
+        checkpoint=folder,
+        spec_text=Path(spec_path).read_text(),
+        spec_file_name=Path(spec_artifact).name,
+    )
+    _check_dims(target)
+    return target
+
+
+def detect_checkpoint(path: Path) -> tuple[str, Path]:
+    """(``"sac"`` or ``"dreamer"``, the model file) of a checkpoint file or folder; raises
+    :class:`EvaluateError` when ``path`` is neither."""
+    if not path.exists():
+        raise EvaluateError(f"--checkpoint {path}: no such file or folder")
+    if path.is_dir():
+        for name, algorithm in (("model.zip", "sac"), ("agent.pt", "dreamer")):
+            if (path / name).is_file():
+                return algorithm, path / name
+        raise EvaluateError(f"--checkpoint {path}: not a checkpoint folder (it holds neither a SAC model.zip nor a Dreamer agent.pt)")
+    members: list[str] = []
+    if zipfile.is_zipfile(path):
+        try:
+            with zipfile.ZipFile(path) as archive:
+                members = archive.namelist()
+        except (OSError, zipfile.BadZipFile):
+            members = []
+    if "data" in members and "policy.pth" in members:  # stable-baselines3's model.zip
+        return "sac", path
+    if any(m.endswith("/data.pkl") or m == "data.pkl" for m in members):  # torch.save's zip format
+        return "dreamer", path
+    if path.suffix == ".pt":  # an older torch.save format: torch.load decides
+        return "dreamer", path
+    raise EvaluateError(f"--checkpoint {path}: not a SAC model.zip or a Dreamer agent.pt checkpoint")
+
+
+def _checkpoint_target(path: Path, filter_name: str | None, spec_file: str | Path | None, tracking_uri: str | None) -> Target:
+    from cftool.spec import SpecError, load_spec
+
+    algorithm, model_file = detect_checkpoint(path)
+    folder = model_file.parent
+    root = folder.parent.parent if folder.parent.name == "checkpoints" else None  # the run's artifact folder
+    config: dict[str, Any] = {}
+    if root is not None and (root / "config.json").is_file():
+        try:
+            config = json.loads((root / "config.json").read_text())
+        except (OSError, json.JSONDecodeError):
+            config = {}
+    # The filter: --filter/--spec, else the spec snapshot stored with the checkpoint's run.
+    if filter_name is not None or spec_file is not None:
+        spec, text, file_name = _resolve_spec(filter_name, spec_file)
+    else:
+        snapshots = sorted((root / "spec").glob("*.yaml")) if root is not None and (root / "spec").is_dir() else []
+        if len(snapshots) != 1:
+            raise EvaluateError(f"--checkpoint {path}: no spec is stored with it; give the filter with --filter or --spec")
+        try:
+            spec = load_spec(snapshots[0])
+        except SpecError as exc:
+            raise EvaluateError(str(exc)) from None
+        text, file_name = snapshots[0].read_text(), snapshots[0].name
+    threads = _setup_torch()
+    try:
+        if algorithm == "sac":
+            from cftool.agents.sac import load_sac_policy
+
+            policy = load_sac_policy(model_file)
+        else:
+            from cftool.agents.dreamer.train import load_dreamer_policy
+
+            policy = load_dreamer_policy(model_file)
+            policy.threads = threads
+    except Exception as exc:  # noqa: BLE001 - not loadable: a broken or foreign file
+        raise EvaluateError(f"--checkpoint {path}: cannot load it as a {algorithm} checkpoint ({type(exc).__name__}: {_one_line(exc)})") from None
+    step = _checkpoint_step(folder, policy)
+    variant = "default"
+    if algorithm == "sac":
+        from cftool.agents.sac import VARIANT
+
+        variant = VARIANT
+    elif getattr(policy, "config", None) is not None:
+        variant = policy.config.variant
+    target = Target(
+        policy,
+        spec,
+        policy_name=algorithm,
+        algorithm=algorithm,
+        variant=variant,
+        step=step,
+        training_seed=_int_or_none(config.get("seed")),
+        checkpoint=str((folder if model_file.name in ("model.zip", "agent.pt") else model_file).resolve()),
+        spec_text=text,
+        spec_file_name=file_name,
+    )
+    run = _run_of_artifacts(root, tracking_uri)
+    if run is not None:
+        tags = run.tags
+        if tags.get("algorithm") == algorithm:
+            target.training_run_id, target.training_run_name = run.run_id, run.name
+            target.variant = tags.get("variant", target.variant)
+            target.training_seed = _int_or_none(tags.get("seed"))
+    _check_dims(target)
+    return target
+
+
+def _checkpoint_step(folder: Path, policy) -> int:
+    """The checkpoint's environment step: its ``state.json``, else its folder name, else SB3's counter."""
+    try:
+        return int(json.loads((folder / "state.json").read_text())["step"])
+    except (OSError, ValueError, KeyError, TypeError):
+        pass
+    match = _STEP_DIR.match(folder.name)
+    if match:
+        return int(match.group(1))
+    return int(getattr(policy, "num_timesteps", 0) or 0)
+
+
+def _run_of_artifacts(root: Path | None, tracking_uri: str | None):
+    """The training run whose artifact folder ``root`` is (``…/<run id>/artifacts``), if the store has it."""
+    if root is None or root.name != "artifacts" or not _RUN_ID.match(root.parent.name):
+        return None
+    from cftool import tracking
+
+    try:
+        run = tracking.find_run(root.parent.name, tracking_uri=tracking_uri)
+        if tracking.run_kind(run.tags) != tracking.RUN_KIND_TRAINING or run.local_artifact_dir is None:
+            return None
+        if run.local_artifact_dir.resolve() != root.resolve():
+            return None
+    except Exception:  # noqa: BLE001 - another store's run: evaluate the file without the link
+        return None
+    return run
+
+
+def _check_dims(target: Target) -> None:
+    """A policy trained on another filter fails here, not with a shape error mid-evaluation."""
+    policy, spec = target.policy, target.spec
+    obs_dim = getattr(policy, "obs_dim", None)
+    act_dim = getattr(policy, "action_dim", None)
+    if obs_dim is None and getattr(policy, "observation_space", None) is not None:
+        obs_dim = int(np.prod(policy.observation_space.shape))
+        act_dim = int(np.prod(policy.action_space.shape))
+    if obs_dim is not None and (obs_dim, act_dim) != (spec.obs_dim, spec.n_screws):
+        raise EvaluateError(
+            f"{target.label} acts on {obs_dim}-dim observations with {act_dim} screws; filter {spec.name} has "
+            f"{spec.obs_dim} and {spec.n_screws}: give the filter it was trained on"
+        )
+
+
+def _setup_torch() -> int:
+    """Torch threads for acting (the cores other processes leave free) and flushed denormals."""
+    from cftool.agents.dreamer.train import setup_torch
+
+    return setup_torch(None)
+
+
+def _int_or_none(value: Any) -> int | None:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return None
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text[:300] + ("..." if len(text) > 300 else "")
+
+
+# --- the evaluation ------------------------------------------------------------------------------
+
+
+def check_options(n: int, seed: int, num_envs: int, figure: Path | None = None, dataset_id: str | None = None) -> None:
+    """Argument checks that need no store and no model (raise :class:`EvaluateError`)."""
+    from cftool.evaluation import evaluation_seeds
+
+    if n < 1:
+        raise EvaluateError("--n must be at least 1")
+    if num_envs < 1:
+        raise EvaluateError("--num-envs must be at least 1")
+    if seed < 0:
+        raise EvaluateError("--seed must be >= 0")
+    try:
+        evaluation_seeds(seed, n)
+    except ValueError as exc:
+        raise EvaluateError(str(exc)) from None
+    if figure is not None:
+        if figure.suffix.lower().lstrip(".") not in FIGURE_FORMATS:
+            raise EvaluateError(f"--figure {figure}: unsupported image format; use one of {', '.join('.' + f for f in FIGURE_FORMATS)}")
+        if not figure.parent.resolve().is_dir():
+            raise EvaluateError(f"--figure {figure}: no folder {figure.parent}")
+    if dataset_id is not None:
+        from cftool.data import DatasetIdError, parse_dataset_id
+
+        try:
+            parse_dataset_id(dataset_id)
+        except DatasetIdError as exc:
+            raise EvaluateError(str(exc)) from None
+
+
+def evaluate(
+    target: Target,
+    n: int = 10_000,
+    seed: int = 0,
+    num_envs: int = 256,
+    tracking_uri: str | None = None,
+    dataset_id: str | None = None,
+    root: str | Path | None = None,
+    figure: str | Path | None = None,
+    progress: Callable[[Any], None] | None = None,
+    log: bool = True,
+) -> EvaluateOutcome:
+    """Evaluate ``target`` on the ``n`` filters of evaluation seed ``seed`` (``num_envs`` at a time).
+
+    ``dataset_id``: keep every trajectory as a Minari-layout dataset under ``root``; ``figure``: draw
+    the first :data:`FIGURE_EPISODES` episodes step by step; ``progress`` is called with each
+    finished episode's :class:`~cftool.evaluation.EpisodeSummary`. With ``log`` the result is logged
+    as an evaluation run (:func:`log_evaluation`). A figure or a run that cannot be written after the
+    evaluation leaves the numbers in the outcome and says why in ``outcome.error``. Raises
+    :class:`EvaluateError`, :class:`~cftool.tracking.TrackingError` (a store that cannot be opened),
+    :class:`~cftool.data.DatasetError` (a dataset that exists), ``OSError`` (a disk that refuses the
+    data; the episodes written so far are kept) and ``KeyboardInterrupt``.
+    """
+    from cftool.evaluation import evaluate_policy, evaluation_seeds
+
+    figure = Path(figure) if figure is not None else None
+    check_options(n, seed, num_envs, figure, dataset_id)
+    if log:  # an unreachable store fails now, not after the evaluation
+        from cftool import tracking
+
+        tracking.get_or_create_experiment(target.spec.name, tracking_uri)
+    writer = _open_dataset(target, dataset_id, root, n, seed) if dataset_id is not None else None
+    shown = set(int(s) for s in evaluation_seeds(seed, min(n, FIGURE_EPISODES))) if figure is not None else set()
+    records: dict[int, Any] = {}
+
+    def on_episode(record) -> None:
+        if writer is not None:
+            writer.append(
+                observations=record.observations,
+                actions=record.actions,
+                rewards=record.rewards,
+                terminations=record.terminations,
+                truncations=record.truncations,
+                infos={"success": record.success, "violation_db": record.violation_db},
+                seed=record.seed,
+                attrs={"filter": target.spec.name, "policy": target.policy_name, "success": bool(record.terminations[-1]),
+                       "return": float(np.sum(record.rewards))},  # fmt: skip
+            )
+        if record.seed in shown:
+            records[record.seed] = record
+
+    record = writer is not None or figure is not None
+    t0 = time.perf_counter()
+    try:
+        result = evaluate_policy(
+            target.policy, target.spec, n=n, seed=seed, num_envs=num_envs, progress=progress, record=record,
+            on_episode=on_episode if record else None,
+        )  # fmt: skip
+        if writer is not None:
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()  # the episodes listed so far stay readable
+        raise
+    wall = time.perf_counter() - t0
+    outcome = EvaluateOutcome(target, result, num_envs, wall, payload={}, dataset_path=None if writer is None else writer.data_path)
+    if figure is not None:
+        try:
+            first = int(evaluation_seeds(seed, 1)[0])
+            labels = [f"episode {s - first}" for s in sorted(records)]
+            write_episode_figure(target.spec, [records[s] for s in sorted(records)], figure, labels=labels, title=target.label)
+            outcome.figure_path = figure
+        except (OSError, ValueError) as exc:
+            reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else _one_line(exc)
+            outcome.error = f"cannot write figure {figure}: {reason}"
+    outcome.payload = result_payload(outcome)
+    if log:
+        try:
+            outcome.run = log_evaluation(outcome, tracking_uri)
+            outcome.payload["evaluation_run_id"] = outcome.run.run_id
+        except Exception as exc:  # noqa: BLE001 - keep the numbers: the caller reports them, then the error
+            from cftool.tracking import describe_uri, resolve_tracking_uri
+
+            outcome.error = f"cannot log the evaluation run to {describe_uri(resolve_tracking_uri(tracking_uri))}: {_one_line(exc)}"
+    return outcome
+
+
+def _open_dataset(target: Target, dataset_id: str, root, n: int, seed: int):
+    """A new dataset for the trajectories (fails before any episode is played if it exists)."""
+    from cftool import __version__
+    from cftool.collect import _author, _env_spec_json
+    from cftool.data import DatasetExistsError, DatasetWriter, data_dir
+    from cftool.envs.single import make_spaces
+
+    path = data_dir(dataset_id, root)
+    if (path / "metadata.json").exists() or (path / "main_data.hdf5").exists():
+        raise DatasetExistsError(f"dataset {dataset_id} already exists at {path}; choose another --save-dataset id")
+    spec = target.spec
+    obs_space, act_space = make_spaces(spec)
+    block = {
+        "format_version": 1,
+        "cftool_version": __version__,
+        "filter": spec.name,
+        "spec": spec.model_dump(mode="json"),
+        "seed": seed,
+        "seed_scheme": "cftool.evaluation.evaluation_seeds",
+        "episodes_requested": n,
+        "masks": [m.label for m in spec.masks],
+        # No "policy" key: `cftool collect --resume` (training seeds) refuses this dataset.
+        "evaluation": {
+            "policy": target.policy_name,
+            "algorithm": target.algorithm,
+            "variant": target.variant,
+            "training_run_id": target.training_run_id,
+            "checkpoint": target.checkpoint,
+            "step": target.step,
+        },
+    }
+    return DatasetWriter.create(
+        path,
+        dataset_id=dataset_id,
+        observation_space=obs_space,
+        action_space=act_space,
+        algorithm_name=target.policy_name,
+        author=_author(),
+        description=f"cftool evaluate: {target.label} on the {spec.name} cavity filter, evaluation seed {seed}",
+        env_spec=_env_spec_json(spec, None),
+        extra={"cftool": block},
+    )
+
+
+def _finite(value: float) -> float | None:
+    return float(value) if np.isfinite(value) else None
+
+
+def result_payload(outcome: EvaluateOutcome) -> dict[str, Any]:
+    """The ``--json`` object (NaN, e.g. ``mean_steps`` without a success, becomes null)."""
+    t, r = outcome.target, outcome.result
+    return {
+        "policy": t.policy_name,
+        "algorithm": t.algorithm,
+        "variant": t.variant,
+        "filter": t.spec.name,
+        "training_run_id": t.training_run_id,
+        "training_run_name": t.training_run_name,
+        "checkpoint": t.checkpoint,
+        "step": t.step,
+        "n": r.n,
+        "seed": r.seed,
+        "num_envs": outcome.num_envs,
+        "successes": r.successes,
+        "success_rate": r.success_rate,
+        "ci_low": r.ci_low,
+        "ci_high": r.ci_high,
+        "mean_steps": _finite(r.mean_steps),
+        "mean_return": _finite(r.mean_return),
+        "failures_per_mask": dict(r.failures_per_mask),
+        "env_steps": outcome.env_steps,
+        "wall_seconds": round(outcome.wall_seconds, 3),
+    }
+
+
+def log_evaluation(outcome: EvaluateOutcome, tracking_uri: str | None = None):
+    """Log ``outcome`` as an evaluation run (tags, params, metrics, artifacts: see the module docstring)."""
+    from cftool import tracking
+
+    t, r = outcome.target, outcome.result
+    extra: dict[str, Any] = {
+        tracking.RUN_KIND_TAG: tracking.RUN_KIND_EVALUATION,
+        "eval_seed": r.seed,
+        "checkpoint_step": t.step,
+        "policy": t.policy_name,
+    }
+    if t.training_run_id:
+        extra[tracking.TRAINING_RUN_TAG] = t.training_run_id
+    if t.checkpoint:
+        extra["checkpoint"] = t.checkpoint
+    seed = t.training_seed if t.training_seed is not None else r.seed
+    tags = tracking.standard_tags(t.algorithm, t.spec.name, seed, t.variant, extra=extra)
+    run = tracking.start_run(t.spec.name, t.run_name, tags=tags, tracking_uri=tracking_uri)
+    try:
+        run.log_params({"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name})
+        run.log_metrics({**r.metrics(), "eval/n": r.n, "time/eval_seconds": outcome.wall_seconds}, step=t.step)
+        payload = {**outcome.payload, "evaluation_run_id": run.run_id}
+        run.write_text("evaluation.json", json.dumps(payload, indent=2, allow_nan=False) + "\n")
+        rows = ["seed,success,steps,return"] + [
+            f"{s},{int(ok)},{length},{ret:.6g}" for s, ok, length, ret in zip(_seeds(r), r.success, r.lengths, r.returns)
+        ]
+        run.write_text("episodes.csv", "\n".join(rows) + "\n")
+        if t.spec_text is not None:
+            run.write_text(f"spec/{t.spec_file_name or t.spec.name + '.yaml'}", t.spec_text)
+        if outcome.figure_path is not None:
+            run.log_artifact(outcome.figure_path, "plots")
+    except BaseException:
+        try:
+            run.finish("FAILED")
+        except Exception:  # noqa: BLE001 - the original error matters more
+            pass
+        raise
+    run.finish("FINISHED")
+    return run
+
+
+def _seeds(result) -> np.ndarray:
+    from cftool.evaluation import evaluation_seeds
+
+    return evaluation_seeds(result.seed, result.n)
+
+
+# --- the figure ----------------------------------------------------------------------------------
+
+
+def observation_sparams(spec: FilterSpec, observation: np.ndarray):
+    """The measured response an observation holds (``[8·F]`` → :class:`SParameters` of batch 1)."""
+    from cftool.sim.network import SParameters
+
+    o = np.asarray(observation, dtype=np.float64).reshape(spec.grid.points, 4, 2)
+    s = o[..., 0] + 1j * o[..., 1]  # [F, 4]: S11, S12, S21, S22
+    return SParameters(spec.freq_hz(), s[None, :, 0], s[None, :, 1], s[None, :, 2], s[None, :, 3])
+
+
+def figure_steps(length: int) -> list[int]:
+    """The steps drawn for an episode of ``length`` steps: :data:`FIGURE_STEPS` and the last one."""
+    return sorted({t for t in FIGURE_STEPS if t <= length} | {length})
+
+
+def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = None, title: str | None = None):
+    """The paper's Figure 3 for a few episodes: one row per episode (``records``: EpisodeRecords,
+    ``labels``: a name per row), one panel per drawn step (:func:`figure_steps`) showing |S11| and
+    |S21| in dB of the measured response against MHz, with the masks. Returns a matplotlib figure."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from cftool.plotting import plot_response
+    from cftool.sim.masks import MaskEvaluator
+
+    if not records:
+        raise ValueError("no episode to draw")
+    evaluator = MaskEvaluator(spec)
+    steps = [figure_steps(len(r.actions)) for r in records]
+    cols = max(len(s) for s in steps)
+    fig = Figure(figsize=(3.6 * cols, 2.9 * len(records)), layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(records), cols, squeeze=False)
+    labels = labels or [f"seed {r.seed}" for r in records]
+    for row, (record, drawn, label) in enumerate(zip(records, steps, labels)):
+        outcome = ("tuned" if record.terminations[-1] else "not tuned") + f" in {len(record.actions)} steps"
+        for col in range(cols):
+            ax = axes[row][col]
+            if col >= len(drawn):
+                ax.set_axis_off()
+                continue
+            t = drawn[col]
+            sparams = observation_sparams(spec, record.observations[t])
+            met = bool(evaluator.evaluate(sparams).tuned[0])
+            when = "initial" if t == 0 else f"after {t} step{'s' if t > 1 else ''}"
+            plot_response(spec, sparams, ax=ax, title=f"{when}{' — tuned' if met else ''}")
+            if col == 0:
+                ax.set_ylabel(f"{label} ({outcome})\nS-parameter (dB)")
+            else:
+                ax.set_ylabel("")
+            if ax.get_legend() is not None and (row, col) != (0, 0):
+                ax.get_legend().remove()
+    if title:
+        fig.suptitle(f"{title} on {spec.name}")
+    return fig
+
+
+def write_episode_figure(
+    spec: FilterSpec, records: list, path: str | Path, labels: list[str] | None = None, title: str | None = None, dpi: int = 110
+) -> Path:
+    """Draw :func:`episode_figure` into ``path`` (format from the suffix)."""
+    path = Path(path)
+    episode_figure(spec, records, labels, title).savefig(path, dpi=dpi)
+    return path
+
+
+# --- the report ----------------------------------------------------------------------------------
+
+
+class EvaluationProgress:
+    """A Rich progress bar on stderr: episodes done, success so far, elapsed and remaining time."""
+
+    def __init__(self, total: int, description: str = "evaluate"):
+        self.total = total
+        self.description = description
+        self.done = 0
+        self.successes = 0
+        self._progress = None
+        self._task = None
+        self._last = 0.0
+
+    def __enter__(self) -> "EvaluationProgress":
+        from rich.console import Console
+        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+        self._progress = Progress(
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn("episodes · success {task.fields[success]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=Console(stderr=True),
+            transient=False,
+        )
+        self._task = self._progress.add_task(self.description, total=self.total, success="–")
+        self._progress.start()
+        return self
+
+    def update(self, summary) -> None:
+        """Count one finished episode (an :class:`~cftool.evaluation.EpisodeSummary`)."""
+        self.done += 1
+        self.successes += int(summary.success)
+        now = time.perf_counter()
+        if self._progress is not None and (now - self._last > 0.1 or self.done == self.total):
+            self._last = now
+            self._progress.update(self._task, completed=self.done, success=f"{self.successes / self.done:.1%}")
+
+    def stop(self) -> None:
+        if self._progress is not None:
+            self._progress.update(self._task, completed=self.done)
+            self._progress.stop()
+            self._progress = None
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def print_report(outcome: EvaluateOutcome, console=None) -> None:
+    """The Rich table of an evaluation: success with its 95 % Wilson interval, steps, return,
+    failures per mask, n, seed, wall time; then the files and the run written."""
+    from rich.console import Console
+    from rich.table import Table
+
+    console = console or Console()
+    t, r = outcome.target, outcome.result
+    table = Table(title=f"Evaluation of {t.label} on {t.spec.name}", title_justify="left", show_header=False)
+    table.add_column("quantity", no_wrap=True)
+    table.add_column("value", justify="right")
+    table.add_row("success rate", f"[bold]{100 * r.success_rate:.2f} %[/bold] ({r.successes:,d} of {r.n:,d})")
+    table.add_row("95 % interval (Wilson)", f"[{100 * r.ci_low:.2f}, {100 * r.ci_high:.2f}] %")
+    table.add_row("mean steps to tune", "–" if not np.isfinite(r.mean_steps) else f"{r.mean_steps:.2f}")
+    table.add_row("mean return", f"{r.mean_return:.2f}")
+    table.add_section()
+    failed = r.n - r.successes
+    for label, count in r.failures_per_mask.items():
+        share = f" ({count / failed:.0%} of failures)" if failed else ""
+        table.add_row(f"failures: {label}", f"{count:,d}{share}")
+    table.add_section()
+    table.add_row("n", f"{r.n:,d}")
+    table.add_row("seed", str(r.seed))
+    table.add_row("checkpoint step", f"{t.step:,d}")
+    rate = outcome.env_steps / outcome.wall_seconds if outcome.wall_seconds > 0 else 0.0
+    table.add_row("wall time", f"{outcome.wall_seconds:.1f} s ({min(outcome.num_envs, r.n)} filters at a time, {rate:,.0f} env steps/s)")
+    console.print(table)
+    if outcome.run is not None:
+        from cftool.tracking import describe_uri
+
+        console.print(f"Logged evaluation run {outcome.run.name} (id {outcome.run.run_id}) at {describe_uri(outcome.run.tracking_uri)}",
+                      highlight=False, soft_wrap=True)  # fmt: skip
+    if outcome.dataset_path is not None:
+        console.print(f"Wrote {r.n:,d} episodes to dataset {outcome.dataset_path}", highlight=False, soft_wrap=True)
+    if outcome.figure_path is not None:
+        console.print(f"Wrote {outcome.figure_path}", highlight=False, soft_wrap=True)
