@@ -570,6 +570,9 @@ def compare(
     ),
     log_x: bool = typer.Option(False, "--log-x", help="Logarithmic env-step axis in curves.png."),
     no_log: bool = typer.Option(False, "--no-log", help="Write the files only; do not log a comparison run to MLflow."),
+    all_specs: bool = typer.Option(
+        False, "--all-specs", help="Pool runs of every version of the filter's spec file (default: only runs of the current file, by its SHA-256)."
+    ),
 ) -> None:
     """Sample-complexity tables and learning curves from the tracked runs."""
     from cftool import compare as cmp
@@ -578,8 +581,16 @@ def compare(
         fail("give either --filter or --spec, not both")
     if filter_name is None and spec_file is None:
         fail("give --filter NAME (e.g. 6p2z) or --spec FILE")
+    from cftool.spec import SPEC_DIR
+
     if spec_file is not None:
         filter_name = load_filter_spec(None, spec_file).name
+    spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
+    spec_sha256 = None
+    if not all_specs and spec_path.is_file():
+        from cftool.tracking import spec_hash
+
+        spec_sha256 = spec_hash(spec_path.read_text())
     try:
         target_values = cmp.parse_targets(targets)
     except cmp.CompareError as exc:
@@ -594,7 +605,7 @@ def compare(
 
     uri = tracking.resolve_tracking_uri(tracking_uri)
     try:
-        data = cmp.load_store(filter_name, uri)
+        data = cmp.load_store(filter_name, uri, spec_sha256=spec_sha256)
         comparison = cmp.compare(data, target_values)
     except cmp.CompareError as exc:
         fail(f"{exc} in {tracking.describe_uri(uri)}", code=1)

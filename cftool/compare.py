@@ -18,7 +18,9 @@ What is read (the run contract of :mod:`cftool.tracking`)
     (baseline policies: random, oracle, ...) are rows of their own, with a final success and no
     steps: the newest evaluation per ``seed`` tag, pooled over seeds (an evaluation of a checkpoint
     file outside the store is such a row too, labelled ``<group> (checkpoints)``).
-    *Parent* runs of multi-seed trainings and earlier *comparison* runs are ignored.
+    *Parent* runs of multi-seed trainings and earlier *comparison* runs are ignored. Runs of another
+    version of the filter's spec file (``spec_sha256`` tag) are left out unless asked for: a
+    recalibrated spec is another task.
 
 What is computed, per group (algorithm, variant)
     Final success: successes and filters pooled over the seeds (``round(rate · n)`` per seed) with a
@@ -589,8 +591,12 @@ def _float_or_nan(value: Any) -> float:
         return float("nan")
 
 
-def load_store(filter_name: str, tracking_uri: str | None = None) -> CompareData:
-    """Read the filter's training and evaluation runs from the store (see the module docstring)."""
+def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: str | None = None) -> CompareData:
+    """Read the filter's training and evaluation runs from the store (see the module docstring).
+
+    ``spec_sha256``: keep only runs of that version of the spec file (their ``spec_sha256`` tag;
+    an evaluation run without the tag follows its training run): a recalibrated spec is another
+    task, and its runs must not pool with the old ones. None keeps every run."""
     import pandas as pd
 
     from cftool import tracking
@@ -598,15 +604,32 @@ def load_store(filter_name: str, tracking_uri: str | None = None) -> CompareData
     uri = tracking.resolve_tracking_uri(tracking_uri)
     raw = tracking.list_runs(filter_name, uri)
     train_rows, eval_rows = [], []
+    other_spec = {"training": 0, "evaluation": 0}
+    kept_training: set[str] = set()
     for run in raw:
         tags = run.data.tags
         kind = tracking.run_kind(tags)
+        if spec_sha256 is not None and kind == tracking.RUN_KIND_TRAINING:
+            if tags.get(tracking.SPEC_HASH_TAG) != spec_sha256:
+                other_spec["training"] += 1
+                continue
+            kept_training.add(run.info.run_id)
         base = {"run_id": run.info.run_id, "algorithm": tags.get("algorithm", "unknown"), "variant": tags.get("variant", "default") or "default",
                 "seed": tags.get("seed", "?"), "start_time": run.info.start_time or 0}  # fmt: skip
         if kind == tracking.RUN_KIND_TRAINING:
             train_rows.append({**base, "status": run.info.status, "eval_n": _float_or_nan(run.data.params.get("eval_n"))})
         elif kind == tracking.RUN_KIND_EVALUATION and run.info.status == "FINISHED":
             eval_rows.append((base, tags.get(tracking.TRAINING_RUN_TAG, ""), run))
+    if spec_sha256 is not None:
+        kept_eval = []
+        for base, training_run_id, run in eval_rows:
+            tag = run.data.tags.get(tracking.SPEC_HASH_TAG)
+            same = tag == spec_sha256 if tag is not None else training_run_id in kept_training
+            if same:
+                kept_eval.append((base, training_run_id, run))
+            else:
+                other_spec["evaluation"] += 1
+        eval_rows = kept_eval
     runs = pd.DataFrame(train_rows, columns=RUN_COLUMNS)
     curve_frames = []
     for run_id in runs["run_id"]:
@@ -622,6 +645,11 @@ def load_store(filter_name: str, tracking_uri: str | None = None) -> CompareData
         curve_frames.append(frame[CURVE_COLUMNS])
     curves = pd.concat(curve_frames, ignore_index=True) if curve_frames else pd.DataFrame(columns=CURVE_COLUMNS)
     notes = []
+    if other_spec["training"] or other_spec["evaluation"]:
+        notes.append(
+            f"left out {other_spec['training']} training and {other_spec['evaluation']} evaluation run(s) of other versions of "
+            f"the {filter_name} spec (their spec_sha256 differs from the spec file's); --all-specs includes them"
+        )
     evaluations = []
     for base, training_run_id, run in eval_rows:
         tracked = tracking.TrackedRun(base["run_id"], uri)

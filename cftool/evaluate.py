@@ -642,6 +642,8 @@ def log_evaluation(outcome: EvaluateOutcome, tracking_uri: str | None = None):
         extra[tracking.TRAINING_RUN_TAG] = t.training_run_id
     if t.checkpoint:
         extra["checkpoint"] = t.checkpoint
+    if t.spec_text is not None:
+        extra[tracking.SPEC_HASH_TAG] = tracking.spec_hash(t.spec_text)
     seed = t.training_seed if t.training_seed is not None else r.seed
     tags = tracking.standard_tags(t.algorithm, t.spec.name, seed, t.variant, extra=extra)
     run = tracking.start_run(t.spec.name, t.run_name, tags=tags, tracking_uri=tracking_uri)

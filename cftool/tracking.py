@@ -65,6 +65,18 @@ RUN_KINDS = (RUN_KIND_TRAINING, RUN_KIND_EVALUATION, RUN_KIND_PARENT, RUN_KIND_C
 TRAINING_RUN_TAG = "training_run_id"
 
 
+#: The SHA-256 of the spec file text a run trained (or was evaluated) on: runs of different versions
+#: of one filter's spec share the experiment, and ``cftool compare`` keeps them apart by it.
+SPEC_HASH_TAG = "spec_sha256"
+
+
+def spec_hash(text: str) -> str:
+    """The :data:`SPEC_HASH_TAG` value of a spec file's text."""
+    import hashlib
+
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
 def run_kind(tags: Mapping[str, str]) -> str:
     """What a run is, from its tags (runs without the tag are training runs)."""
     return tags.get(RUN_KIND_TAG, RUN_KIND_TRAINING)

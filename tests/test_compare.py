@@ -23,8 +23,12 @@ from cftool import compare as cmp
 from cftool import tracking
 from cftool.cli import app
 from cftool.evaluation import wilson_interval
+from cftool.spec import SPEC_DIR
 
 FILTER = "6p2z"
+#: Runs of the packaged spec file carry its hash (as real runs do); OLD_SPEC stands for an earlier version.
+SPEC_SHA = tracking.spec_hash((SPEC_DIR / f"{FILTER}.yaml").read_text())
+OLD_SPEC_SHA = tracking.spec_hash("an earlier version of the spec")
 SAC_STEPS = [10_000 * i for i in range(1, 11)]  # 10k … 100k
 SAC_CURVES = {
     "0": [0.10, 0.30, 0.60, 0.92, 0.95, 0.99, 0.985, 0.996, 0.997, 0.998],  # 90 % at 40k, 99 % at 60k (then dips)
@@ -46,8 +50,9 @@ RANDOM_FINAL = {"0": 12, "1": 8}
 runner = CliRunner()
 
 
-def _training_run(algorithm: str, variant: str, seed: str, steps, rates, n: int | None, status: str = "FINISHED", kind: bool = True):
-    tags = tracking.standard_tags(algorithm, FILTER, int(seed), variant=variant)
+def _training_run(algorithm: str, variant: str, seed: str, steps, rates, n: int | None, status: str = "FINISHED", kind: bool = True,
+                  spec_sha: str = SPEC_SHA):  # fmt: skip
+    tags = tracking.standard_tags(algorithm, FILTER, int(seed), variant=variant, extra={tracking.SPEC_HASH_TAG: spec_sha})
     if not kind:
         del tags[tracking.RUN_KIND_TAG]  # an older store: no run_kind tag
     run = tracking.start_run(FILTER, tracking.run_name(algorithm, int(seed), variant), tags=tags)
@@ -63,8 +68,11 @@ def _training_run(algorithm: str, variant: str, seed: str, steps, rates, n: int 
     return run
 
 
-def _evaluation_run(training, algorithm: str, variant: str, seed: str, step: int, successes: int, n: int = 10_000):
+def _evaluation_run(training, algorithm: str, variant: str, seed: str, step: int, successes: int, n: int = 10_000,
+                    spec_sha: str | None = SPEC_SHA):  # fmt: skip
     tags = tracking.standard_tags(algorithm, FILTER, int(seed), variant=variant, extra={tracking.RUN_KIND_TAG: tracking.RUN_KIND_EVALUATION})
+    if spec_sha is not None:
+        tags[tracking.SPEC_HASH_TAG] = spec_sha
     if training is not None:
         tags[tracking.TRAINING_RUN_TAG] = training if isinstance(training, str) else training.run_id
     run = tracking.start_run(FILTER, f"eval-{algorithm}-seed{seed}", tags=tags)
@@ -107,6 +115,11 @@ def store(tmp_path_factory):
         for seed, k in RANDOM_FINAL.items():
             _evaluation_run(None, "random", "default", seed, 0, k)
         _evaluation_run(None, "sac", "sb3-default", "7", 100_000, 9_999)  # `evaluate --checkpoint FILE`: no training run
+        # runs of an earlier version of the spec: a PPO that would be its own group, its evaluation (no
+        # hash tag: it follows its training run) and a random baseline; all left out unless asked for
+        runs["old-spec"] = _training_run("ppo", "default", "0", SAC_STEPS, SAC_CURVES["0"], None, spec_sha=OLD_SPEC_SHA)
+        _evaluation_run(runs["old-spec"], "ppo", "default", "0", 100_000, 5_000, spec_sha=None)
+        _evaluation_run(None, "random", "default", "3", 0, 500, spec_sha=OLD_SPEC_SHA)
     return root, uri, runs
 
 
@@ -121,7 +134,7 @@ def in_store(store, monkeypatch):
 @pytest.fixture
 def comparison(in_store) -> cmp.Comparison:
     _, uri, _ = in_store
-    return cmp.compare(cmp.load_store(FILTER, uri), (0.9, 0.99))
+    return cmp.compare(cmp.load_store(FILTER, uri, spec_sha256=SPEC_SHA), (0.9, 0.99))
 
 
 def _row(comparison: cmp.Comparison, group: str) -> dict:
@@ -172,8 +185,8 @@ def test_steps_to_target_medians_intervals_and_ratios(comparison):
 
 def test_bootstrap_interval_is_reproducible(in_store):
     _, uri, _ = in_store
-    first = cmp.compare(cmp.load_store(FILTER, uri)).summary
-    second = cmp.compare(cmp.load_store(FILTER, uri)).summary
+    first = cmp.compare(cmp.load_store(FILTER, uri, spec_sha256=SPEC_SHA)).summary
+    second = cmp.compare(cmp.load_store(FILTER, uri, spec_sha256=SPEC_SHA)).summary
     pd.testing.assert_frame_equal(first, second)
 
 
@@ -262,6 +275,23 @@ def test_cli_prints_the_table_writes_and_logs(in_store, tmp_path):
     new = set(_comparison_runs(uri)) - before
     assert len(new) == 1 and new.pop() in result.stdout
     assert "Note:" in result.stderr and "Traceback" not in result.output
+
+
+def test_runs_of_other_spec_versions_are_left_out_unless_asked_for(in_store, tmp_path):
+    _, uri, _ = in_store
+    kept = cmp.compare(cmp.load_store(FILTER, uri, spec_sha256=SPEC_SHA))
+    assert not any(g.startswith("ppo") for g in kept.summary["group"])
+    random_row = _row(kept, "random")
+    assert random_row["final_n"] == 20_000  # seeds 0 and 1; seed 3 was evaluated on the old spec
+    assert any("left out 1 training and 2 evaluation run(s) of other versions" in note for note in kept.notes)
+    pooled = cmp.compare(cmp.load_store(FILTER, uri))
+    assert _row(pooled, "ppo")["final_n"] == 10_000
+    assert _row(pooled, "random")["final_n"] == 30_000
+    # the CLI selects the packaged spec's runs by default and all of them with --all-specs
+    default = runner.invoke(app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "a"), "--no-log"])
+    assert default.exit_code == 0 and "ppo" not in default.stdout and "other versions" in default.stderr, default.output
+    everything = runner.invoke(app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "b"), "--no-log", "--all-specs"])
+    assert everything.exit_code == 0 and "ppo" in everything.stdout, everything.output
 
 
 def test_cli_default_out_folder_and_no_log(in_store):

@@ -30,7 +30,6 @@ the uninterrupted one).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import os
@@ -715,7 +714,7 @@ def train_sac(
         config.seed,
         variant=VARIANT,
         extra={
-            "spec_sha256": hashlib.sha256(text.encode()).hexdigest(),
+            tracking.SPEC_HASH_TAG: tracking.spec_hash(text),
             "total_steps": config.total_steps,
             "torch_threads": threads,
             **(extra_tags or {}),

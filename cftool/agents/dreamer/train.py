@@ -29,7 +29,6 @@ aborts without one); the run is then marked KILLED.
 
 from __future__ import annotations
 
-import hashlib
 import io
 import json
 import os
@@ -444,7 +443,7 @@ def train_dreamer(config: DreamerConfig, spec_path: str | Path, tracking_uri: st
     spec_path = Path(spec_path)
     text = spec_path.read_text()
     tags = tracking.standard_tags("dreamer", config.filter, config.seed, variant=config.variant, extra={
-        "spec_sha256": hashlib.sha256(text.encode()).hexdigest(), "total_steps": config.total_steps, "torch_threads": threads,
+        tracking.SPEC_HASH_TAG: tracking.spec_hash(text), "total_steps": config.total_steps, "torch_threads": threads,
         "decoder_std": config.model.decoder_std, **(extra_tags or {})})  # fmt: skip
     run = tracking.start_run(config.filter, tracking.run_name("dreamer", config.seed, config.variant), tags=tags, config=config,
                              tracking_uri=tracking_uri)  # fmt: skip
