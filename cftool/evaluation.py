@@ -154,7 +154,10 @@ def run_episodes(
                 progress(summary)
         episode_start = np.zeros(k, dtype=bool)
         new_slots = start(finished)  # finished slots take the next seed, or go idle when none is left
-        restart = np.flatnonzero(done)  # idle slots keep stepping (cheap, ignored) and reset when done
+        # Only slots with a new seed reset. Idle slots keep stepping their last filter, ignored, and are
+        # never reset: a reset would make a stateful policy (the extraction tuner) start afresh for
+        # nothing — measured: 8p4z with extraction took 31 min for 200 filters, dominated by idle slots.
+        restart = np.asarray(new_slots, dtype=int)
         if restart.size:
             new_obs, new_report = core.reset(restart)
             obs = obs.copy()

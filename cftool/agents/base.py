@@ -81,12 +81,20 @@ BASELINES = {"random": RandomPolicy, "zero": ZeroPolicy, "tuned-angles": ReturnT
 
 
 def make_policy(name: str, spec: FilterSpec, seed: int = 0):
-    """A baseline by name: ``random``, ``zero``, ``tuned-angles`` or ``oracle``."""
+    """A baseline by name: ``random``, ``zero``, ``tuned-angles``, ``oracle`` or ``extract``.
+
+    ``extract`` is the classical model-based tuner (coupling-matrix extraction,
+    :class:`cftool.agents.extract.ExtractionPolicy`); it sees only the observation.
+    """
     if name == "oracle":
         from cftool.agents.oracle import OraclePolicy
 
         return OraclePolicy(spec, seed=seed)
+    if name == "extract":
+        from cftool.agents.extract import ExtractionPolicy
+
+        return ExtractionPolicy(spec, seed=seed)
     try:
         return BASELINES[name](spec, seed=seed)
     except KeyError:
-        raise ValueError(f"unknown policy {name!r}; expected one of: {', '.join([*BASELINES, 'oracle'])}") from None
+        raise ValueError(f"unknown policy {name!r}; expected one of: {', '.join([*BASELINES, 'oracle', 'extract'])}") from None
