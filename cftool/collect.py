@@ -162,7 +162,7 @@ def collect(
     every case the episodes already listed stay intact.
     """
     from cftool import __version__
-    from cftool.agents.base import make_policy
+    from cftool.agents.base import POLICY_NAMES, make_policy
     from cftool.evaluation import run_episodes, training_seeds
 
     parse_dataset_id(dataset_id)  # DatasetIdError: a usage error
@@ -223,7 +223,15 @@ def collect(
     already = writer.total_episodes if writer else 0
     todo = [s for s in all_seeds if s not in present]
     try:
-        policy_obj = make_policy(policy, spec, seed=_session_seed(seed, already))
+        if policy in POLICY_NAMES:
+            policy_obj = make_policy(policy, spec, seed=_session_seed(seed, already))
+        else:  # a trained agent: a checkpoint file or folder, or an MLflow run id or name
+            from cftool.evaluate import EvaluateError, load_agent
+
+            try:
+                policy_obj = load_agent(policy, spec)
+            except EvaluateError as exc:
+                raise ValueError(f"--policy {policy}: not a baseline ({', '.join(POLICY_NAMES)}); as a trained agent: {exc}") from None
     except (ValueError, KeyError, FileNotFoundError) as exc:
         if writer:
             writer.abort()

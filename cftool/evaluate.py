@@ -277,6 +277,43 @@ def _run_target(run, step: int | None, filter_name: str | None) -> Target:
     return target
 
 
+def load_agent(ref: str, spec: FilterSpec, tracking_uri: str | None = None):
+    """A trained agent as a :class:`cftool.agents.base.Policy`, for playing it on ``spec`` (``cftool
+    collect --policy``): ``ref`` is a checkpoint file or folder, else a run id or name. Raises
+    :class:`EvaluateError` (one line) when it cannot be loaded or does not fit ``spec``'s spaces."""
+    if Path(ref).exists():
+        # the spec stored with the checkpoint's run (to check the spaces), else the built-in filter's
+        snapshot = _has_spec_snapshot(Path(ref))
+        target = _checkpoint_target(Path(ref), None if snapshot else spec.name, None, tracking_uri)
+    else:
+        from cftool import tracking
+
+        try:
+            tracked = tracking.find_run(ref, spec.name, tracking_uri)
+        except tracking.RunNotFound as exc:
+            raise EvaluateError(f"{exc} (and no file {ref!r})") from None
+        except tracking.TrackingError as exc:
+            raise EvaluateError(str(exc), usage=False) from None
+        target = _run_target(tracked, None, None)
+    if (target.spec.obs_dim, target.spec.n_screws) != (spec.obs_dim, spec.n_screws):
+        raise EvaluateError(
+            f"{ref}: the agent was trained on filter {target.spec.name} (observation {target.spec.obs_dim}, {target.spec.n_screws} screws), "
+            f"which does not fit {spec.name} (observation {spec.obs_dim}, {spec.n_screws} screws)"
+        )
+    target.spec = spec
+    _check_dims(target)
+    return target.policy
+
+
+def _has_spec_snapshot(path: Path) -> bool:
+    """Whether a checkpoint sits in a run's artifact folder with one spec snapshot."""
+    folder = path if path.is_dir() else path.parent
+    if folder.parent.name != "checkpoints":
+        return False
+    spec_dir = folder.parent.parent / "spec"
+    return spec_dir.is_dir() and len(list(spec_dir.glob("*.yaml"))) == 1
+
+
 def detect_checkpoint(path: Path) -> tuple[str, Path]:
     """(``"sac"`` or ``"dreamer"``, the model file) of a checkpoint file or folder; raises
     :class:`EvaluateError` when ``path`` is neither."""

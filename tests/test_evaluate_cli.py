@@ -208,6 +208,33 @@ def test_evaluate_run_loads_the_checkpoint_and_links_the_training_run(seeds_run,
     assert evaluate_json("--checkpoint", str(folder / "model.zip"), "--filter", "6p2z", "--n", "10", uri=uri)["mean_return"] == payload["mean_return"]
 
 
+def test_collect_plays_a_trained_agent_from_a_run_or_a_checkpoint(seeds_run, uri, tmp_path, monkeypatch):
+    """``collect --policy <run or checkpoint>``: the stored actions are the agent's own (deterministic SAC)."""
+    from cftool import tracking
+    from cftool.agents.sac import load_sac_policy
+    from cftool.data import open_dataset
+
+    monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
+    training = tracking.find_run("sac-seed0", "6p2z", uri)
+    folder = training.local_artifact_dir / "checkpoints/step-000000100"
+    model = load_sac_policy(folder)
+    for ref, name in ((training.run_id, "by-run-v0"), (str(folder), "by-folder-v0")):
+        result = runner.invoke(app, ["collect", "--filter", "6p2z", "--policy", ref, "--episodes", "3", "--num-envs", "3",
+                                     "--dataset-id", f"cftool/{name}", "--root", str(tmp_path)])  # fmt: skip
+        assert result.exit_code == 0, result.output
+        episodes = list(open_dataset(f"cftool/{name}", tmp_path).episodes())
+        assert len(episodes) == 3
+        first = episodes[0]
+        expected, _ = model.predict(first.observations[:-1], deterministic=True)
+        np.testing.assert_allclose(first.actions, np.clip(expected, -1, 1), atol=1e-6)
+    bad = runner.invoke(app, ["collect", "--filter", "8p4z", "--policy", training.run_id, "--episodes", "1",
+                              "--dataset-id", "cftool/bad-v0", "--root", str(tmp_path)])  # fmt: skip
+    assert bad.exit_code == 2 and "does not fit 8p4z" in bad.output and "Traceback" not in bad.output, bad.output
+    unknown = runner.invoke(app, ["collect", "--filter", "6p2z", "--policy", "no-such-agent", "--episodes", "1",
+                                  "--dataset-id", "cftool/bad-v0", "--root", str(tmp_path)])  # fmt: skip
+    assert unknown.exit_code == 2 and "not a baseline" in unknown.output and len(unknown.stderr.strip().splitlines()) == 1, unknown.output
+
+
 def test_evaluate_a_dreamer_run_and_checkpoint(uri):
     from cftool.agents.dreamer.config import tiny_config
     from cftool.agents.dreamer.train import train_dreamer

@@ -78,6 +78,8 @@ class ReturnToTunedPolicy:
 
 
 BASELINES = {"random": RandomPolicy, "zero": ZeroPolicy, "tuned-angles": ReturnToTunedPolicy}
+#: Every policy name :func:`make_policy` knows.
+POLICY_NAMES = (*BASELINES, "oracle", "extract")
 
 
 def make_policy(name: str, spec: FilterSpec, seed: int = 0):
@@ -97,4 +99,4 @@ def make_policy(name: str, spec: FilterSpec, seed: int = 0):
     try:
         return BASELINES[name](spec, seed=seed)
     except KeyError:
-        raise ValueError(f"unknown policy {name!r}; expected one of: {', '.join([*BASELINES, 'oracle', 'extract'])}") from None
+        raise ValueError(f"unknown policy {name!r}; expected one of: {', '.join(POLICY_NAMES)}") from None
