@@ -19,10 +19,10 @@
 # Single-screw tolerances: the smallest offset of one screw alone (others tuned, nominal
 #   non-tunables, either direction) at which the spec fails, in unit actions (1 = 1080 deg) and
 #   degrees:
-#   R1 0.4272 (461 deg), R2 0.0830 (90 deg), R3 0.1060 (115 deg), R4 0.1009 (109 deg),
-#   R5 0.0967 (104 deg), R6 0.4475 (483 deg), K1-2 0.5808 (627 deg), K2-3 0.4084 (441 deg),
-#   K3-4 0.4723 (510 deg), K4-5 0.3754 (405 deg), K5-6 0.6524 (705 deg), K1-3 1.3874 (1498 deg),
-#   K4-6 1.7232 (1861 deg)
+#   R1 0.2158 (233 deg), R2 0.0416 (45 deg), R3 0.0532 (57 deg), R4 0.0503 (54 deg),
+#   R5 0.0482 (52 deg), R6 0.2262 (244 deg), K1-2 0.2945 (318 deg), K2-3 0.2021 (218 deg),
+#   K3-4 0.2333 (252 deg), K4-5 0.1859 (201 deg), K5-6 0.3279 (354 deg), K1-3 0.7162 (773 deg),
+#   K4-6 0.8957 (967 deg)
 # --- end of nominal design ---
 name: 6p2z
 description: Six-pole, two-zero cavity filter (two cascaded triplets), 890-910 MHz.
@@ -43,9 +43,18 @@ nominal:
   source_coupling: 1.1229
   load_coupling: 1.08741
   qu: 3000.0
+# Screw steps (the largest turn per unit action), calibrated on SAC (stable-baselines3 defaults,
+# seed 0, 1 env, 500 evaluation filters every 5k steps; `cftool train-sac --spec FILE --steps 100000
+# --eval-n 500`), detuning fixed at +-0.8 / +-15 %:
+#   0.30 / 6 %:  13 % at 15k, 100 % at 25k          (too easy: no sample complexity left to compare)
+#   0.35 / 7 %:  13 % at 15k, 99.8 % at 20k
+#   0.40 / 8 %:  1.4 % at 15k, 60 % at 20k
+#   0.60 / 12 %: 0 % up to 35k, 2 % at 40k, 57 % at 60k, 86 % at 65k, 98.6 % at 90k, 100 % at 95k and
+#                100k (3.4 steps a filter)   <- chosen: the paper's regime (SAC 99.93 % at 100k)
+#   0.80 / 16 %: 0 % up to 40k (return -126 at 40k, slowly rising)
 screws:
-  resonator_step: 0.3
-  coupling_step: 0.06
+  resonator_step: 0.6
+  coupling_step: 0.12
   tunable_ports: false
   crosstalk: {coupling_to_resonator: 0.1, resonator_to_coupling: 0.02}
   nonlinearity: 0.05
