@@ -588,9 +588,9 @@ def compare(
     spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
     spec_sha256 = None
     if not all_specs and spec_path.is_file():
-        from cftool.tracking import spec_hash
+        from cftool.tracking import spec_hashes
 
-        spec_sha256 = spec_hash(spec_path.read_text())
+        spec_sha256 = spec_hashes(spec_path.read_text())
     try:
         target_values = cmp.parse_targets(targets)
     except cmp.CompareError as exc:

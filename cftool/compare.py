@@ -591,10 +591,11 @@ def _float_or_nan(value: Any) -> float:
         return float("nan")
 
 
-def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: str | None = None) -> CompareData:
+def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: str | set[str] | None = None) -> CompareData:
     """Read the filter's training and evaluation runs from the store (see the module docstring).
 
-    ``spec_sha256``: keep only runs of that version of the spec file (their ``spec_sha256`` tag;
+    ``spec_sha256``: keep only runs of that version of the spec (their ``spec_sha256`` tag is this
+    value or one of this set, see :func:`cftool.tracking.spec_hashes`;
     an evaluation run without the tag follows its training run): a recalibrated spec is another
     task, and its runs must not pool with the old ones. None keeps every run."""
     import pandas as pd
@@ -604,13 +605,14 @@ def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: s
     uri = tracking.resolve_tracking_uri(tracking_uri)
     raw = tracking.list_runs(filter_name, uri)
     train_rows, eval_rows = [], []
+    wanted = {spec_sha256} if isinstance(spec_sha256, str) else spec_sha256
     other_spec = {"training": 0, "evaluation": 0}
     kept_training: set[str] = set()
     for run in raw:
         tags = run.data.tags
         kind = tracking.run_kind(tags)
-        if spec_sha256 is not None and kind == tracking.RUN_KIND_TRAINING:
-            if tags.get(tracking.SPEC_HASH_TAG) != spec_sha256:
+        if wanted is not None and kind == tracking.RUN_KIND_TRAINING:
+            if tags.get(tracking.SPEC_HASH_TAG) not in wanted:
                 other_spec["training"] += 1
                 continue
             kept_training.add(run.info.run_id)
@@ -620,11 +622,11 @@ def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: s
             train_rows.append({**base, "status": run.info.status, "eval_n": _float_or_nan(run.data.params.get("eval_n"))})
         elif kind == tracking.RUN_KIND_EVALUATION and run.info.status == "FINISHED":
             eval_rows.append((base, tags.get(tracking.TRAINING_RUN_TAG, ""), run))
-    if spec_sha256 is not None:
+    if wanted is not None:
         kept_eval = []
         for base, training_run_id, run in eval_rows:
             tag = run.data.tags.get(tracking.SPEC_HASH_TAG)
-            same = tag == spec_sha256 if tag is not None else training_run_id in kept_training
+            same = tag in wanted if tag is not None else training_run_id in kept_training
             if same:
                 kept_eval.append((base, training_run_id, run))
             else:

@@ -65,16 +65,35 @@ RUN_KINDS = (RUN_KIND_TRAINING, RUN_KIND_EVALUATION, RUN_KIND_PARENT, RUN_KIND_C
 TRAINING_RUN_TAG = "training_run_id"
 
 
-#: The SHA-256 of the spec file text a run trained (or was evaluated) on: runs of different versions
-#: of one filter's spec share the experiment, and ``cftool compare`` keeps them apart by it.
+#: The SHA-256 of the spec a run trained (or was evaluated) on: runs of different versions of one
+#: filter's spec share the experiment, and ``cftool compare`` keeps them apart by it.
 SPEC_HASH_TAG = "spec_sha256"
 
 
 def spec_hash(text: str) -> str:
-    """The :data:`SPEC_HASH_TAG` value of a spec file's text."""
+    """The :data:`SPEC_HASH_TAG` value of a spec file: the SHA-256 of its parsed content (canonical
+    JSON), so editing a comment does not make it another spec. Text that does not parse as a YAML
+    mapping is hashed as it is."""
+    import hashlib
+    import json
+
+    import yaml
+
+    try:
+        content = yaml.safe_load(text)
+    except yaml.YAMLError:
+        content = None
+    if isinstance(content, dict):
+        text = json.dumps(content, sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def spec_hashes(text: str) -> set[str]:
+    """Every :data:`SPEC_HASH_TAG` value a run of this spec file may carry: the content hash, and
+    the hash of the file's exact text that runs logged before cftool hashed the content."""
     import hashlib
 
-    return hashlib.sha256(text.encode()).hexdigest()
+    return {spec_hash(text), hashlib.sha256(text.encode()).hexdigest()}
 
 
 def run_kind(tags: Mapping[str, str]) -> str:

@@ -290,6 +290,13 @@ def test_runs_of_other_spec_versions_are_left_out_unless_asked_for(in_store, tmp
     # the CLI selects the packaged spec's runs by default and all of them with --all-specs
     default = runner.invoke(app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "a"), "--no-log"])
     assert default.exit_code == 0 and "ppo" not in default.stdout and "other versions" in default.stderr, default.output
+    # a comment edit is the same spec; a run logged with the hash of the file's text still matches
+    text = (SPEC_DIR / f"{FILTER}.yaml").read_text()
+    assert tracking.spec_hash("# a new comment\n" + text) == SPEC_SHA
+    assert tracking.spec_hash(text.replace("horizon: 100", "horizon: 50")) != SPEC_SHA
+    import hashlib
+
+    assert hashlib.sha256(text.encode()).hexdigest() in tracking.spec_hashes(text)
     everything = runner.invoke(app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "b"), "--no-log", "--all-specs"])
     assert everything.exit_code == 0 and "ppo" in everything.stdout, everything.output
 
