@@ -231,7 +231,7 @@ def collect(
             try:
                 policy_obj = load_agent(policy, spec)
             except EvaluateError as exc:
-                raise ValueError(f"--policy {policy}: not a baseline ({', '.join(POLICY_NAMES)}); as a trained agent: {exc}") from None
+                raise ValueError(f"unknown policy {policy!r}: not a baseline ({', '.join(POLICY_NAMES)}), nor a trained agent: {exc}") from None
     except (ValueError, KeyError, FileNotFoundError) as exc:
         if writer:
             writer.abort()

@@ -288,8 +288,11 @@ def load_agent(ref: str, spec: FilterSpec, tracking_uri: str | None = None):
     else:
         from cftool import tracking
 
+        uri = tracking.resolve_tracking_uri(tracking_uri)
+        if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():  # do not create a store to look in it
+            raise EvaluateError(f"no file {ref!r} and no tracking store {uri} to find a run {ref!r} in")
         try:
-            tracked = tracking.find_run(ref, spec.name, tracking_uri)
+            tracked = tracking.find_run(ref, spec.name, uri)
         except tracking.RunNotFound as exc:
             raise EvaluateError(f"{exc} (and no file {ref!r})") from None
         except tracking.TrackingError as exc:

@@ -96,7 +96,9 @@ def test_default_root_is_minaris(tmp_path, monkeypatch):
         assert ds.cftool["spec"]["name"] == "6p2z"
 
 
-def test_errors_are_one_line_and_keep_the_data(tmp_path):
+def test_errors_are_one_line_and_keep_the_data(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
     args = ["--filter", "6p2z", "--policy", "zero", "--episodes", "2", "--root", str(tmp_path)]
     assert collect(*args, "--dataset-id", "cftool/keep-v0").exit_code == 0
     path = data_path(tmp_path, "cftool/keep-v0")
@@ -111,6 +113,7 @@ def test_errors_are_one_line_and_keep_the_data(tmp_path):
 
     policy = collect(*args[:2], "--policy", "nonsense", *args[4:], "--dataset-id", "cftool/other-v0")
     assert policy.exit_code == 2 and "unknown policy" in policy.output
+    assert not (tmp_path / "mlflow.db").exists()  # looking for a run named "nonsense" creates no store
     assert not (tmp_path / "cftool" / "other-v0" / "data" / "metadata.json").exists()
 
     other_policy = collect(*args[:2], "--policy", "random", *args[4:], "--dataset-id", "cftool/keep-v0", "--resume")

@@ -232,7 +232,7 @@ def test_collect_plays_a_trained_agent_from_a_run_or_a_checkpoint(seeds_run, uri
     assert bad.exit_code == 2 and "does not fit 8p4z" in bad.output and "Traceback" not in bad.output, bad.output
     unknown = runner.invoke(app, ["collect", "--filter", "6p2z", "--policy", "no-such-agent", "--episodes", "1",
                                   "--dataset-id", "cftool/bad-v0", "--root", str(tmp_path)])  # fmt: skip
-    assert unknown.exit_code == 2 and "not a baseline" in unknown.output and len(unknown.stderr.strip().splitlines()) == 1, unknown.output
+    assert unknown.exit_code == 2 and "unknown policy" in unknown.output and len(unknown.stderr.strip().splitlines()) == 1, unknown.output
 
 
 def test_evaluate_a_dreamer_run_and_checkpoint(uri):
