@@ -3,9 +3,12 @@
 Per filter: success rate of the zero action, of a random policy, of returning the screws to their
 tuned angles θ*, and of the optimising oracle (knows the true parameters, non-tunables included,
 and solves for a screw setting that meets every mask); the mean initial reward; env steps/s of one
-``CavityFilterEnv`` against the batched core with 256 sub-envs, measured in the same run.
+``CavityFilterEnv`` against the batched core with 256 sub-envs, measured in the same run: the two
+alternate for ``--speed-rounds`` rounds and the best round of each counts (the one least disturbed
+by other jobs on a shared machine; the median is printed too).
 
     python benchmarks/env_calibration.py [--filters 6p2z,8p4z] [--n 1000] [--n-oracle 200]
+    python benchmarks/env_calibration.py --speed-only [--speed-rounds 3] [--seconds 3]
 
 The last lines are ``<filter> oracle_success=<f> random_success=<f> zero_success=<f> batched_speedup=<f>``.
 """
@@ -13,6 +16,7 @@ The last lines are ``<filter> oracle_success=<f> random_success=<f> zero_success
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -55,6 +59,20 @@ def steps_per_second(spec, batched: int, seconds: float = 3.0) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def speed(spec, rounds: int = 3, seconds: float = 3.0, batched: int = 256) -> dict[str, float]:
+    """Single-env and batched steps/s, alternating for ``rounds`` rounds: best and median of each."""
+    single, batch = [], []
+    for _ in range(rounds):
+        single.append(steps_per_second(spec, 0, seconds))
+        batch.append(steps_per_second(spec, batched, seconds))
+    return {
+        "single": max(single),
+        "batched": max(batch),
+        "single_median": float(np.median(single)),
+        "batched_median": float(np.median(batch)),
+    }
+
+
 def mean_initial_reward(spec, n: int) -> float:
     core = TuningCore(spec, num_envs=n)
     for i, s in enumerate(evaluation_seeds(0, n)):
@@ -69,9 +87,32 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=1000, help="episodes for the zero, random and θ* policies")
     parser.add_argument("--n-oracle", type=int, default=200, help="instances for the oracle")
     parser.add_argument("--seconds", type=float, default=3.0, help="timing window per speed measurement")
+    parser.add_argument("--speed-rounds", type=int, default=3, help="alternating single/batched speed rounds (best counts)")
+    parser.add_argument("--speed-only", action="store_true", help="only the steps/s comparison (no policies)")
     args = parser.parse_args()
     console = Console()
     lines = []
+    if args.speed_only:
+        load = os.getloadavg()[0]
+        table = Table(title=f"env steps/s, random actions (best of {args.speed_rounds} alternating rounds of {args.seconds:g} s; load {load:.1f})")
+        for col in ("filter", "single env", "batched (256)", "speedup", "median single", "median batched", "median speedup"):
+            table.add_column(col, justify="right")
+        for name in args.filters.split(","):
+            sp = speed(resolve_spec(name), args.speed_rounds, args.seconds)
+            table.add_row(
+                name,
+                f"{sp['single']:,.0f}",
+                f"{sp['batched']:,.0f}",
+                f"{sp['batched'] / sp['single']:.1f}×",
+                f"{sp['single_median']:,.0f}",
+                f"{sp['batched_median']:,.0f}",
+                f"{sp['batched_median'] / sp['single_median']:.1f}×",
+            )
+            lines.append(f"{name} batched_speedup={sp['batched'] / sp['single']:.2f}")
+        console.print(table)
+        for line in lines:
+            print(line)
+        return
     for name in args.filters.split(","):
         spec = resolve_spec(name)
         table = Table(title=f"{name}: calibration (evaluation seeds 0..)")
@@ -94,11 +135,12 @@ def main() -> None:
             if policy == "oracle":
                 table.caption = "oracle failures per mask: " + ", ".join(f"{k}: {v}" for k, v in res.failures_per_mask.items())
         console.print(table)
-        single = steps_per_second(spec, 0, args.seconds)
-        batched = steps_per_second(spec, 256, args.seconds)
+        sp = speed(spec, args.speed_rounds, args.seconds)
+        single, batched = sp["single"], sp["batched"]
         console.print(
             f"{name}: mean initial reward {mean_initial_reward(spec, 1000):.2f}; env steps/s single {single:,.0f}, "
-            f"batched (256 sub-envs) {batched:,.0f}, speedup {batched / single:.1f}×"
+            f"batched (256 sub-envs) {batched:,.0f}, speedup {batched / single:.1f}× "
+            f"(best of {args.speed_rounds} alternating rounds; medians {sp['single_median']:,.0f} and {sp['batched_median']:,.0f})"
         )
         lines.append(
             f"{name} oracle_success={rates['oracle']:.4f} random_success={rates['random']:.4f} "

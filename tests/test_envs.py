@@ -150,3 +150,72 @@ def test_sac_smoke_on_sb3_vec_env():
     assert model.num_timesteps >= 300
     actions, _ = model.predict(env.reset(), deterministic=True)
     assert actions.shape == (2, 13)
+
+
+def _cores(name, k, seed):
+    from cftool.envs.core import TuningCore
+
+    spec = resolve_spec(name)
+    batched = TuningCore(spec, num_envs=k)
+    singles = [TuningCore(spec, num_envs=1) for _ in range(k)]
+    for i in range(k):
+        batched.seed(i, seed + i)
+        singles[i].seed(0, seed + i)
+    return spec, batched, singles
+
+
+def test_batched_core_equals_single_cores():
+    """The counter-based randoms: a batched core and K single cores draw the same instances, jitter
+    and noise (resets included), so they agree to the simulator's rounding."""
+    spec, batched, singles = _cores("8p4z", 5, 21)
+    obs, _ = batched.reset()
+    np.testing.assert_allclose(obs, np.concatenate([c.reset()[0] for c in singles]), rtol=0, atol=1e-6)
+    np.testing.assert_array_equal(batched.offsets, np.concatenate([c.offsets for c in singles]))
+    rng = np.random.default_rng(1)
+    for t in range(110):  # past the horizon: every sub-env resets once
+        a = rng.uniform(-0.3, 0.3, (5, spec.n_screws))
+        result = batched.step(a)
+        parts = [c.step(a[i : i + 1]) for i, c in enumerate(singles)]
+        np.testing.assert_allclose(result.obs, np.concatenate([p.obs for p in parts]), rtol=0, atol=1e-6)
+        np.testing.assert_allclose(result.reward, np.concatenate([p.reward for p in parts]), rtol=1e-9, atol=1e-9)
+        np.testing.assert_array_equal(batched.non_tunables.qu, np.concatenate([c.non_tunables.qu for c in singles]))
+        done = np.flatnonzero(result.terminated | result.truncated)
+        np.testing.assert_array_equal(done, [i for i, p in enumerate(parts) if p.terminated[0] or p.truncated[0]])
+        if done.size:
+            new_obs, _ = batched.reset(done)
+            np.testing.assert_allclose(new_obs, np.concatenate([singles[i].reset()[0] for i in done]), rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["6p2z", "8p4z"])
+def test_measured_response_is_what_the_agent_sees(name):
+    """``StepResult.measured`` (computed on access) gives the observation and the mask report."""
+    from cftool.sim.masks import MaskEvaluator
+
+    spec, core, _ = _cores(name, 40, 3)
+    core.reset()
+    result = core.step(np.random.default_rng(0).uniform(-1, 1, (40, spec.n_screws)))
+    m = result.measured
+    parts = [m.s11.real, m.s11.imag, m.s12.real, m.s12.imag, m.s21.real, m.s21.imag, m.s22.real, m.s22.imag]
+    expected_obs = np.clip(np.stack(parts, axis=-1).reshape(40, -1), -1.0, 1.0).astype(np.float32)
+    np.testing.assert_array_equal(result.obs, expected_obs)
+    report = MaskEvaluator(spec).evaluate(m)
+    np.testing.assert_allclose(result.report.worst_db, report.worst_db, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(result.report.violation_db, report.violation_db, rtol=0, atol=1e-9)
+    np.testing.assert_array_equal(result.report.passed, report.passed)
+    # The noise is the spec's: complex Gaussian with the configured standard deviation per part.
+    noise = (m.s21 - core.clean_response().s21).ravel()
+    assert np.std(noise.real) == pytest.approx(spec.noise.measurement, rel=0.05)
+    assert core.last_measured is not None and np.array_equal(core.last_measured.s11, m.s11)
+
+
+def test_direct_solve_fallback_draws_the_same_noise(monkeypatch):
+    """Instances redone by the direct solve get the same noise, observation and masks (to rounding)."""
+    import cftool.envs.core as core_module
+
+    spec, core, _ = _cores("6p2z", 9, 5)
+    fast_obs, fast_report = core.reset()
+    monkeypatch.setattr(core_module, "EIG_CONDITION_LIMIT", 0.5)  # every instance takes the fallback
+    core2 = _cores("6p2z", 9, 5)[1]
+    slow_obs, slow_report = core2.reset()
+    np.testing.assert_allclose(slow_obs, fast_obs, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(slow_report.violation_db, fast_report.violation_db, rtol=0, atol=1e-8)

@@ -341,3 +341,49 @@ def test_parallel_kernel_leaves_torch_threads_alone():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+# --- the compiled kernels: batch independence and the counter-based normals -----------------------------
+
+
+def test_fast_path_lanes_and_single_instances_agree():
+    """Full groups of LANES instances take the SIMD kernel, the rest the one-at-a-time kernel: the
+    same result to rounding, for an instance alone, in a full batch, or at any offset of a partial one."""
+    from cftool.sim._kernels import LANES
+
+    M, m_s, m_l, qu = random_filters(np.random.default_rng(12), 3 * LANES + 5, 8)
+    full = s_parameters(M, m_s, m_l, qu, F0, BW, FREQ).stacked()
+    alone = np.concatenate([s_parameters(M[i], m_s[i], m_l[i], qu[i], F0, BW, FREQ).stacked() for i in range(len(M))])
+    np.testing.assert_allclose(alone, full, rtol=0, atol=1e-11)
+    np.testing.assert_array_equal(s_parameters(M[:LANES], m_s[:LANES], m_l[:LANES], qu[:LANES], F0, BW, FREQ).stacked(), full[:LANES])
+    shifted = s_parameters(M[3:20], m_s[3:20], m_l[3:20], qu[3:20], F0, BW, FREQ).stacked()
+    np.testing.assert_allclose(shifted, full[3:20], rtol=0, atol=1e-11)
+    direct = s_parameters_direct(M, m_s, m_l, qu, F0, BW, FREQ).stacked()
+    np.testing.assert_allclose(full, direct, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(alone, direct, rtol=0, atol=1e-9)
+
+
+def test_counter_based_normals():
+    """Reproducible per (key, counter, stream), different across them, and standard normal."""
+    from scipy import stats
+
+    from cftool.sim._kernels import normals_batch
+
+    def draw(keys, counters, stream, count):
+        out = np.empty((len(keys), count))
+        normals_batch(np.asarray(keys, dtype=np.uint64), np.asarray(counters, dtype=np.int64), stream, out)
+        return out
+
+    a = draw([7, 7, 8], [3, 4, 3], 0, 1001)
+    np.testing.assert_array_equal(a, draw([7, 7, 8], [3, 4, 3], 0, 1001))
+    np.testing.assert_array_equal(a[:, :10], draw([7, 7, 8], [3, 4, 3], 0, 10))  # a prefix of the same stream
+    assert not np.array_equal(a[0], a[1]) and not np.array_equal(a[0], a[2])
+    assert not np.array_equal(a[0], draw([7], [3], 1, 1001)[0])
+    assert abs(np.corrcoef(a)[np.triu_indices(3, 1)]).max() < 0.15
+    x = draw(np.arange(400) * 7919, np.zeros(400), 0, 5000).ravel()  # 2e6 normals
+    n = x.size
+    assert abs(x.mean()) < 5 / np.sqrt(n) and abs(x.var() - 1) < 5 * np.sqrt(2 / n)
+    assert stats.kstest(x, "norm").pvalue > 1e-4
+    for threshold in (1.0, 2.0, 3.0, 3.6541528853610088):  # the ziggurat's tail starts at 3.654
+        p = 2 * stats.norm.sf(threshold)
+        assert abs((np.abs(x) > threshold).sum() - n * p) < 5 * np.sqrt(n * p)

@@ -1,9 +1,16 @@
 """The batched tuning MDP that every environment class wraps.
 
-:class:`TuningCore` holds K filter instances and steps them all with one simulator call. Each
-sub-environment owns its random generator and draws its randoms in a fixed order (instance at
-reset; per step the non-tunables' jitter, then the measurement noise), so K single environments
-seeded ``s, s+1, …`` and one batched environment seeded ``s`` produce the same transitions.
+:class:`TuningCore` holds K filter instances and steps them all with one call into a compiled kernel
+(simulation, measurement noise, observation and mask evaluation fused per instance,
+:func:`cftool.sim._kernels.measure_batch`). Each sub-environment owns its random generator: at reset
+it draws the detuned instance and then a 64-bit episode key. Every later random number of the
+episode is a function of (key, step count, stream) only — the non-tunables' jitter of step t is
+stream 1 at counter t, the measurement noise after reset (t = 0) and after step t is stream 0 at
+counter t (:mod:`cftool.sim._kernels`: SplitMix64 from a hash of the three, ziggurat normals). So K
+single environments seeded ``s, s+1, …`` and one batched environment seeded ``s`` draw exactly the
+same instances, jitter and noise and produce the same transitions (the simulated responses agree to
+~1e-13: a batch is simulated eight instances at a time in SIMD lanes, a single filter alone), and
+the kernels draw the normals inside their parallel loop.
 
 Observation (float32 ``[8·F]``, F grid points): point-major, for each grid point
 ``[Re S11, Im S11, Re S12, Im S12, Re S21, Im S21, Re S22, Im S22]`` of the *measured* response
@@ -17,26 +24,56 @@ evaluation of the measured response, :mod:`cftool.sim.masks`); ``reward_scale`` 
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
+from cftool.sim import _kernels
+from cftool.sim.circuit import EIG_CONDITION_LIMIT, direct_from_prepared, lowpass_frequency, prepare
 from cftool.sim.filter import FilterModel, NonTunables
 from cftool.sim.masks import MaskEvaluator, MaskReport
 from cftool.sim.network import SParameters
 from cftool.spec import FilterSpec
 
 
+class _Measurement:
+    """The measured response of one ``_measure`` call, computed when first asked for.
+
+    The kernels do not store it while stepping (it would cost ~1 µs per sub-env and step for a
+    result no agent sees); the prepared matrices and the random-stream positions are kept instead,
+    and the counter-based noise makes the recomputation exact.
+    """
+
+    def __init__(self, core: "TuningCore", prepared: tuple, keys: np.ndarray, counters: np.ndarray):
+        self._args = (core, prepared, keys, counters)
+        self._value: SParameters | None = None
+
+    def get(self) -> SParameters:
+        if self._value is None:
+            core, prepared, keys, counters = self._args
+            self._value = core._run(prepared, keys, counters, keep_measured=True)[3]
+            self._args = None
+        return self._value
+
+
 @dataclass
 class StepResult:
-    """One batched transition; arrays have a leading ``[K]`` axis."""
+    """One batched transition; arrays have a leading ``[K]`` axis.
+
+    ``measured`` (the noisy response the observation and the masks come from, :class:`SParameters`
+    ``[K, F]``) is computed on first access, exactly as the step drew it.
+    """
 
     obs: np.ndarray  # [K, obs_dim] float32
     reward: np.ndarray  # [K] float64
     terminated: np.ndarray  # [K] bool
     truncated: np.ndarray  # [K] bool
     report: MaskReport
-    measured: SParameters
+    _measurement: _Measurement = field(repr=False)
+
+    @property
+    def measured(self) -> SParameters:
+        return self._measurement.get()
 
 
 class TuningCore:
@@ -57,77 +94,94 @@ class TuningCore:
         self.offsets = np.zeros((num_envs, self.n_screws))
         self.non_tunables = self.model.nominal_non_tunables(num_envs)
         self.steps = np.zeros(num_envs, dtype=np.int64)
+        self.keys = np.zeros(num_envs, dtype=np.uint64)  # per-episode key of the counter-based randoms
+        self._lam = lowpass_frequency(self.model.freq_hz, spec.f0_hz, spec.bw_hz)
         self.last_report: MaskReport | None = None
-        self.last_measured: SParameters | None = None
+        self._last_measurement: _Measurement | None = None
 
     # --- randomness ----------------------------------------------------------------------------
     def seed(self, index: int, seed: int | None) -> None:
         self.rngs[index] = np.random.default_rng(seed)
 
     def _draw_instances(self, indices: np.ndarray) -> None:
+        """New instances for ``indices``, each from its own generator, followed by its episode key."""
         parts, offsets = [], []
         for i in indices:
-            d, nt = self.model.sample(self.rngs[i], 1)
+            rng = self.rngs[i]
+            d, nt = self.model.sample(rng, 1)
             offsets.append(d[0])
             parts.append(nt)
+            self.keys[i] = rng.integers(0, 2**64, dtype=np.uint64)
         if len(parts):
             self.offsets[indices] = np.asarray(offsets)
             nt_new = NonTunables.concatenate(parts)
-            for field in ("qu", "port_scale", "parasitic", "drift_mhz"):
-                getattr(self.non_tunables, field)[indices] = getattr(nt_new, field)
-
-    def _draw_normals(self, indices: np.ndarray, count: int) -> np.ndarray:
-        """``count`` standard normals per listed sub-env, each from its own generator, ``[len, count]``."""
-        z = np.empty((len(indices), count))
-        for row, i in enumerate(indices):
-            self.rngs[i].standard_normal(out=z[row])
-        return z
-
-    def _noise_from_normals(self, z: np.ndarray) -> np.ndarray:
-        """Complex measurement noise ``[k, 4, F]`` from ``[k, 8·F]`` standard normals (real parts first)."""
-        z = z.reshape(-1, 2, 4, self.n_freq)
-        return self.spec.noise.measurement * (z[:, 0] + 1j * z[:, 1])
-
-    def _measurement_noise(self, indices: np.ndarray) -> np.ndarray:
-        return self._noise_from_normals(self._draw_normals(indices, 8 * self.n_freq))
+            for name in ("qu", "port_scale", "parasitic", "drift_mhz"):
+                getattr(self.non_tunables, name)[indices] = getattr(nt_new, name)
 
     # --- the MDP ---------------------------------------------------------------------------------
-    def _measure(self, indices: np.ndarray, noise: np.ndarray) -> tuple[np.ndarray, MaskReport, SParameters]:
-        nt = self.non_tunables[indices]
-        clean = self.model.response(self.offsets[indices], nt)
-        s = np.stack([clean.s11, clean.s12, clean.s21, clean.s22]) + noise.transpose(1, 0, 2)  # [4, k, F]
-        measured = SParameters(clean.freq_hz, s[0], s[1], s[2], s[3])
-        obs = np.empty((len(indices), self.n_freq, 4, 2), dtype=np.float32)
-        obs[..., 0] = s.real.transpose(1, 2, 0)
-        obs[..., 1] = s.imag.transpose(1, 2, 0)
-        np.clip(obs, -1.0, 1.0, out=obs)
-        return obs.reshape(len(indices), self.obs_dim), self.masks.evaluate(measured), measured
+    def _measure(self, indices: np.ndarray | None) -> tuple[np.ndarray, MaskReport, _Measurement]:
+        """Simulate, add the measurement noise, pack the observations and evaluate the masks of
+        ``indices`` (all sub-envs when None), at their current step counts."""
+        if indices is None:
+            offsets, nt, keys, counters = self.offsets, self.non_tunables, self.keys.copy(), self.steps.copy()
+        else:
+            offsets, nt, keys, counters = self.offsets[indices], self.non_tunables[indices], self.keys[indices], self.steps[indices]
+        spec = self.spec
+        M, m_s, m_l, qu = self.model.assemble(self.model.parameters(offsets), nt)
+        prepared = prepare(M, m_s, m_l, qu, spec.f0_hz, spec.bw_hz)
+        obs, worst, violation, _ = self._run(prepared, keys, counters, keep_measured=False)
+        return obs, self.masks.report(worst, violation), _Measurement(self, prepared, keys, counters)
+
+    def _run(self, prepared: tuple, keys: np.ndarray, counters: np.ndarray, keep_measured: bool):
+        """(obs, worst, violation, measured response or None) of prepared instances (B, m_S, m_L)."""
+        B, m_s, m_l = prepared
+        k = B.shape[0]
+        obs = np.empty((k, self.obs_dim), dtype=np.float32)
+        measured = np.empty((k if keep_measured else 0, self.obs_dim))  # the observation's layout, float64
+        worst = np.empty((k, self.masks.n_masks))
+        violation = np.empty((k, self.masks.n_masks))
+        condition = np.empty(k)
+        sigma = float(self.spec.noise.measurement)
+        tables = self.masks.tables
+        _kernels.measure_batch(B, m_s, m_l, self._lam, keys, counters, sigma, tables, obs, measured, worst, violation, condition)
+        bad = np.flatnonzero(~(condition <= EIG_CONDITION_LIMIT))
+        if bad.size:  # near-defective instances: the direct solve, then the same noise and masks
+            clean = direct_from_prepared(B[bad], m_s[bad], m_l[bad], self._lam)
+            _kernels.measure_rows(clean, bad, keys, counters, sigma, tables, obs, measured, worst, violation)
+        sparams = None
+        if keep_measured:
+            s = measured.view(complex).reshape(k, self.n_freq, 4)
+            sparams = SParameters(self.model.freq_hz, s[..., 0], s[..., 1], s[..., 2], s[..., 3])
+        return obs, worst, violation, sparams
 
     def reset(self, indices=None) -> tuple[np.ndarray, MaskReport]:
         """Draw new detuned instances for ``indices`` (all by default); returns their observations."""
-        indices = np.arange(self.num_envs) if indices is None else np.asarray(indices, dtype=int)
+        all_envs = indices is None
+        indices = np.arange(self.num_envs) if all_envs else np.asarray(indices, dtype=int)
         self._draw_instances(indices)
         self.steps[indices] = 0
-        obs, report, _ = self._measure(indices, self._measurement_noise(indices))
+        obs, report, _ = self._measure(None if all_envs else indices)
         return obs, report
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Turn every screw of every sub-env by ``actions`` ``[K, m]`` (unit actions, clipped to [−1, 1])."""
         actions = np.clip(np.asarray(actions, dtype=np.float64).reshape(self.num_envs, self.n_screws), -1.0, 1.0)
         self.offsets = self.model.clip_offsets(self.offsets + actions)
-        all_idx = np.arange(self.num_envs)
-        n_jitter = self.model.n_jitter_normals
-        z = self._draw_normals(all_idx, n_jitter + 8 * self.n_freq)  # per env: jitter, then measurement noise
-        normals = z[:, :n_jitter]
-        noise = self._noise_from_normals(z[:, n_jitter:])
-        self.non_tunables = self.model.jitter(self.non_tunables, normals)
         self.steps += 1
-        obs, report, measured = self._measure(all_idx, noise)
+        normals = np.empty((self.num_envs, self.model.n_jitter_normals))
+        _kernels.normals_batch(self.keys, self.steps, _kernels.JITTER_STREAM, normals)
+        self.non_tunables = self.model.jitter(self.non_tunables, normals)
+        obs, report, measured = self._measure(None)
         tuned = report.tuned
         reward = np.where(tuned, self.success_bonus, -self.reward_scale * report.total_violation_db)
         truncated = (self.steps >= self.horizon) & ~tuned
-        self.last_report, self.last_measured = report, measured
+        self.last_report, self._last_measurement = report, measured
         return StepResult(obs, reward, tuned.copy(), truncated, report, measured)
+
+    @property
+    def last_measured(self) -> SParameters | None:
+        """The measured response of the last step (computed on first access)."""
+        return None if self._last_measurement is None else self._last_measurement.get()
 
     def clean_response(self, indices=None) -> SParameters:
         """Noise-free response of the current instances (for rendering and baselines)."""

@@ -1,11 +1,32 @@
-"""Compiled (numba) kernel of the fast path: eigendecomposition and pole–residue sums per instance.
+"""Compiled (numba) kernels: the simulator's fast path and the environment's measurement.
 
-LAPACK's ``zgeev`` costs ~30 µs on an 8×8 matrix, almost all of it call overhead, and that bounded the
-numpy fast path. This kernel does the same mathematics inside one compiled loop over the batch
-(``prange`` over both cores): unitary Hessenberg reduction, shifted QR iterations to the complex Schur
-form ``H = Z·T·Zᴴ``, eigenvectors by back substitution on ``T``, then the residues of the four
-quadratic forms and their pole–residue sums over frequency. Instances whose QR iteration does not
-converge, or whose eigenvalues are ill-conditioned, are flagged for the direct solve.
+**Fast path** (:func:`pole_residue_batch`). LAPACK's ``zgeev`` costs ~30 µs on an 8×8 matrix, almost
+all of it call overhead; these kernels do the mathematics inside compiled loops over the batch
+(``prange`` over the cores), ``LANES`` instances at a time: every inner loop runs over the lanes in
+real arithmetic, so it compiles to SIMD instructions and one instance's chains of dependent
+operations overlap with the others'. Per instance: a Householder reduction to Hessenberg form
+``B = Q·H·Qᴴ`` (the reflectors are kept, Q is never formed); the eigenvalues by single-shift QR with
+Wilkinson shifts and deflation (eigenvalues only: no Schur vectors are accumulated); each eigenvector
+by inverse iteration on ``H`` (LU of the Hessenberg ``H − μ·I`` with adjacent-row pivoting, two
+solves) and ``v = Q·y``; the residues of the three quadratic forms; their pole–residue sums over
+frequency (vectorised over the grid). Instances whose QR iteration does not converge, whose
+eigenvalues are ill-conditioned or nearly degenerate, or whose sums are not finite are flagged for
+the caller's direct solve. A lane's arithmetic is the same whatever the other lanes hold, so a
+result does not depend on the batch it was computed in (bit for bit). ``error_model="numpy"``:
+divisions follow IEEE (inf/nan instead of an exception, which would keep the loops from
+vectorising); the flags and the callers' checks catch non-finite results.
+
+**Measurement** (:func:`measure_batch`, :func:`measure_rows`, :func:`normals_batch`). The environment
+adds complex Gaussian noise to every S-parameter, packs the float32 observation and evaluates the
+masks in the same per-instance pass as the fast path. Its random numbers are counter-based, so that
+every sub-environment's stream is reproducible from its own seed however many sub-environments are
+stepped together, and can be drawn inside the parallel loop: the normals of (key, counter, stream)
+come from the SplitMix64 sequence (Steele, Lea & Flood 2014) started at a hash of the three (``key``
+drawn per episode from the sub-environment's numpy Generator, ``counter`` its step count), each
+32-bit half of a word giving the first try of one normal of the 256-layer ziggurat (Marsaglia &
+Tsang 2000; numpy's ``standard_normal`` with ``dtype=float32`` uses the same method and table
+layout). A normal whose first try fails the fast test (~1 %) continues on a second SplitMix64
+sequence of the same (key, counter, stream).
 """
 
 from __future__ import annotations
@@ -19,71 +40,150 @@ import numpy as np
 # loaded machine). Its own work-queue layer leaves torch alone; a user's NUMBA_THREADING_LAYER wins.
 os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
 
-from numba import njit, prange  # noqa: E402
+from numba import get_num_threads, njit, prange, uint32, uint64  # noqa: E402
 
 _EPS = 2.220446049250313e-16
 #: Reassociation and fused multiply-adds, but IEEE inf/nan semantics kept (the caller checks them).
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+_OPTS = dict(cache=True, fastmath=_FASTMATH, error_model="numpy")
 
 
-@njit(cache=True, fastmath=_FASTMATH)
-def _schur_eig(A, V, mu):
+# --- small complex helpers (no library calls, no scaling branches: |values| are O(1) here) ----------
+@njit(inline="always", **_OPTS)
+def _abs1(z):
+    return abs(z.real) + abs(z.imag)
+
+
+@njit(inline="always", **_OPTS)
+def _abs2(z):
+    return z.real * z.real + z.imag * z.imag
+
+
+@njit(inline="always", **_OPTS)
+def _scale(z, s):
+    return complex(z.real * s, z.imag * s)
+
+
+@njit(inline="always", **_OPTS)
+def _cdiv(a, b):
+    inv = 1.0 / (b.real * b.real + b.imag * b.imag)
+    return complex((a.real * b.real + a.imag * b.imag) * inv, (a.imag * b.real - a.real * b.imag) * inv)
+
+
+@njit(inline="always", **_OPTS)
+def _csqrt(w):
+    """Principal square root of ``w`` in real arithmetic (measured faster than the library's)."""
+    r = np.sqrt(w.real * w.real + w.imag * w.imag)
+    re = np.sqrt(max(0.5 * (r + w.real), 0.0))
+    im = np.sqrt(max(0.5 * (r - w.real), 0.0))
+    return complex(re, im if w.imag >= 0.0 else -im)
+
+
+# --- pole–residue sums ------------------------------------------------------------------------------
+@njit(**_OPTS)
+def _pole_sums(mr, mi, res, lam, acc, pm):
+    """S-parameters from poles (``mr + j·mi``) and residues ``res`` ``[6, n]`` into ``pm`` (point-major
+    ``[8·F]``, the observation's order); returns False when a sum is not finite (a pole on the grid).
+
+    q(λ) = Σ_k r_k/(λ + μ_k) for the three forms, in real arithmetic (the f loop vectorises); then
+    S11 = 1 + 2j·q_ss, S12 = S21 = −2j·q_sl (B complex symmetric: reciprocal), S22 = 1 + 2j·q_ll.
+    """
+    n_freq = lam.shape[0]
+    for c in range(6):
+        for f in range(n_freq):
+            acc[c, f] = 0.0
+    for k in range(mr.shape[0]):
+        mk, nk = mr[k], mi[k]
+        r0r, r0i, r1r, r1i, r2r, r2i = res[0, k], res[1, k], res[2, k], res[3, k], res[4, k], res[5, k]
+        for f in range(n_freq):
+            zr = lam[f] + mk
+            scale = 1.0 / (zr * zr + nk * nk)
+            hr = zr * scale
+            hi = -nk * scale  # 1/(λ + μ_k) = hr + j·hi
+            acc[0, f] += r0r * hr - r0i * hi
+            acc[1, f] += r0r * hi + r0i * hr
+            acc[2, f] += r1r * hr - r1i * hi
+            acc[3, f] += r1r * hi + r1i * hr
+            acc[4, f] += r2r * hr - r2i * hi
+            acc[5, f] += r2r * hi + r2i * hr
+    total = 0.0
+    for f in range(n_freq):
+        q0r, q0i, q1r, q1i, q2r, q2i = acc[0, f], acc[1, f], acc[2, f], acc[3, f], acc[4, f], acc[5, f]
+        pm[8 * f] = 1.0 - 2.0 * q0i
+        pm[8 * f + 1] = 2.0 * q0r
+        pm[8 * f + 2] = 2.0 * q1i
+        pm[8 * f + 3] = -2.0 * q1r
+        pm[8 * f + 4] = 2.0 * q1i
+        pm[8 * f + 5] = -2.0 * q1r
+        pm[8 * f + 6] = 1.0 - 2.0 * q2i
+        pm[8 * f + 7] = 2.0 * q2r
+        total += q0r + q0i + q1r + q1i + q2r + q2i
+    return np.isfinite(total)
+
+
+# --- one instance at a time (batches smaller than LANES, and a batch's last instances) -----------
+@njit(**_OPTS)
+def _eig_one(A, H, Z, V, mu, y, lw):
     """Eigenvalues ``mu`` and unit eigenvectors (columns of ``V``) of the n×n complex ``A`` (overwritten).
 
-    Returns False when the QR iteration did not converge.
+    The same algorithm as :func:`_eig_lanes` for one matrix in complex arithmetic, with the QR
+    rotations restricted to the active block, and the inverse iterations of all eigenvalues run
+    together (innermost loops over the eigenvalues). ``H``, ``Z`` (n×n), ``y`` (n) and ``lw`` (see
+    :func:`_work_one`) are work arrays. Returns False when the QR iteration did not converge.
     """
     n = A.shape[0]
-    Z = np.zeros((n, n), dtype=np.complex128)
     for i in range(n):
-        Z[i, i] = 1.0
-    v = np.zeros(n, dtype=np.complex128)
-    # 1. Householder reduction to upper Hessenberg form, A = Z·H·Zᴴ.
+        for j in range(n):
+            Z[i, j] = 0.0
+    # 1. Householder reduction to upper Hessenberg form, A = Q·H·Qᴴ with Q = P₀·P₁·…·P_{n−3},
+    #    P_k = I − 2·v_k·v_kᴴ; v_k (unit, zero above row k+1) is kept in column k of Z.
     for k in range(n - 2):
-        norm = 0.0
-        for i in range(k + 1, n):
-            norm += A[i, k].real ** 2 + A[i, k].imag ** 2
-        norm = np.sqrt(norm)
-        if norm == 0.0:
-            continue
+        tail = 0.0
+        for i in range(k + 2, n):
+            tail += _abs2(A[i, k])
+        if tail == 0.0:
+            continue  # this column is already in Hessenberg form
         x0 = A[k + 1, k]
-        phase = x0 / abs(x0) if abs(x0) > 0.0 else 1.0 + 0.0j
-        alpha = -phase * norm
-        vnorm = 0.0
+        ax0 = np.sqrt(_abs2(x0))
+        norm = np.sqrt(tail + ax0 * ax0)
+        phase = _scale(x0, 1.0 / ax0) if ax0 > 0.0 else 1.0 + 0.0j
+        # v = x + phase·norm·e₁ (reflects x onto −phase·norm·e₁); ‖v‖² = 2·norm·(norm + |x₀|)
+        for i in range(k + 2, n):
+            y[i] = A[i, k]
+        y[k + 1] = x0 + _scale(phase, norm)
+        inv = 1.0 / np.sqrt(2.0 * norm * (norm + ax0))
         for i in range(k + 1, n):
-            v[i] = A[i, k]
-        v[k + 1] -= alpha
-        for i in range(k + 1, n):
-            vnorm += v[i].real ** 2 + v[i].imag ** 2
-        vnorm = np.sqrt(vnorm)
-        if vnorm == 0.0:
-            continue
-        for i in range(k + 1, n):
-            v[i] /= vnorm
-        for j in range(n):  # A ← (I − 2vvᴴ) A
+            y[i] = _scale(y[i], inv)
+            Z[i, k] = y[i]
+        for j in range(k + 1, n):  # A ← (I − 2vvᴴ) A (column k is set below; columns < k are zero there)
             s = 0.0j
             for i in range(k + 1, n):
-                s += np.conj(v[i]) * A[i, j]
+                s += np.conj(y[i]) * A[i, j]
+            s = _scale(s, 2.0)
             for i in range(k + 1, n):
-                A[i, j] -= 2.0 * v[i] * s
-        for i in range(n):  # A ← A (I − 2vvᴴ), Z ← Z (I − 2vvᴴ)
+                A[i, j] -= y[i] * s
+        for i in range(n):  # A ← A (I − 2vvᴴ)
             s = 0.0j
-            t = 0.0j
             for j in range(k + 1, n):
-                s += A[i, j] * v[j]
-                t += Z[i, j] * v[j]
+                s += A[i, j] * y[j]
+            s = _scale(s, 2.0)
             for j in range(k + 1, n):
-                A[i, j] -= 2.0 * s * np.conj(v[j])
-                Z[i, j] -= 2.0 * t * np.conj(v[j])
+                A[i, j] -= s * np.conj(y[j])
+        A[k + 1, k] = _scale(phase, -norm)
         for i in range(k + 2, n):
             A[i, k] = 0.0
-    # 2. Single-shift QR with Wilkinson shifts and deflation → upper triangular T (in A).
+    hnorm = 0.0
+    for i in range(n):
+        for j in range(n):
+            H[i, j] = A[i, j]
+            hnorm = max(hnorm, _abs1(A[i, j]))
+    # 2. Eigenvalues: single-shift QR with Wilkinson shifts, rotations restricted to the active block.
     hi = n - 1
     iterations = 0
     while hi > 0:
-        # Find the active block [lo, hi]: the first negligible subdiagonal entry above hi.
         lo = hi
-        while lo > 0:
-            if abs(A[lo, lo - 1]) <= _EPS * (abs(A[lo, lo]) + abs(A[lo - 1, lo - 1])):
+        while lo > 0:  # the first negligible subdiagonal entry above hi
+            if _abs1(A[lo, lo - 1]) <= _EPS * (_abs1(A[lo, lo]) + _abs1(A[lo - 1, lo - 1])):
                 A[lo, lo - 1] = 0.0
                 break
             lo -= 1
@@ -94,87 +194,207 @@ def _schur_eig(A, V, mu):
         iterations += 1
         if iterations > 60:
             return False
-        # Wilkinson shift: the eigenvalue of the trailing 2×2 closer to A[hi, hi].
         a, b, c, d = A[hi - 1, hi - 1], A[hi - 1, hi], A[hi, hi - 1], A[hi, hi]
         tr_half = 0.5 * (a + d)
-        disc = np.sqrt(0.25 * (a - d) ** 2 + b * c)
+        disc = _csqrt(0.25 * (a - d) * (a - d) + b * c)
         l1, l2 = tr_half + disc, tr_half - disc
-        shift = l1 if abs(l1 - d) < abs(l2 - d) else l2
+        shift = l1 if _abs2(l1 - d) < _abs2(l2 - d) else l2
         if iterations % 11 == 0:  # exceptional shift against rare cycling
-            shift = d + abs(c)
-        # One implicit QR step on the block via Givens rotations (bulge chase).
+            shift = d + _abs1(c)
         x = A[lo, lo] - shift
-        y = A[lo + 1, lo]
+        z = A[lo + 1, lo]
         for k in range(lo, hi):
-            r = np.sqrt(abs(x) ** 2 + abs(y) ** 2)
-            if r == 0.0:
-                cs, sn = 1.0 + 0.0j, 0.0j
+            # Rotation with a real cosine: Gᴴ·[x; z] = [r·x/|x|; 0].
+            ax2 = _abs2(x)
+            r2 = ax2 + _abs2(z)
+            if r2 == 0.0:
+                cs = 1.0
+                sn = 0.0j
+            elif ax2 == 0.0:
+                cs = 0.0
+                sn = _scale(z, 1.0 / np.sqrt(r2))
             else:
-                cs, sn = x / r, y / r
-            # rows k, k+1 ← Gᴴ rows, with G = [[cs, -conj(sn)], [sn, conj(cs)]]
-            for j in range(max(lo, k - 1), n):
+                ax = np.sqrt(ax2)
+                inv_r = 1.0 / np.sqrt(r2)
+                cs = ax * inv_r
+                sn = _scale(z * np.conj(x), inv_r / ax)
+            csn = np.conj(sn)
+            for j in range(max(lo, k - 1), hi + 1):  # rows k, k+1 ← Gᴴ·rows
                 t1, t2 = A[k, j], A[k + 1, j]
-                A[k, j] = np.conj(cs) * t1 + np.conj(sn) * t2
-                A[k + 1, j] = -sn * t1 + cs * t2
-            # columns k, k+1 ← columns · G
-            top = min(k + 2, hi)
-            for i in range(0, top + 1):
+                A[k, j] = _scale(t1, cs) + csn * t2
+                A[k + 1, j] = _scale(t2, cs) - sn * t1
+            for i in range(lo, min(k + 2, hi) + 1):  # columns k, k+1 ← columns·G
                 t1, t2 = A[i, k], A[i, k + 1]
-                A[i, k] = t1 * cs + t2 * sn
-                A[i, k + 1] = -t1 * np.conj(sn) + t2 * np.conj(cs)
-            for i in range(n):
-                t1, t2 = Z[i, k], Z[i, k + 1]
-                Z[i, k] = t1 * cs + t2 * sn
-                Z[i, k + 1] = -t1 * np.conj(sn) + t2 * np.conj(cs)
+                A[i, k] = _scale(t1, cs) + t2 * sn
+                A[i, k + 1] = _scale(t2, cs) - t1 * csn
             if k < hi - 1:
                 x = A[k + 1, k]
-                y = A[k + 2, k]
-    # 3. Eigenvectors of T by back substitution, then V = Z·Y, unit 2-norm columns.
-    tnorm = 0.0
-    for i in range(n):
-        for j in range(i, n):
-            tnorm = max(tnorm, abs(A[i, j]))
-    small = _EPS * max(tnorm, 1e-300)
-    y = np.zeros(n, dtype=np.complex128)
+                z = A[k + 2, k]
     for k in range(n):
         mu[k] = A[k, k]
-        for i in range(n):
-            y[i] = 0.0
-        y[k] = 1.0
-        for j in range(k - 1, -1, -1):
-            s = 0.0j
-            for l in range(j + 1, k + 1):
-                s += A[j, l] * y[l]
-            den = A[j, j] - mu[k]
-            if abs(den) < small:
-                den = small
-            y[j] = -s / den
-        norm = 0.0
-        for i in range(n):
-            s = 0.0j
-            for l in range(k + 1):
-                s += Z[i, l] * y[l]
-            V[i, k] = s
-            norm += s.real ** 2 + s.imag ** 2
-        norm = np.sqrt(norm)
-        for i in range(n):
-            V[i, k] /= norm
+    # 3. Eigenvectors: inverse iteration on H for all eigenvalues at once (the innermost loops run
+    #    over the eigenvalues, in real arithmetic, and vectorise; the LUs differ only in their
+    #    pivots, taken by selects), then v = Q·y. Work arrays: lw.
+    Wr, Wi, yr, yi, lmr, lmi, pv, tr, ti = lw
+    small = _EPS * max(hnorm, 1e-300)
+    for i in range(n):
+        for j in range(max(0, i - 1), n):
+            hr = H[i, j].real
+            hm = H[i, j].imag
+            for k in range(n):
+                Wr[i, j, k] = hr
+                Wi[i, j, k] = hm
+        for k in range(n):
+            Wr[i, i, k] -= mu[k].real
+            Wi[i, i, k] -= mu[k].imag
+    # LU of the Hessenberg H − μ_k·I with adjacent-row pivoting; the diagonal of U is replaced by
+    # its reciprocal, the multipliers go to lm.
+    for i in range(n):
+        if i < n - 1:
+            for k in range(n):
+                pv[i, k] = abs(Wr[i + 1, i, k]) + abs(Wi[i + 1, i, k]) > abs(Wr[i, i, k]) + abs(Wi[i, i, k])
+            for j in range(i, n):
+                for k in range(n):
+                    sw = pv[i, k]
+                    ar, am, br, bm = Wr[i, j, k], Wi[i, j, k], Wr[i + 1, j, k], Wi[i + 1, j, k]
+                    Wr[i, j, k] = br if sw else ar
+                    Wi[i, j, k] = bm if sw else am
+                    Wr[i + 1, j, k] = ar if sw else br
+                    Wi[i + 1, j, k] = am if sw else bm
+        for k in range(n):
+            dr, dm = Wr[i, i, k], Wi[i, i, k]
+            tiny = abs(dr) + abs(dm) < small
+            dr = small if tiny else dr
+            dm = 0.0 if tiny else dm
+            inv = 1.0 / (dr * dr + dm * dm)
+            Wr[i, i, k] = dr * inv
+            Wi[i, i, k] = -dm * inv
+        if i < n - 1:
+            for k in range(n):
+                nr, nm, dr, dm = Wr[i + 1, i, k], Wi[i + 1, i, k], Wr[i, i, k], Wi[i, i, k]
+                lmr[i, k] = nr * dr - nm * dm
+                lmi[i, k] = nr * dm + nm * dr
+            for j in range(i + 1, n):
+                for k in range(n):
+                    ar, am, mr, mm = Wr[i, j, k], Wi[i, j, k], lmr[i, k], lmi[i, k]
+                    Wr[i + 1, j, k] -= mr * ar - mm * am
+                    Wi[i + 1, j, k] -= mr * am + mm * ar
+    for i in range(n):
+        for k in range(n):
+            yr[i, k] = 1.0
+            yi[i, k] = 0.0
+    for sweep in range(2):
+        if sweep:  # y ← (L⁻¹·P)·(y/‖y‖); the first sweep solves U·y = 1, as LAPACK's zlaein does
+            for k in range(n):
+                tr[k] = 0.0
+            for i in range(n):
+                for k in range(n):
+                    tr[k] += yr[i, k] * yr[i, k] + yi[i, k] * yi[i, k]
+            for k in range(n):
+                tr[k] = 1.0 / np.sqrt(tr[k])
+            for i in range(n):
+                for k in range(n):
+                    yr[i, k] *= tr[k]
+                    yi[i, k] *= tr[k]
+            for i in range(n - 1):
+                for k in range(n):
+                    sw = pv[i, k]
+                    ar, am, br, bm = yr[i, k], yi[i, k], yr[i + 1, k], yi[i + 1, k]
+                    ur = br if sw else ar
+                    um = bm if sw else am
+                    lr = ar if sw else br
+                    lmm = am if sw else bm
+                    yr[i, k] = ur
+                    yi[i, k] = um
+                    yr[i + 1, k] = lr - (lmr[i, k] * ur - lmi[i, k] * um)
+                    yi[i + 1, k] = lmm - (lmr[i, k] * um + lmi[i, k] * ur)
+        for j in range(n - 1, -1, -1):  # U·y = rhs
+            for l in range(j + 1, n):
+                for k in range(n):
+                    wr, wm, vr, vm = Wr[j, l, k], Wi[j, l, k], yr[l, k], yi[l, k]
+                    yr[j, k] -= wr * vr - wm * vm
+                    yi[j, k] -= wr * vm + wm * vr
+            for k in range(n):
+                ar, am, dr, dm = yr[j, k], yi[j, k], Wr[j, j, k], Wi[j, j, k]
+                yr[j, k] = ar * dr - am * dm
+                yi[j, k] = ar * dm + am * dr
+    for r in range(n - 3, -1, -1):  # v = Q·y = P₀·(P₁·(…·y)); Q is unitary: ‖v‖ = ‖y‖
+        for k in range(n):
+            tr[k] = 0.0
+            ti[k] = 0.0
+        for i in range(r + 1, n):
+            zr = Z[i, r].real
+            zm = -Z[i, r].imag
+            for k in range(n):
+                tr[k] += zr * yr[i, k] - zm * yi[i, k]
+                ti[k] += zr * yi[i, k] + zm * yr[i, k]
+        for i in range(r + 1, n):
+            zr = 2.0 * Z[i, r].real
+            zm = 2.0 * Z[i, r].imag
+            for k in range(n):
+                yr[i, k] -= zr * tr[k] - zm * ti[k]
+                yi[i, k] -= zr * ti[k] + zm * tr[k]
+    for k in range(n):
+        tr[k] = 0.0
+    for i in range(n):
+        for k in range(n):
+            tr[k] += yr[i, k] * yr[i, k] + yi[i, k] * yi[i, k]
+    for k in range(n):
+        tr[k] = 1.0 / np.sqrt(tr[k])
+    for i in range(n):
+        for k in range(n):
+            V[i, k] = complex(yr[i, k] * tr[k], yi[i, k] * tr[k])
     return True
 
 
-@njit(cache=True, fastmath=_FASTMATH)
-def _instance(b, B, m_s, m_l, lam, out, condition):
-    """S-parameters of instance ``b`` into ``out[:, b]``; its eigenvalue condition into ``condition[b]``."""
+@njit(**_OPTS)
+def _work_one(n, n_freq):
+    """Work arrays of :func:`_forms_one` (allocated once per chunk of instances)."""
+    return (
+        np.empty((n, n), dtype=np.complex128),  # A
+        np.empty((n, n), dtype=np.complex128),  # H
+        np.empty((n, n), dtype=np.complex128),  # Z
+        np.empty((n, n), dtype=np.complex128),  # V
+        np.empty(n, dtype=np.complex128),  # mu
+        np.empty(n, dtype=np.complex128),  # y
+        (  # inverse iteration, all eigenvalues at once (last axis): LU, vectors, multipliers, pivots
+            np.empty((n, n, n)),
+            np.empty((n, n, n)),
+            np.empty((n, n)),
+            np.empty((n, n)),
+            np.empty((n, n)),
+            np.empty((n, n)),
+            np.empty((n, n), dtype=np.bool_),
+            np.empty(n),
+            np.empty(n),
+        ),
+        np.empty((6, n), dtype=np.float64),  # residues (re, im) of the S11, S21, S22 forms
+        np.empty((6, n_freq), dtype=np.float64),  # the three forms over frequency (re, im)
+        np.empty(8 * n_freq, dtype=np.float64),  # measured response, same layout
+        np.empty(8 * n_freq, dtype=np.float64),  # clean response, point-major (Re, Im) × (S11, S12, S21, S22)
+        np.empty(4 * n_freq, dtype=np.uint64),  # random words of one noise draw
+    )
+
+
+@njit(**_OPTS)
+def _forms_one(b, B, m_s, m_l, lam, work):
+    """Clean S-parameters of instance ``b`` into ``work[-2]`` (point-major ``[8·F]``, the observation's
+    order); returns the instance's eigenvalue condition.
+
+    The condition is the worst 1/|v_kᵀ v_k| (unit v_k), or inf when the QR iteration failed, an
+    eigenvector is isotropic, two eigenvectors are not complex-orthogonal (nearly equal eigenvalues:
+    each may be well-conditioned while V⁻¹ ≠ diag(1/vᵀv)·Vᵀ), or a sum is not finite. The caller
+    redoes instances above its limit with the direct solve.
+    """
+    A, H, Z, V, mu, y, lw, res, acc, _, pm, _ = work
     n = B.shape[1]
     n_freq = lam.shape[0]
-    A = B[b].copy()
-    V = np.empty((n, n), dtype=np.complex128)
-    mu = np.empty(n, dtype=np.complex128)
-    if not _schur_eig(A, V, mu):
-        condition[b] = np.inf
-        return
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = B[b, i, j]
+    if not _eig_one(A, H, Z, V, mu, y, lw):
+        return np.inf
     # Complex symmetric B: V⁻¹ = diag(1/(v_kᵀ v_k))·Vᵀ; residues of m_aᵀ (λ + B)⁻¹ m_b.
-    r = np.empty((n, 3), dtype=np.complex128)  # columns: S11, S21 (= S12), S22
     worst = 0.0
     for k in range(n):
         ps = 0.0j
@@ -184,52 +404,538 @@ def _instance(b, B, m_s, m_l, lam, out, condition):
             ps += V[i, k] * m_s[b, i]
             pl += V[i, k] * m_l[b, i]
             vv += V[i, k] * V[i, k]
-        if abs(vv) == 0.0:
-            condition[b] = np.inf
-            return
-        worst = max(worst, 1.0 / abs(vv))
-        r[k, 0] = ps * ps / vv
-        r[k, 1] = ps * pl / vv
-        r[k, 2] = pl * pl / vv
-    # Nearly equal eigenvalues: each may be well-conditioned while their eigenvectors are not
-    # complex-orthogonal, and then V⁻¹ ≠ diag(1/vᵀv)·Vᵀ. Flag any pair with |v_iᵀ v_j| above 1e-8.
-    for i in range(n):
+        a2 = _abs2(vv)
+        if a2 == 0.0:
+            return np.inf
+        worst = max(worst, 1.0 / np.sqrt(a2))
+        ivv = _cdiv(1.0 + 0.0j, vv)
+        r0 = ps * ps * ivv
+        r1 = ps * pl * ivv
+        r2 = pl * pl * ivv
+        res[0, k] = r0.real
+        res[1, k] = r0.imag
+        res[2, k] = r1.real
+        res[3, k] = r1.imag
+        res[4, k] = r2.real
+        res[5, k] = r2.imag
+    for i in range(n):  # nearly equal eigenvalues: flag any pair with |v_iᵀ v_j| above 1e-8
         for j in range(i + 1, n):
             vij = 0.0j
             for l in range(n):
                 vij += V[l, i] * V[l, j]
-            if abs(vij) > 1e-8:
-                condition[b] = np.inf
-                return
-    condition[b] = worst
+            if _abs2(vij) > 1e-16:
+                return np.inf
+    return worst if _pole_sums(mu.real, mu.imag, res, lam, acc, pm) else np.inf
+
+
+# --- eigendecomposition, LANES instances at a time -------------------------------------------------
+#: Instances processed together: every loop of the eigendecomposition runs innermost over them (in
+#: real arithmetic, so the loops compile to SIMD instructions and the latency of one instance's
+#: dependent operations overlaps with the others'). A batch's instances go LANES at a time, the
+#: remainder (and batches smaller than LANES, e.g. a single environment) through the one-instance
+#: kernel; the two agree to rounding (~1e-13), not bit for bit (fused multiply-adds differ).
+LANES = 8
+
+
+@njit(**_OPTS)
+def _lanes_work(n, n_freq):
+    """Per-thread work arrays of :func:`_eig_lanes`, :func:`_residues_lanes` and :func:`_forms_lane`."""
+    L = LANES
+    return (
+        np.empty((n, n, L)),  # 0 Ar   the matrix, reduced to Hessenberg form, then QR-iterated
+        np.empty((n, n, L)),  # 1 Ai
+        np.empty((n, n, L)),  # 2 Hr   the Hessenberg form
+        np.empty((n, n, L)),  # 3 Hi
+        np.empty((n, n, L)),  # 4 Zr   Householder vectors (column k: reflector k)
+        np.empty((n, n, L)),  # 5 Zi
+        np.empty((n, n, L)),  # 6 Vr   unit eigenvectors (columns)
+        np.empty((n, n, L)),  # 7 Vi
+        np.empty((n, L)),  # 8 mur  eigenvalues
+        np.empty((n, L)),  # 9 mui
+        np.empty((12, L)),  # 10 lane scalars
+        np.empty((3, L), dtype=np.int64),  # 11 lo, hi, iterations
+        np.empty(L, dtype=np.bool_),  # 12 converged
+        np.empty((6, n, L)),  # 13 residues (re, im) of the S11, S21, S22 forms
+        np.empty(L),  # 14 condition
+        np.empty((6, n_freq)),  # 15 the three forms over frequency
+        np.empty(8 * n_freq),  # 16 measured response (point-major)
+        np.empty(8 * n_freq),  # 17 clean response, point-major (Re, Im) × (S11, S12, S21, S22)
+        np.empty(4 * n_freq, dtype=np.uint64),  # 18 random words of one noise draw
+        (  # 19 inverse iteration over q = e·LANES + l: LU (re, im), vectors, multipliers, pivots, scalars
+            np.empty((n, n, n * L)),
+            np.empty((n, n, n * L)),
+            np.empty((n, n * L)),
+            np.empty((n, n * L)),
+            np.empty((n, n * L)),
+            np.empty((n, n * L)),
+            np.empty((n, n * L), dtype=np.bool_),
+            np.empty((4, n * L)),
+        ),
+    )
+
+
+@njit(**_OPTS)
+def _eig_lanes(B, b0, w):
+    """Eigenvalues (w[8], w[9]) and unit eigenvectors (columns of w[6], w[7]) of the LANES complex
+    n×n matrices ``B[b0 : b0 + LANES]``; w[12][l] is False where the QR iteration failed.
+
+    1. Householder reduction to upper Hessenberg form, A = Q·H·Qᴴ, Q = P₀·…·P_{n−3}.
+    2. Eigenvalues: single-shift QR with Wilkinson shifts and deflation, per lane; each step applies
+       one implicit QR sweep to every lane that has an active block (identity rotations elsewhere),
+       over whole rows and columns.
+    3. Eigenvectors: inverse iteration on H (LU with adjacent-row pivoting, two solves), v = Q·y,
+       for all n·LANES (eigenvalue, lane) pairs at once (pivots taken by selects).
+    """
+    Ar, Ai, Hr, Hi, Zr, Zi, Vr, Vi, mur, mui, t, st, ok = w[:13]
+    n = B.shape[1]
+    for i in range(n):
+        for j in range(n):
+            for l in range(LANES):
+                z = B[b0 + l, i, j]
+                Ar[i, j, l] = z.real
+                Ai[i, j, l] = z.imag
+                Zr[i, j, l] = 0.0
+                Zi[i, j, l] = 0.0
+    # 1. Hessenberg reduction.
+    for k in range(n - 2):
+        for l in range(LANES):
+            t[0, l] = 0.0
+        for i in range(k + 2, n):
+            for l in range(LANES):
+                t[0, l] += Ar[i, k, l] * Ar[i, k, l] + Ai[i, k, l] * Ai[i, k, l]
+        for l in range(LANES):
+            x0r, x0i = Ar[k + 1, k, l], Ai[k + 1, k, l]
+            ax0 = np.sqrt(x0r * x0r + x0i * x0i)
+            norm = np.sqrt(t[0, l] + ax0 * ax0)
+            nz = ax0 > 0.0
+            iax = 1.0 / ax0
+            pr = x0r * iax if nz else 1.0
+            pi = x0i * iax if nz else 0.0
+            skip = t[0, l] == 0.0  # already Hessenberg in this column: no reflector
+            t[1, l] = pr * norm  # phase·norm: v = x + phase·norm·e₁ reflects x onto −phase·norm·e₁
+            t[2, l] = pi * norm
+            t[3, l] = 0.0 if skip else 1.0 / np.sqrt(2.0 * norm * (norm + ax0))
+            t[4, l] = x0r if skip else -t[1, l]
+            t[5, l] = x0i if skip else -t[2, l]
+        for l in range(LANES):
+            Zr[k + 1, k, l] = (Ar[k + 1, k, l] + t[1, l]) * t[3, l]
+            Zi[k + 1, k, l] = (Ai[k + 1, k, l] + t[2, l]) * t[3, l]
+        for i in range(k + 2, n):
+            for l in range(LANES):
+                Zr[i, k, l] = Ar[i, k, l] * t[3, l]
+                Zi[i, k, l] = Ai[i, k, l] * t[3, l]
+        for j in range(k + 1, n):  # A ← (I − 2vvᴴ)·A (column k is set below)
+            for l in range(LANES):
+                t[6, l] = 0.0
+                t[7, l] = 0.0
+            for i in range(k + 1, n):
+                for l in range(LANES):
+                    vr, vi, ar, ai = Zr[i, k, l], Zi[i, k, l], Ar[i, j, l], Ai[i, j, l]
+                    t[6, l] += vr * ar + vi * ai
+                    t[7, l] += vr * ai - vi * ar
+            for i in range(k + 1, n):
+                for l in range(LANES):
+                    vr, vi, sr, si = Zr[i, k, l], Zi[i, k, l], 2.0 * t[6, l], 2.0 * t[7, l]
+                    Ar[i, j, l] -= vr * sr - vi * si
+                    Ai[i, j, l] -= vr * si + vi * sr
+        for i in range(n):  # A ← A·(I − 2vvᴴ)
+            for l in range(LANES):
+                t[6, l] = 0.0
+                t[7, l] = 0.0
+            for j in range(k + 1, n):
+                for l in range(LANES):
+                    vr, vi, ar, ai = Zr[j, k, l], Zi[j, k, l], Ar[i, j, l], Ai[i, j, l]
+                    t[6, l] += ar * vr - ai * vi
+                    t[7, l] += ar * vi + ai * vr
+            for j in range(k + 1, n):
+                for l in range(LANES):
+                    vr, vi, sr, si = Zr[j, k, l], Zi[j, k, l], 2.0 * t[6, l], 2.0 * t[7, l]
+                    Ar[i, j, l] -= sr * vr + si * vi
+                    Ai[i, j, l] -= si * vr - sr * vi
+        for l in range(LANES):
+            Ar[k + 1, k, l] = t[4, l]
+            Ai[k + 1, k, l] = t[5, l]
+        for i in range(k + 2, n):
+            for l in range(LANES):
+                Ar[i, k, l] = 0.0
+                Ai[i, k, l] = 0.0
+    for l in range(LANES):
+        t[11, l] = 0.0
+    for i in range(n):
+        for j in range(n):
+            for l in range(LANES):
+                Hr[i, j, l] = Ar[i, j, l]
+                Hi[i, j, l] = Ai[i, j, l]
+                t[11, l] = max(t[11, l], abs(Ar[i, j, l]) + abs(Ai[i, j, l]))  # ‖H‖ (max, |·|₁)
+    # 2. Eigenvalues.
+    lo_, hi_, it_ = st[0], st[1], st[2]
+    for l in range(LANES):
+        hi_[l] = n - 1
+        it_[l] = 0
+        ok[l] = True
+    while True:
+        kmin, kmax = n, -1
+        for l in range(LANES):  # per lane: deflate, then the shift of its active block
+            lo_[l] = n  # inactive unless an active block is found
+            if not ok[l]:
+                continue
+            while hi_[l] > 0:
+                h = hi_[l]
+                lo = h
+                while lo > 0:  # the first negligible subdiagonal entry above h
+                    if abs(Ar[lo, lo - 1, l]) + abs(Ai[lo, lo - 1, l]) <= _EPS * (
+                        abs(Ar[lo, lo, l]) + abs(Ai[lo, lo, l]) + abs(Ar[lo - 1, lo - 1, l]) + abs(Ai[lo - 1, lo - 1, l])
+                    ):
+                        Ar[lo, lo - 1, l] = 0.0
+                        Ai[lo, lo - 1, l] = 0.0
+                        break
+                    lo -= 1
+                if lo < h:
+                    break
+                hi_[l] -= 1
+                it_[l] = 0
+            h = hi_[l]
+            if h == 0:
+                continue
+            it_[l] += 1
+            if it_[l] > 60:
+                ok[l] = False
+                continue
+            lo_[l] = lo
+            kmin = min(kmin, lo)
+            kmax = max(kmax, h - 1)
+            a = complex(Ar[h - 1, h - 1, l], Ai[h - 1, h - 1, l])
+            b = complex(Ar[h - 1, h, l], Ai[h - 1, h, l])
+            c = complex(Ar[h, h - 1, l], Ai[h, h - 1, l])
+            d = complex(Ar[h, h, l], Ai[h, h, l])
+            tr_half = 0.5 * (a + d)
+            disc = _csqrt(0.25 * (a - d) * (a - d) + b * c)
+            l1, l2 = tr_half + disc, tr_half - disc
+            shift = l1 if _abs2(l1 - d) < _abs2(l2 - d) else l2
+            if it_[l] % 11 == 0:  # exceptional shift against rare cycling
+                shift = d + _abs1(c)
+            t[0, l] = Ar[lo, lo, l] - shift.real  # x of the first rotation
+            t[1, l] = Ai[lo, lo, l] - shift.imag
+        if kmax < 0:
+            break
+        for k in range(kmin, kmax + 1):
+            km = max(k - 1, 0)
+            for l in range(LANES):  # rotations with a real cosine, Gᴴ·[x; z] = [r·x/|x|; 0]
+                first = k == lo_[l]
+                active = lo_[l] <= k and k < hi_[l]
+                xr = t[0, l] if first else Ar[k, km, l]
+                xi = t[1, l] if first else Ai[k, km, l]
+                zr = Ar[k + 1, lo_[l] if first else km, l] if k + 1 < n else 0.0
+                zi = Ai[k + 1, lo_[l] if first else km, l] if k + 1 < n else 0.0
+                ax2 = xr * xr + xi * xi
+                r2 = ax2 + zr * zr + zi * zi
+                ax = np.sqrt(ax2)
+                inv_r = 1.0 / np.sqrt(r2)
+                q = inv_r / ax
+                cs = ax * inv_r
+                snr = (zr * xr + zi * xi) * q
+                sni = (zi * xr - zr * xi) * q
+                xzero = ax2 == 0.0
+                cs = 0.0 if xzero else cs
+                snr = zr * inv_r if xzero else snr
+                sni = zi * inv_r if xzero else sni
+                identity = (not active) or r2 == 0.0
+                t[2, l] = 1.0 if identity else cs
+                t[3, l] = 0.0 if identity else snr
+                t[4, l] = 0.0 if identity else sni
+            for j in range(km, n):  # rows k, k+1 ← Gᴴ·rows
+                for l in range(LANES):
+                    cs, snr, sni = t[2, l], t[3, l], t[4, l]
+                    ar, ai, br, bi = Ar[k, j, l], Ai[k, j, l], Ar[k + 1, j, l], Ai[k + 1, j, l]
+                    Ar[k, j, l] = cs * ar + snr * br + sni * bi
+                    Ai[k, j, l] = cs * ai + snr * bi - sni * br
+                    Ar[k + 1, j, l] = cs * br - (snr * ar - sni * ai)
+                    Ai[k + 1, j, l] = cs * bi - (snr * ai + sni * ar)
+            for i in range(min(k + 2, n - 1) + 1):  # columns k, k+1 ← columns·G
+                for l in range(LANES):
+                    cs, snr, sni = t[2, l], t[3, l], t[4, l]
+                    ar, ai, br, bi = Ar[i, k, l], Ai[i, k, l], Ar[i, k + 1, l], Ai[i, k + 1, l]
+                    Ar[i, k, l] = cs * ar + (br * snr - bi * sni)
+                    Ai[i, k, l] = cs * ai + (br * sni + bi * snr)
+                    Ar[i, k + 1, l] = cs * br - (ar * snr + ai * sni)
+                    Ai[i, k + 1, l] = cs * bi - (ai * snr - ar * sni)
+    for k in range(n):
+        for l in range(LANES):
+            mur[k, l] = Ar[k, k, l]
+            mui[k, l] = Ai[k, k, l]
+    # 3. Eigenvectors of all eigenvalues of all lanes at once: the innermost loops run over
+    #    q = e·LANES + l (eigenvalue e of lane l), n·LANES long, in the arrays of w[19].
+    Er, Ei, er, ei, elr, eli, epv, et = w[19]
+    nq = n * LANES
+    for i in range(n):
+        for j in range(max(0, i - 1), n):
+            for e in range(n):
+                for l in range(LANES):
+                    Er[i, j, e * LANES + l] = Hr[i, j, l]
+                    Ei[i, j, e * LANES + l] = Hi[i, j, l]
+        for e in range(n):
+            for l in range(LANES):
+                Er[i, i, e * LANES + l] -= mur[e, l]
+                Ei[i, i, e * LANES + l] -= mui[e, l]
+    for l in range(LANES):
+        et[1, l] = _EPS * max(t[11, l], 1e-300)  # the smallest pivot of lane l
+    for e in range(n):
+        for l in range(LANES):
+            et[0, e * LANES + l] = et[1, l]
+    # LU of H − μ·I with adjacent-row pivoting; the diagonal of U is replaced by its reciprocal, the
+    # multipliers go to el.
+    for i in range(n):
+        if i < n - 1:
+            for q in range(nq):
+                epv[i, q] = abs(Er[i + 1, i, q]) + abs(Ei[i + 1, i, q]) > abs(Er[i, i, q]) + abs(Ei[i, i, q])
+            for j in range(i, n):
+                for q in range(nq):
+                    sw = epv[i, q]
+                    ar, ai, br, bi = Er[i, j, q], Ei[i, j, q], Er[i + 1, j, q], Ei[i + 1, j, q]
+                    Er[i, j, q] = br if sw else ar
+                    Ei[i, j, q] = bi if sw else ai
+                    Er[i + 1, j, q] = ar if sw else br
+                    Ei[i + 1, j, q] = ai if sw else bi
+        for q in range(nq):
+            dr, di = Er[i, i, q], Ei[i, i, q]
+            small = et[0, q]
+            tiny = abs(dr) + abs(di) < small
+            dr = small if tiny else dr
+            di = 0.0 if tiny else di
+            inv = 1.0 / (dr * dr + di * di)
+            Er[i, i, q] = dr * inv
+            Ei[i, i, q] = -di * inv
+        if i < n - 1:
+            for q in range(nq):
+                nr, ni, dr, di = Er[i + 1, i, q], Ei[i + 1, i, q], Er[i, i, q], Ei[i, i, q]
+                elr[i, q] = nr * dr - ni * di
+                eli[i, q] = nr * di + ni * dr
+            for j in range(i + 1, n):
+                for q in range(nq):
+                    ar, ai, mr, mi = Er[i, j, q], Ei[i, j, q], elr[i, q], eli[i, q]
+                    Er[i + 1, j, q] -= mr * ar - mi * ai
+                    Ei[i + 1, j, q] -= mr * ai + mi * ar
+    for i in range(n):
+        for q in range(nq):
+            er[i, q] = 1.0
+            ei[i, q] = 0.0
+    for sweep in range(2):
+        if sweep:  # y ← (L⁻¹·P)·(y/‖y‖); the first sweep solves U·y = 1, as LAPACK's zlaein does
+            for q in range(nq):
+                et[2, q] = 0.0
+            for i in range(n):
+                for q in range(nq):
+                    et[2, q] += er[i, q] * er[i, q] + ei[i, q] * ei[i, q]
+            for q in range(nq):
+                et[2, q] = 1.0 / np.sqrt(et[2, q])
+            for i in range(n):
+                for q in range(nq):
+                    er[i, q] *= et[2, q]
+                    ei[i, q] *= et[2, q]
+            for i in range(n - 1):
+                for q in range(nq):
+                    sw = epv[i, q]
+                    ar, ai, br, bi = er[i, q], ei[i, q], er[i + 1, q], ei[i + 1, q]
+                    ur = br if sw else ar
+                    ui = bi if sw else ai
+                    wr = ar if sw else br
+                    wi = ai if sw else bi
+                    er[i, q] = ur
+                    ei[i, q] = ui
+                    er[i + 1, q] = wr - (elr[i, q] * ur - eli[i, q] * ui)
+                    ei[i + 1, q] = wi - (elr[i, q] * ui + eli[i, q] * ur)
+        for j in range(n - 1, -1, -1):  # U·y = rhs
+            for m in range(j + 1, n):
+                for q in range(nq):
+                    wr, wi, vr, vi = Er[j, m, q], Ei[j, m, q], er[m, q], ei[m, q]
+                    er[j, q] -= wr * vr - wi * vi
+                    ei[j, q] -= wr * vi + wi * vr
+            for q in range(nq):
+                ar, ai, dr, di = er[j, q], ei[j, q], Er[j, j, q], Ei[j, j, q]
+                er[j, q] = ar * dr - ai * di
+                ei[j, q] = ar * di + ai * dr
+    for r in range(n - 3, -1, -1):  # v = Q·y = P₀·(P₁·(…·y)); Q is unitary: ‖v‖ = ‖y‖
+        for e in range(n):
+            for l in range(LANES):
+                q = e * LANES + l
+                sr = 0.0
+                si = 0.0
+                for i in range(r + 1, n):
+                    zr, zi, vr, vi = Zr[i, r, l], Zi[i, r, l], er[i, q], ei[i, q]
+                    sr += zr * vr + zi * vi
+                    si += zr * vi - zi * vr
+                et[2, q] = 2.0 * sr
+                et[3, q] = 2.0 * si
+        for i in range(r + 1, n):
+            for e in range(n):
+                for l in range(LANES):
+                    q = e * LANES + l
+                    zr, zi, sr, si = Zr[i, r, l], Zi[i, r, l], et[2, q], et[3, q]
+                    er[i, q] -= zr * sr - zi * si
+                    ei[i, q] -= zr * si + zi * sr
+    for q in range(nq):
+        et[2, q] = 0.0
+    for i in range(n):
+        for q in range(nq):
+            et[2, q] += er[i, q] * er[i, q] + ei[i, q] * ei[i, q]
+    for q in range(nq):
+        et[2, q] = 1.0 / np.sqrt(et[2, q])
+    for i in range(n):
+        for e in range(n):
+            for l in range(LANES):
+                q = e * LANES + l
+                Vr[i, e, l] = er[i, q] * et[2, q]
+                Vi[i, e, l] = ei[i, q] * et[2, q]
+
+
+@njit(**_OPTS)
+def _residues_lanes(m_s, m_l, b0, w):
+    """Residues (w[13]) and eigenvalue conditions (w[14]) of the lanes after :func:`_eig_lanes`.
+
+    Complex symmetric B: V⁻¹ = diag(1/(v_kᵀ v_k))·Vᵀ, so the residues of m_aᵀ (λ + B)⁻¹ m_b are
+    (v_kᵀ m_a)(v_kᵀ m_b)/(v_kᵀ v_k). The condition is the worst 1/|v_kᵀ v_k| (unit v_k), or inf when
+    the QR iteration failed, an eigenvector is isotropic, or two eigenvectors are not
+    complex-orthogonal (|v_iᵀ v_j| > 1e-8: nearly equal eigenvalues, each may be well-conditioned
+    while V⁻¹ ≠ diag(1/vᵀv)·Vᵀ).
+    """
+    Vr, Vi, t, ok, res, cond = w[6], w[7], w[10], w[12], w[13], w[14]
+    n = Vr.shape[0]
+    for l in range(LANES):
+        cond[l] = 0.0 if ok[l] else np.inf
+    for k in range(n):
+        for c in range(6):
+            t[c, :] = 0.0
+        for i in range(n):
+            for l in range(LANES):
+                vr, vi, ms, ml = Vr[i, k, l], Vi[i, k, l], m_s[b0 + l, i], m_l[b0 + l, i]
+                t[0, l] += vr * ms
+                t[1, l] += vi * ms
+                t[2, l] += vr * ml
+                t[3, l] += vi * ml
+                t[4, l] += vr * vr - vi * vi
+                t[5, l] += 2.0 * vr * vi
+        for l in range(LANES):
+            psr, psi, plr, pli, vvr, vvi = t[0, l], t[1, l], t[2, l], t[3, l], t[4, l], t[5, l]
+            a2 = vvr * vvr + vvi * vvi
+            cond[l] = max(cond[l], 1.0 / np.sqrt(a2)) if a2 > 0.0 else np.inf
+            ir, ii = vvr / a2, -vvi / a2  # 1/(vᵀv)
+            sr, si = psr * psr - psi * psi, 2.0 * psr * psi  # (vᵀm_s)²
+            res[0, k, l] = sr * ir - si * ii
+            res[1, k, l] = sr * ii + si * ir
+            sr, si = psr * plr - psi * pli, psr * pli + psi * plr
+            res[2, k, l] = sr * ir - si * ii
+            res[3, k, l] = sr * ii + si * ir
+            sr, si = plr * plr - pli * pli, 2.0 * plr * pli
+            res[4, k, l] = sr * ir - si * ii
+            res[5, k, l] = sr * ii + si * ir
+    for a in range(n):
+        for b in range(a + 1, n):
+            for l in range(LANES):
+                t[0, l] = 0.0
+                t[1, l] = 0.0
+            for i in range(n):
+                for l in range(LANES):
+                    ar, ai, br, bi = Vr[i, a, l], Vi[i, a, l], Vr[i, b, l], Vi[i, b, l]
+                    t[0, l] += ar * br - ai * bi
+                    t[1, l] += ar * bi + ai * br
+            for l in range(LANES):
+                if t[0, l] * t[0, l] + t[1, l] * t[1, l] > 1e-16:
+                    cond[l] = np.inf
+
+
+@njit(**_OPTS)
+def _forms_lane(l, lam, w):
+    """Clean S-parameters of lane ``l`` into w[17] (point-major ``[8·F]``, the observation's order);
+    returns its condition (inf also when a sum is not finite: a pole on the grid).
+
+    The loops of :func:`_pole_sums`, written out here on the lane's strided data (measured ~3 %
+    faster than copying the lane out and calling it)."""
+    mur, mui, res, cond, acc, pm = w[8], w[9], w[13], w[14], w[15], w[17]
+    n = mur.shape[0]
+    n_freq = lam.shape[0]
+    if not cond[l] < np.inf:
+        return np.inf
+    for c in range(6):
+        for f in range(n_freq):
+            acc[c, f] = 0.0
+    # q(λ) = Σ_k r_k/(λ + μ_k) for the three forms, in real arithmetic (the f loop vectorises).
+    for k in range(n):
+        mr = mur[k, l]
+        mi = mui[k, l]
+        r0r, r0i, r1r, r1i, r2r, r2i = res[0, k, l], res[1, k, l], res[2, k, l], res[3, k, l], res[4, k, l], res[5, k, l]
+        for f in range(n_freq):
+            zr = lam[f] + mr
+            scale = 1.0 / (zr * zr + mi * mi)
+            hr = zr * scale
+            hi = -mi * scale  # 1/(λ + μ_k) = hr + j·hi
+            acc[0, f] += r0r * hr - r0i * hi
+            acc[1, f] += r0r * hi + r0i * hr
+            acc[2, f] += r1r * hr - r1i * hi
+            acc[3, f] += r1r * hi + r1i * hr
+            acc[4, f] += r2r * hr - r2i * hi
+            acc[5, f] += r2r * hi + r2i * hr
+    # S11 = 1 + 2j·q_ss, S12 = S21 = −2j·q_sl (B complex symmetric: reciprocal), S22 = 1 + 2j·q_ll.
+    total = 0.0
     for f in range(n_freq):
-        q0 = 0.0j
-        q1 = 0.0j
-        q2 = 0.0j
-        for k in range(n):
-            zr = lam[f] + mu[k].real
-            zi = mu[k].imag
-            scale = 1.0 / (zr * zr + zi * zi)
-            h = complex(zr * scale, -zi * scale)  # 1/(λ + μ_k) without a complex division
-            q0 += r[k, 0] * h
-            q1 += r[k, 1] * h
-            q2 += r[k, 2] * h
-        out[0, b, f] = 1.0 + 2j * q0
-        out[1, b, f] = -2j * q1  # S12 = S21: B is complex symmetric (reciprocal network)
-        out[2, b, f] = -2j * q1
-        out[3, b, f] = 1.0 + 2j * q2
+        q0r, q0i, q1r, q1i, q2r, q2i = acc[0, f], acc[1, f], acc[2, f], acc[3, f], acc[4, f], acc[5, f]
+        pm[8 * f] = 1.0 - 2.0 * q0i
+        pm[8 * f + 1] = 2.0 * q0r
+        pm[8 * f + 2] = 2.0 * q1i
+        pm[8 * f + 3] = -2.0 * q1r
+        pm[8 * f + 4] = 2.0 * q1i
+        pm[8 * f + 5] = -2.0 * q1r
+        pm[8 * f + 6] = 1.0 - 2.0 * q2i
+        pm[8 * f + 7] = 2.0 * q2r
+        total += q0r + q0i + q1r + q1i + q2r + q2i
+    if not np.isfinite(total):
+        return np.inf
+    return cond[l]
 
 
-@njit(parallel=True, cache=True, fastmath=_FASTMATH)
-def _batch_parallel(B, m_s, m_l, lam, out, condition):
-    for b in prange(B.shape[0]):
-        _instance(b, B, m_s, m_l, lam, out, condition)
+@njit(**_OPTS)
+def _store(b, pm, out):
+    for p in range(4):
+        for f in range(out.shape[2]):
+            out[p, b, f] = complex(pm[8 * f + 2 * p], pm[8 * f + 2 * p + 1])
 
 
-@njit(cache=True, fastmath=_FASTMATH)
+@njit(**_OPTS)
+def _forms_range(lo, hi, B, m_s, m_l, lam, out, condition):
+    """Clean S-parameters of instances lo..hi−1 into ``out``: LANES at a time, the rest one by one."""
+    n, nf = B.shape[1], lam.shape[0]
+    w = _lanes_work(n, nf) if hi - lo >= LANES else _lanes_work(1, 1)  # (what goes unused stays small)
+    w1 = _work_one(n, nf) if (hi - lo) % LANES else _work_one(1, 1)
+    b0 = lo
+    while b0 + LANES <= hi:
+        _eig_lanes(B, b0, w)
+        _residues_lanes(m_s, m_l, b0, w)
+        for l in range(LANES):
+            condition[b0 + l] = _forms_lane(l, lam, w)
+            _store(b0 + l, w[17], out)
+        b0 += LANES
+    for b in range(b0, hi):
+        condition[b] = _forms_one(b, B, m_s, m_l, lam, w1)
+        _store(b, w1[-2], out)
+
+
+def _n_chunks(batch: int) -> int:
+    """Chunks of whole lane groups for prange: about two per thread."""
+    groups = -(-batch // LANES)
+    return max(1, min(groups, 2 * get_num_threads()))
+
+
+@njit(parallel=True, **_OPTS)
+def _batch_parallel(B, m_s, m_l, lam, out, condition, n_chunks):
+    groups = (B.shape[0] + LANES - 1) // LANES
+    per = (groups + n_chunks - 1) // n_chunks
+    for c in prange(n_chunks):
+        lo = c * per * LANES
+        _forms_range(lo, min(B.shape[0], lo + per * LANES), B, m_s, m_l, lam, out, condition)
+
+
+@njit(**_OPTS)
 def _batch_serial(B, m_s, m_l, lam, out, condition):
-    for b in range(B.shape[0]):
-        _instance(b, B, m_s, m_l, lam, out, condition)
+    _forms_range(0, B.shape[0], B, m_s, m_l, lam, out, condition)
 
 
 #: Below this batch size the serial loop wins: starting the worker threads costs more than it saves.
@@ -239,8 +945,292 @@ PARALLEL_MIN_BATCH = 32
 def pole_residue_batch(B, m_s, m_l, lam, out, condition) -> None:
     """Fill ``out`` ``[4, batch, F]`` with (S11, S12, S21, S22) of every instance of ``B`` ``[batch, N, N]``.
 
-    ``condition[b]`` receives the worst eigenvalue condition number (``inf`` when the QR iteration
-    failed); the caller redoes instances above its limit with the direct solve.
+    ``condition[b]`` receives the worst eigenvalue condition number (``inf`` when the instance must
+    not use the pole–residue form); the caller redoes instances above its limit with the direct solve.
     """
-    kernel = _batch_parallel if B.shape[0] >= PARALLEL_MIN_BATCH else _batch_serial
-    kernel(B, m_s, m_l, lam, out, condition)
+    if B.shape[0] >= PARALLEL_MIN_BATCH:
+        _batch_parallel(B, m_s, m_l, lam, out, condition, _n_chunks(B.shape[0]))
+    else:
+        _batch_serial(B, m_s, m_l, lam, out, condition)
+
+
+# --- counter-based standard normals --------------------------------------------------------------------
+_ZIG_R = 3.6541528853610088  # start of the tail of the 256-layer ziggurat (Marsaglia & Tsang 2000)
+_ZIG_V = 0.00492867323399  # area of each layer
+
+
+def _ziggurat_tables():
+    """(ki, wi, fi) of the 32-bit ziggurat in numpy's layout (``random_standard_normal_f``): layer i
+    spans [0, x_i] × [f(x_i), f(x_{i−1})] with x_255 = r; layer 0 is the base strip with the tail."""
+    r, v = _ZIG_R, _ZIG_V
+
+    def f(x):
+        return np.exp(-0.5 * x * x)
+
+    x = np.empty(256)
+    x[255] = r
+    for i in range(254, 0, -1):
+        x[i] = np.sqrt(-2.0 * np.log(f(x[i + 1]) + v / x[i + 1]))
+    scale = 2.0**23
+    wi = np.empty(256)
+    wi[0] = v / f(r) / scale
+    wi[1:] = x[1:] / scale
+    ki = np.empty(256, dtype=np.uint32)
+    ki[0] = np.uint32(np.floor(scale * r * f(r) / v))
+    ki[1] = 0
+    ki[2:] = np.floor(scale * x[1:255] / x[2:]).astype(np.uint32)
+    fi = np.empty(256)
+    fi[0] = 1.0
+    fi[1:] = f(x[1:])
+    return ki, wi, fi
+
+
+_ZIG_KI, _ZIG_WI, _ZIG_FI = _ziggurat_tables()
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_MIX1 = np.uint64(0xBF58476D1CE4E5B9)
+_MIX2 = np.uint64(0x94D049BB133111EB)
+_SPILL = np.uint64(0x5851F42D4C957F2D)
+_LOW32 = np.uint64(0xFFFFFFFF)
+_M23 = np.uint32(0x007FFFFF)
+_TO_UNIT = 1.0 / 9007199254740992.0  # 2⁻⁵³
+
+#: Streams of one (key, counter): the measurement noise and the non-tunables' jitter.
+NOISE_STREAM = 0
+JITTER_STREAM = 1
+
+
+@njit(inline="always", **_OPTS)
+def _mix(z):
+    """SplitMix64's output function (Steele, Lea & Flood 2014; Stafford's mix13)."""
+    z = (z ^ (z >> uint64(30))) * _MIX1
+    z = (z ^ (z >> uint64(27))) * _MIX2
+    return z ^ (z >> uint64(31))
+
+
+@njit(inline="always", **_OPTS)
+def _stream_start(key, counter, stream):
+    return _mix(_mix(_mix(uint64(key)) ^ uint64(counter)) ^ uint64(stream))
+
+
+@njit(inline="always", **_OPTS)
+def _words(s0, ubuf, m):
+    """The first ``m`` words of the SplitMix64 sequence started at ``s0`` (the loop vectorises)."""
+    for j in range(m):
+        ubuf[j] = _mix(s0 + uint64(j + 1) * _GAMMA)
+
+
+@njit(inline="always", **_OPTS)
+def _word_half(ubuf, j):
+    """32-bit word ``j`` of the stream: the low half of 64-bit word j//2 first."""
+    u = ubuf[j >> 1]
+    return uint32((u >> uint64(32)) if j & 1 else (u & _LOW32))
+
+
+@njit(inline="always", **_OPTS)
+def _zig_first(r):
+    """The ziggurat's first try from the 32-bit word ``r``: (value, accepted)."""
+    idx = r & uint32(0xFF)
+    rabs = (r >> uint32(9)) & _M23
+    x = np.float64(rabs) * _ZIG_WI[idx]
+    if (r >> uint32(8)) & uint32(1):
+        x = -x
+    return x, rabs < _ZIG_KI[idx]
+
+
+@njit(**_OPTS)
+def _zig_slow(r, s):
+    """The ziggurat after the first try from word ``r`` failed its fast test: the wedge or tail test,
+    and any retries, with fresh uniforms from the SplitMix64 state ``s``. Returns (value, state)."""
+    while True:
+        idx = r & uint32(0xFF)
+        rabs = (r >> uint32(9)) & _M23
+        x = np.float64(rabs) * _ZIG_WI[idx]
+        if (r >> uint32(8)) & uint32(1):
+            x = -x
+        if rabs < _ZIG_KI[idx]:
+            return x, s
+        if idx == 0:  # the tail beyond r (Marsaglia's method)
+            while True:
+                s += _GAMMA
+                u1 = np.float64(_mix(s) >> uint64(11)) * _TO_UNIT
+                s += _GAMMA
+                u2 = np.float64(_mix(s) >> uint64(11)) * _TO_UNIT
+                xx = -(1.0 / _ZIG_R) * np.log1p(-u1)
+                yy = -np.log1p(-u2)
+                if yy + yy > xx * xx:
+                    return (-(_ZIG_R + xx) if (rabs >> uint32(8)) & uint32(1) else _ZIG_R + xx), s
+        s += _GAMMA
+        u = np.float64(_mix(s) >> uint64(11)) * _TO_UNIT
+        if (_ZIG_FI[idx - 1] - _ZIG_FI[idx]) * u + _ZIG_FI[idx] < np.exp(-0.5 * x * x):
+            return x, s
+        s += _GAMMA
+        r = uint32(_mix(s) >> uint64(32))
+
+
+@njit(**_OPTS)
+def _fill_normals(s0, out, ubuf):
+    """``out`` ← standard normals of the stream starting at ``s0``: normal j takes 32-bit word j for
+    its first try (99 % accept there); the rare rest continue on a spill stream, in order."""
+    n = out.shape[0]
+    _words(s0, ubuf, (n + 1) // 2)
+    rejected = 0
+    for j in range(n):
+        x, ok = _zig_first(_word_half(ubuf, j))
+        out[j] = x
+        rejected += not ok
+    if rejected:
+        s = _mix(s0 ^ _SPILL)
+        for j in range(n):
+            r = _word_half(ubuf, j)
+            if not _zig_first(r)[1]:
+                out[j], s = _zig_slow(r, s)
+
+
+@njit(**_OPTS)
+def normals_batch(keys, counters, stream, out):
+    """``out[i, :]`` ← the first ``out.shape[1]`` standard normals of (keys[i], counters[i], stream)."""
+    ubuf = np.empty((out.shape[1] + 1) // 2, dtype=np.uint64)
+    for b in range(out.shape[0]):
+        _fill_normals(_stream_start(keys[b], counters[b], stream), out[b], ubuf)
+
+
+# --- the environment's measurement ------------------------------------------------------------------------
+@njit(**_OPTS)
+def _measure_row(row, pm, mrow, ubuf, key, counter, sigma, masks, obs, measured, worst, violation):
+    """Noise, observation and mask report of one instance whose clean response is ``pm`` (point-major
+    ``[8·F]``, the observation's order); ``mrow`` receives the measured response.
+
+    Noise: ``sigma·z_j`` on entry j, z the normals of (key, counter, NOISE_STREAM) as
+    :func:`_fill_normals` draws them. ``obs[row]``: float32, clipped to [−1, 1]. ``measured[row]``
+    (when ``measured`` has rows): the measured response, float64, same layout. Masks: per mask its
+    worst point (dB, ``20·log10 max(|S|, 1e-15)``) and summed violation (dB) over the points that
+    miss the level.
+    """
+    param, upper, level, start, points = masks
+    n = pm.shape[0]
+    s0 = _stream_start(key, counter, NOISE_STREAM)
+    _words(s0, ubuf, n // 2)  # n = 8·F is even
+    rejected = 0
+    for w in range(n // 2):  # both halves of each word (the loop vectorises)
+        u = ubuf[w]
+        for h in range(2):
+            x, ok = _zig_first(uint32(u >> uint64(32 * h)))
+            mrow[2 * w + h] = pm[2 * w + h] + sigma * x
+            rejected += not ok
+    if rejected:
+        s = _mix(s0 ^ _SPILL)
+        for j in range(n):
+            r = _word_half(ubuf, j)
+            if not _zig_first(r)[1]:
+                x, s = _zig_slow(r, s)
+                mrow[j] = pm[j] + sigma * x
+    for j in range(n):
+        obs[row, j] = np.float32(min(max(mrow[j], -1.0), 1.0))
+    if measured.shape[0]:
+        for j in range(n):
+            measured[row, j] = mrow[j]
+    for m in range(param.shape[0]):
+        # Σ over violating points of |10·log10|S|² − level| as 10·log10 of their product (one
+        # logarithm per 8 points: each factor lies in [1e-30, ~1], so 8 of them stay in range).
+        p = param[m]
+        threshold = 10.0 ** (0.1 * level[m])  # |S|² at the level
+        logs = 0.0
+        prod = 1.0
+        count = 0
+        if upper[m]:
+            extreme = 0.0
+            for i in range(start[m], start[m + 1]):
+                f = points[i]
+                a2 = mrow[8 * f + 2 * p] ** 2 + mrow[8 * f + 2 * p + 1] ** 2
+                extreme = max(extreme, a2)
+                if a2 > threshold:
+                    prod *= a2
+                    count += 1
+                    if count % 8 == 0:
+                        logs += np.log10(prod)
+                        prod = 1.0
+            total = 10.0 * (logs + np.log10(prod)) - count * level[m]
+        else:
+            extreme = np.inf
+            for i in range(start[m], start[m + 1]):
+                f = points[i]
+                a2 = mrow[8 * f + 2 * p] ** 2 + mrow[8 * f + 2 * p + 1] ** 2
+                extreme = min(extreme, a2)
+                if a2 < threshold:
+                    prod *= max(a2, 1e-30)
+                    count += 1
+                    if count % 8 == 0:
+                        logs += np.log10(prod)
+                        prod = 1.0
+            total = count * level[m] - 10.0 * (logs + np.log10(prod))
+        worst[row, m] = 10.0 * np.log10(max(extreme, 1e-30)) if start[m + 1] > start[m] else np.nan
+        violation[row, m] = max(total, 0.0) if count else 0.0
+
+
+@njit(**_OPTS)
+def _measure_range(lo, hi, B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
+    n, nf = B.shape[1], lam.shape[0]
+    w = _lanes_work(n, nf) if hi - lo >= LANES else _lanes_work(1, 1)  # (what goes unused stays small)
+    w1 = _work_one(n, nf) if (hi - lo) % LANES else _work_one(1, 1)
+    mrow, pm, ubuf = w[16], w[17], w[18]
+    b0 = lo
+    while b0 + LANES <= hi:
+        _eig_lanes(B, b0, w)
+        _residues_lanes(m_s, m_l, b0, w)
+        for l in range(LANES):
+            b = b0 + l
+            condition[b] = _forms_lane(l, lam, w)
+            if condition[b] < np.inf:
+                _measure_row(b, pm, mrow, ubuf, keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
+        b0 += LANES
+    for b in range(b0, hi):
+        condition[b] = _forms_one(b, B, m_s, m_l, lam, w1)
+        if condition[b] < np.inf:
+            _measure_row(b, w1[-2], w1[-3], w1[-1], keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
+
+
+@njit(parallel=True, **_OPTS)
+def _measure_parallel(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition, n_chunks):
+    groups = (B.shape[0] + LANES - 1) // LANES
+    per = (groups + n_chunks - 1) // n_chunks
+    for c in prange(n_chunks):
+        lo = c * per * LANES
+        _measure_range(lo, min(B.shape[0], lo + per * LANES), B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+
+
+@njit(**_OPTS)
+def _measure_serial(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
+    _measure_range(0, B.shape[0], B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+
+
+def measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition) -> None:
+    """The fast path fused with the measurement (:func:`_measure_row`) of every instance of ``B``.
+
+    ``obs`` ``[batch, 8·F]`` float32, ``measured`` ``[batch, 8·F]`` float64 (or ``[0, 8·F]`` to skip
+    it), ``worst``/``violation`` ``[batch, n_masks]``. Instances flagged in ``condition`` (see
+    :func:`pole_residue_batch`) are left for the caller, which redoes them with the direct solve and
+    :func:`measure_rows` — as it does for any instance above its own condition limit.
+    ``masks``: (parameter index, is-upper-bound, level dB, point offsets, point indices) arrays.
+    """
+    args = (B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+    if B.shape[0] >= PARALLEL_MIN_BATCH:
+        _measure_parallel(*args, _n_chunks(B.shape[0]))
+    else:
+        _measure_serial(*args)
+
+
+@njit(**_OPTS)
+def measure_rows(clean, rows, keys, counters, sigma, masks, obs, measured, worst, violation):
+    """The measurement (:func:`_measure_row`) of the instances ``rows`` from their clean response
+    ``clean`` ``[4, len(rows), F]`` (S11, S12, S21, S22)."""
+    n_freq = clean.shape[2]
+    pm = np.empty(8 * n_freq)
+    mrow = np.empty(8 * n_freq)
+    ubuf = np.empty(4 * n_freq, dtype=np.uint64)
+    for i in range(rows.shape[0]):
+        b = rows[i]
+        for p in range(4):
+            for f in range(n_freq):
+                pm[8 * f + 2 * p] = clean[p, i, f].real
+                pm[8 * f + 2 * p + 1] = clean[p, i, f].imag
+        _measure_row(b, pm, mrow, ubuf, keys[b], counters[b], sigma, masks, obs, measured, worst, violation)

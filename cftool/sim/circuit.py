@@ -14,8 +14,9 @@ Three solvers with the same signature:
 
 * :func:`s_parameters` (fast path): one eigendecomposition ``B = V·diag(μ)·V⁻¹`` per instance turns
   every S-parameter into a pole–residue sum ``c + Σ_k r_k/(λ + μ_k)``: O(N³) per instance plus O(N)
-  per frequency point, in a compiled kernel (:mod:`cftool.sim._kernels`). Instances whose
-  eigenvalues are ill-conditioned (near-defective B) fall back to the direct solve.
+  per frequency point, in a compiled kernel (:mod:`cftool.sim._kernels`; eight instances at a time
+  in SIMD lanes, smaller remainders one by one). Instances whose eigenvalues are ill-conditioned
+  (near-defective B) fall back to the direct solve.
 * :func:`s_parameters_numpy`: the same method on numpy's batched LAPACK ``eig`` (the kernel's baseline).
 * :func:`s_parameters_direct`: one batched linear solve per (instance, frequency).
 * :func:`s_parameters_loop`: a Python loop of per-frequency solves; the reference the tests and the
@@ -54,6 +55,17 @@ def _prepare(M, m_s, m_l, qu, f0_hz, bw_hz):
     idx = np.arange(n)
     B[:, idx, idx] -= 1j * loss
     return B, m_s, m_l
+
+
+def prepare(M, m_s, m_l, qu, f0_hz: float, bw_hz: float):
+    """(B ``[batch, N, N]``, m_S, m_L ``[batch, N]``), C-contiguous, as the compiled kernels take them."""
+    B, m_s, m_l = _prepare(M, m_s, m_l, qu, f0_hz, bw_hz)
+    return np.ascontiguousarray(B), np.ascontiguousarray(m_s), np.ascontiguousarray(m_l)
+
+
+def direct_from_prepared(B, m_s, m_l, lam) -> np.ndarray:
+    """(S11, S12, S21, S22) ``[4, batch, F]`` of prepared instances by the direct solve (the fallback)."""
+    return _forms_to_s(_direct_forms(B, m_s, m_l, lam))
 
 
 #: Factor and offset that turn the quadratic forms q_ab = m_aᵀ A⁻¹ m_b into (S11, S12, S21, S22).
@@ -137,7 +149,7 @@ FAST_CHUNK = 256
 def _redo_direct(out: np.ndarray, bad: np.ndarray, B, m_s, m_l, lam) -> None:
     """Overwrite the instances ``bad`` of ``out`` ``[4, batch, F]`` with the direct solve (the fallback)."""
     if bad.size:
-        out[:, bad] = _forms_to_s(_direct_forms(B[bad], m_s[bad], m_l[bad], lam))
+        out[:, bad] = direct_from_prepared(B[bad], m_s[bad], m_l[bad], lam)
 
 
 def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParameters:
@@ -155,11 +167,11 @@ def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParam
     """
     from cftool.sim._kernels import pole_residue_batch
 
-    B, m_s, m_l = _prepare(M, m_s, m_l, qu, f0_hz, bw_hz)
+    B, m_s, m_l = prepare(M, m_s, m_l, qu, f0_hz, bw_hz)
     lam = lowpass_frequency(freq_hz, f0_hz, bw_hz)
     out = np.empty((4, B.shape[0], lam.size), dtype=complex)
     condition = np.empty(B.shape[0])
-    pole_residue_batch(np.ascontiguousarray(B), np.ascontiguousarray(m_s), np.ascontiguousarray(m_l), lam, out, condition)
+    pole_residue_batch(B, m_s, m_l, lam, out, condition)
     bad = np.flatnonzero(~(condition <= EIG_CONDITION_LIMIT) | ~np.isfinite(out).all(axis=(0, 2)))
     _redo_direct(out, bad, B, m_s, m_l, lam)
     return _to_sparameters(freq_hz, out)

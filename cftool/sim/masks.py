@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from cftool.sim.network import SParameters
+from cftool.sim.network import PARAMETERS, SParameters
 from cftool.spec import FilterSpec
 
 
@@ -44,6 +44,25 @@ class MaskEvaluator:
         self.point_masks = spec.mask_point_masks()  # [n_masks, F]
         self.n_points = int(self.point_masks.sum())
         self.labels = [m.label for m in self.masks]
+        self.n_masks = len(self.masks)
+        self.sign = np.array([1.0 if m.bound == "<=" else -1.0 for m in self.masks])
+        self.levels = np.array([m.level_db for m in self.masks], dtype=float)
+        points = [np.flatnonzero(pm) for pm in self.point_masks]
+        #: The masks as flat arrays for the compiled measurement (:func:`cftool.sim._kernels.measure_batch`):
+        #: (S-parameter index in :data:`PARAMETERS` order, is an upper bound, level dB, offsets of each
+        #: mask's points in the last array, the grid indices of the points).
+        self.tables = (
+            np.array([PARAMETERS.index(m.parameter.upper()) for m in self.masks], dtype=np.int64),
+            np.array([m.bound == "<=" for m in self.masks], dtype=np.bool_),
+            self.levels.copy(),
+            np.concatenate([[0], np.cumsum([len(p) for p in points])]).astype(np.int64),
+            np.concatenate(points).astype(np.int64) if points else np.zeros(0, dtype=np.int64),
+        )
+
+    def report(self, worst_db: np.ndarray, violation_db: np.ndarray) -> MaskReport:
+        """The :class:`MaskReport` of per-mask worst points and summed violations ``[batch, n_masks]``."""
+        margin = self.sign * (self.levels - worst_db)
+        return MaskReport(worst_db, margin, violation_db, margin >= 0.0)
 
     def evaluate(self, s: SParameters) -> MaskReport:
         n_masks = len(self.masks)
@@ -60,7 +79,4 @@ class MaskEvaluator:
                 worst[:, k] = values.min(axis=1)
                 excess = mask.level_db - values
             violation[:, k] = np.maximum(excess, 0.0).sum(axis=1)
-        sign = np.array([1.0 if m.bound == "<=" else -1.0 for m in self.masks])
-        levels = np.array([m.level_db for m in self.masks])
-        margin = sign * (levels - worst)
-        return MaskReport(worst, margin, violation, margin >= 0.0)
+        return self.report(worst, violation)
