@@ -643,7 +643,7 @@ def _eig_lanes(B, b0, w):
                 t[2, l] = 1.0 if identity else cs
                 t[3, l] = 0.0 if identity else snr
                 t[4, l] = 0.0 if identity else sni
-            for j in range(km, n):  # rows k, k+1 ← Gᴴ·rows
+            for j in range(km, kmax + 2):  # rows k, k+1 ← Gᴴ·rows (up to the largest active hi)
                 for l in range(LANES):
                     cs, snr, sni = t[2, l], t[3, l], t[4, l]
                     ar, ai, br, bi = Ar[k, j, l], Ai[k, j, l], Ar[k + 1, j, l], Ai[k + 1, j, l]
@@ -651,7 +651,7 @@ def _eig_lanes(B, b0, w):
                     Ai[k, j, l] = cs * ai + snr * bi - sni * br
                     Ar[k + 1, j, l] = cs * br - (snr * ar - sni * ai)
                     Ai[k + 1, j, l] = cs * bi - (snr * ai + sni * ar)
-            for i in range(min(k + 2, n - 1) + 1):  # columns k, k+1 ← columns·G
+            for i in range(kmin, min(k + 2, kmax + 1) + 1):  # columns k, k+1 ← columns·G (from the smallest lo)
                 for l in range(LANES):
                     cs, snr, sni = t[2, l], t[3, l], t[4, l]
                     ar, ai, br, bi = Ar[i, k, l], Ai[i, k, l], Ar[i, k + 1, l], Ai[i, k + 1, l]
