@@ -52,7 +52,6 @@ FIGURE_STEPS = (0, 1, 2, 3)  # as the paper's Figure 3 (initial, after 1, 2 and 
 FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
 #: Trained agents the store knows: the ``algorithm`` tag of a training run.
 ALGORITHMS = ("sac", "dreamer")
-_RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 _STEP_DIR = re.compile(r"^step-(\d+)$")
 
 
@@ -425,9 +424,10 @@ def _checkpoint_step(folder: Path, policy) -> int:
 
 def _run_of_artifacts(root: Path | None, tracking_uri: str | None):
     """The training run whose artifact folder ``root`` is (``…/<run id>/artifacts``), if the store has it."""
-    if root is None or root.name != "artifacts" or not _RUN_ID.match(root.parent.name):
-        return None
     from cftool import tracking
+
+    if root is None or root.name != "artifacts" or not tracking.is_run_id(root.parent.name):
+        return None
 
     try:
         run = tracking.find_run(root.parent.name, tracking_uri=tracking_uri)

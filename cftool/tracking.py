@@ -96,6 +96,11 @@ def spec_hashes(text: str) -> set[str]:
     return {spec_hash(text), hashlib.sha256(text.encode()).hexdigest()}
 
 
+def is_run_id(text: str) -> bool:
+    """Whether ``text`` has the form of an MLflow run id (32 lowercase hex digits)."""
+    return bool(_RUN_ID.match(text))
+
+
 def run_kind(tags: Mapping[str, str]) -> str:
     """What a run is, from its tags (runs without the tag are training runs)."""
     return tags.get(RUN_KIND_TAG, RUN_KIND_TRAINING)
@@ -480,7 +485,7 @@ def find_run(ref: str, filter_name: str | None = None, tracking_uri: str | None 
     uri = resolve_tracking_uri(tracking_uri)
     c = client(uri)
     try:
-        if _RUN_ID.match(ref):
+        if is_run_id(ref):
             try:
                 run = _retry(lambda: c.get_run(ref))
             except Exception as exc:  # noqa: BLE001 - not an id after all: try it as a name
