@@ -29,6 +29,12 @@ def fail(message: str, code: int = 2) -> None:
     raise typer.Exit(code)
 
 
+#: Dreamer config fields that say how a run is evaluated or logged, not what is trained (``--set`` on
+#: them needs no variant name of its own).
+_RUN_ONLY_FIELDS = {"total_steps", "eval_every", "eval_n", "eval_seed", "eval_num_envs", "milestone_every", "milestone_n",
+                    "checkpoint_every", "log_every", "threads", "seed", "variant_suffix"}  # fmt: skip
+
+
 def load_filter_spec(filter_name: Optional[str], spec_file: Optional[Path]):
     """Resolve ``--filter``/``--spec`` to a validated spec, or exit 2 with one line."""
     from cftool.spec import SpecError, resolve_spec
@@ -337,6 +343,11 @@ def train_dreamer(
     dataset: Optional[str] = typer.Option(None, "--dataset", metavar="ID", help="Warm-start the replay from an HDF5 dataset written by 'cftool collect'."),
     dataset_root: Optional[Path] = typer.Option(None, "--dataset-root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Torch threads (default: every core this process may use)."),
+    settings: Optional[list[str]] = typer.Option(
+        None, "--set", metavar="KEY=VALUE",
+        help="Set any config field, repeatable: --set model.discount=0.9 --set batch_size=32 (fields: the run's params in MLflow;"
+        " add --set variant_suffix=NAME to keep an ablation apart in 'cftool compare').",
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (else a line per log interval; evaluations are printed either way)."),
 ) -> None:
     """Train the Dreamer agent (learned-variance decoder), tracked in MLflow."""
@@ -345,7 +356,7 @@ def train_dreamer(
 
     options = {"--decoder-std": decoder_std, "--seed": seed, "--num-envs": num_envs, "--prefill": prefill, "--train-every": train_every,
                "--eval-every": eval_every, "--eval-n": eval_n, "--milestone-every": milestone_every, "--milestone-n": milestone_n,
-               "--dataset": dataset, "--threads": threads}  # fmt: skip
+               "--dataset": dataset, "--threads": threads, "--set": settings or None}  # fmt: skip
     _check_seeds_options(seeds, seed, resume)
     try:
         from cftool.agents.dreamer import train as dtrain
@@ -372,6 +383,13 @@ def train_dreamer(
                                          spec_file=None if spec_file is None else str(spec_file), **overrides)  # fmt: skip
             if decoder_std is not None:
                 config.model.decoder_std = dcfg.parse_decoder_std(decoder_std)
+            if settings:
+                from cftool.config import apply_overrides
+
+                changed = apply_overrides(config, settings)
+                if config.variant_suffix is None and any(key not in _RUN_ONLY_FIELDS for key in changed):
+                    typer.echo(f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
+                               f"'cftool compare' will pool this run with the '{config.variant}' runs.", err=True)  # fmt: skip
             config.validate()
             if seeds is not None:
                 _train_seeds("train-dreamer", "dreamer", config.variant, config, seeds, tracking_uri,

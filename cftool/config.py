@@ -157,3 +157,71 @@ def config_from_dict(cls: type[T], data: Mapping[str, Any]) -> T:
         raise ValueError(f"unknown {cls.__name__} field(s): {', '.join(sorted(unknown))}")
     kwargs = {name: _convert(hints.get(name, Any), value) for name, value in data.items()}
     return cls(**kwargs)
+
+
+def apply_overrides(config: Any, assignments: list[str] | tuple[str, ...]) -> list[str]:
+    """Set dataclass fields from ``KEY=VALUE`` texts (``--set`` on the command line), in place.
+
+    ``KEY`` is a field path as in :func:`flatten_config` (``model.discount``, ``batch_size``);
+    ``VALUE`` is read as YAML (``0.9``, ``true``, ``null``, ``[1, 2]``, a bare word is a string) and
+    converted to the field's annotated type. Returns the keys set; raises ``ValueError`` with one
+    readable line for an unknown key, a missing ``=`` or a value of the wrong type.
+    """
+    import yaml
+
+    done = []
+    for text in assignments:
+        key, sep, raw = text.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ValueError(f"--set {text!r}: expected KEY=VALUE, e.g. model.discount=0.9")
+        *parents, leaf = key.split(".")
+        node = config
+        for part in parents:
+            fields = {f.name for f in dataclasses.fields(node)} if dataclasses.is_dataclass(node) else set()
+            if part not in fields or not dataclasses.is_dataclass(getattr(node, part)):
+                raise ValueError(f"--set {key}: {type(node).__name__} has no section {part!r}")
+            node = getattr(node, part)
+        fields = {f.name: f for f in dataclasses.fields(node)}
+        if leaf not in fields or dataclasses.is_dataclass(getattr(node, leaf)):
+            known = ", ".join(sorted(n for n in fields if not dataclasses.is_dataclass(getattr(node, n))))
+            raise ValueError(f"--set {key}: unknown field {leaf!r} of {type(node).__name__} (fields: {known})")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        tp = typing.get_type_hints(type(node)).get(leaf, Any)
+        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as text
+            try:
+                value = float(value) if _accepts_float(tp) else value
+            except ValueError:
+                pass
+        converted = _convert(tp, value)
+        if converted is not None and not _fits_annotation(tp, converted):
+            raise ValueError(f"--set {key}={raw}: expected {_type_text(tp)}")
+        setattr(node, leaf, converted)
+        done.append(key)
+    return done
+
+
+def _fits_annotation(tp: Any, value: Any) -> bool:
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        return any(_fits_annotation(a, value) for a in typing.get_args(tp) if a is not type(None))
+    if tp is int:
+        return isinstance(value, int) and not isinstance(value, bool)
+    return _fits(tp, value)
+
+
+def _accepts_float(tp: Any) -> bool:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return any(_accepts_float(a) for a in typing.get_args(tp))
+    return tp is float
+
+
+def _type_text(tp: Any) -> str:
+    if typing.get_origin(tp) in (typing.Union, types.UnionType):
+        return " or ".join("null" if a is type(None) else _type_text(a) for a in typing.get_args(tp))
+    if isinstance(tp, type):
+        return tp.__name__
+    return str(tp).replace("typing.", "")

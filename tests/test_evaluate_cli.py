@@ -361,3 +361,24 @@ def test_parse_and_format_seeds():
     assert parse_seeds("0-2, 7") == [0, 1, 2, 7]
     assert format_seeds(range(10)) == "0-9" and format_seeds([0, 3, 5]) == "0,3,5" and format_seeds([0, 1, 2, 7, 8]) == "0-2,7,8"
     assert format_seeds([4]) == "4" and format_seeds([0, 1]) == "0,1"
+
+
+def test_train_dreamer_set_changes_config_fields_and_logs_them(uri, monkeypatch):
+    from cftool import tracking
+    from cftool.agents.dreamer import config as dcfg
+
+    def tiny_default(filter_name, total_steps=None, eval_every=None, **overrides):
+        overrides.pop("milestone_every", None)
+        return dcfg.tiny_config(filter_name, total_steps=total_steps or 40, eval_every=eval_every or 20, **overrides)
+
+    monkeypatch.setattr(dcfg, "default_config", tiny_default)
+    args = ["train-dreamer", "--filter", "6p2z", "--no-progress", "--tracking-uri", uri]
+    result = runner.invoke(app, [*args, "--set", "model.discount=0.5", "--set", "batch_length=6", "--set", "variant_suffix=g05"])
+    assert result.exit_code == 0, result.output
+    run = tracking.find_run("dreamer-learned-g05-seed0", "6p2z", uri)
+    params = run.get().data.params
+    assert params["model.discount"] == "0.5" and params["batch_length"] == "6" and run.tags["variant"] == "learned-g05"
+    result = runner.invoke(app, [*args, "--set", "model.horizon=2"])
+    assert result.exit_code == 0 and "will pool this run with the 'learned' runs" in result.stderr
+    result = runner.invoke(app, [*args, "--set", "model.horizon=two"])
+    assert result.exit_code == 2 and "--set model.horizon=two: expected int" in result.stderr

@@ -14,7 +14,7 @@ from typing import Optional
 import pytest
 
 from cftool import tracking
-from cftool.config import config_from_dict, config_to_dict, flatten_config
+from cftool.config import apply_overrides, config_from_dict, config_to_dict, flatten_config
 
 
 # --- config helpers (no MLflow) -----------------------------------------------------------------
@@ -35,6 +35,36 @@ class Outer:
     path: Path = Path("/tmp/a")
     inner: Inner = field(default_factory=Inner)
     table: dict = field(default_factory=lambda: {"a": 1, "b": {"c": 2.5}})
+
+
+def test_apply_overrides_sets_nested_fields_with_their_types():
+    config = Outer()
+    keys = apply_overrides(config, ["inner.lr=1e-3", "flag=false", "inner.layers=[64, 64]", "inner.mode=0.5", "inner.extra=3", "name=run"])
+    assert keys == ["inner.lr", "flag", "inner.layers", "inner.mode", "inner.extra", "name"]
+    assert config.inner.lr == 1e-3 and isinstance(config.inner.lr, float)
+    assert config.flag is False and config.inner.layers == (64, 64) and config.inner.mode == 0.5
+    assert config.inner.extra == 3 and config.name == "run"
+    apply_overrides(config, ["inner.extra=null", "inner.mode=auto", "inner.lr=2"])
+    assert config.inner.extra is None and config.inner.mode == "auto" and config.inner.lr == 2.0
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ("inner.lrr=1", "unknown field 'lrr' of Inner"),
+        ("innr.lr=1", "no section 'innr'"),
+        ("flag=maybe", "expected bool"),
+        ("inner.extra=1.5", "expected int"),
+        ("inner=3", "unknown field 'inner'"),
+        ("lr", "expected KEY=VALUE"),
+    ],
+)
+def test_apply_overrides_rejects_bad_assignments_in_one_line(text, message):
+    config = Outer()
+    with pytest.raises(ValueError, match=message) as info:
+        apply_overrides(config, [text])
+    assert "\n" not in str(info.value)
+    assert config == Outer()  # nothing half-set
 
 
 def test_flatten_config_joins_nested_keys_and_writes_plain_text():
