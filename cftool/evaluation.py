@@ -62,6 +62,44 @@ class EpisodeRecord:
     violation_db: np.ndarray  # (T, n_masks)
 
 
+class _EpisodeBuffers:
+    """Per-slot trajectory arrays ``[k, horizon(+1), ...]`` filled a step at a time with one fancy
+    index per field (measured on 8p4z collection: per-env Python lists and ``np.asarray`` at the
+    end cost ~11 µs an env step, as much as the batched simulator itself)."""
+
+    def __init__(self, k: int, horizon: int, obs_dim: int, n_screws: int, n_masks: int):
+        self.length = np.zeros(k, dtype=int)
+        self.obs = np.zeros((k, horizon + 1, obs_dim), np.float32)
+        self.act = np.zeros((k, horizon, n_screws), np.float32)
+        self.rew = np.zeros((k, horizon))
+        self.term = np.zeros((k, horizon), bool)
+        self.trunc = np.zeros((k, horizon), bool)
+        self.succ = np.zeros((k, horizon), bool)
+        self.viol = np.zeros((k, horizon, n_masks))
+
+    def start(self, slots: np.ndarray, obs: np.ndarray) -> None:
+        self.length[slots] = 0
+        self.obs[slots, 0] = obs[slots]
+
+    def add(self, slots: np.ndarray, obs, actions, reward, terminated, truncated, success, violation) -> None:
+        t = self.length[slots]
+        self.obs[slots, t + 1] = obs[slots]
+        self.act[slots, t] = actions[slots]
+        self.rew[slots, t] = reward[slots]
+        self.term[slots, t] = terminated[slots]
+        self.trunc[slots, t] = truncated[slots]
+        self.succ[slots, t] = success[slots]
+        self.viol[slots, t] = violation[slots]
+        self.length[slots] = t + 1
+
+    def record(self, i: int, seed: int) -> EpisodeRecord:
+        n = int(self.length[i])
+        return EpisodeRecord(seed=seed, observations=self.obs[i, : n + 1].copy(), actions=self.act[i, :n].copy(),
+                             rewards=self.rew[i, :n].copy(), terminations=self.term[i, :n].copy(),
+                             truncations=self.trunc[i, :n].copy(), success=self.succ[i, :n].copy(),
+                             violation_db=self.viol[i, :n].copy())  # fmt: skip
+
+
 def run_episodes(
     policy,
     spec: FilterSpec,
@@ -87,7 +125,7 @@ def run_episodes(
     next_episode = 0
     slot_episode = np.full(k, -1)
     returns = np.zeros(k)
-    traj: list[dict[str, list]] = [dict() for _ in range(k)]
+    buffers = _EpisodeBuffers(k, spec.episode.horizon, spec.obs_dim, spec.n_screws, len(spec.masks)) if record else None
 
     def start(slots: np.ndarray):
         nonlocal next_episode
@@ -106,8 +144,7 @@ def run_episodes(
     obs, report = core.reset()
     returns[:] = 0.0
     if record:
-        for i in slots:
-            traj[i] = {"obs": [obs[i]], "act": [], "rew": [], "term": [], "trunc": [], "succ": [], "viol": []}
+        buffers.start(slots, obs)
     episode_start = np.ones(k, dtype=bool)
     state: Any = None
     while (slot_episode >= 0).any():
@@ -122,34 +159,15 @@ def run_episodes(
         obs = result.obs
         active = slot_episode >= 0
         if record:
-            for i in np.flatnonzero(active):
-                t = traj[i]
-                t["obs"].append(obs[i])
-                t["act"].append(actions[i])
-                t["rew"].append(result.reward[i])
-                t["term"].append(result.terminated[i])
-                t["trunc"].append(result.truncated[i])
-                t["succ"].append(report.tuned[i])
-                t["viol"].append(report.violation_db[i])
+            buffers.add(np.flatnonzero(active), obs, actions, result.reward, result.terminated, result.truncated, report.tuned,
+                        report.violation_db)  # fmt: skip
         finished = np.flatnonzero(done & active)
         for i in finished:
             j = int(slot_episode[i])
             summary = EpisodeSummary(seeds[j], bool(result.terminated[i]), int(core.steps[i]), float(returns[i]), report.violation_db[i].copy())
             summaries[j] = summary
             if record and on_episode is not None:
-                t = traj[i]
-                on_episode(
-                    EpisodeRecord(
-                        seed=seeds[j],
-                        observations=np.asarray(t["obs"], dtype=np.float32),
-                        actions=np.asarray(t["act"], dtype=np.float32),
-                        rewards=np.asarray(t["rew"], dtype=np.float64),
-                        terminations=np.asarray(t["term"], dtype=bool),
-                        truncations=np.asarray(t["trunc"], dtype=bool),
-                        success=np.asarray(t["succ"], dtype=bool),
-                        violation_db=np.asarray(t["viol"], dtype=np.float64),
-                    )
-                )
+                on_episode(buffers.record(i, seeds[j]))
             if progress is not None:
                 progress(summary)
         episode_start = np.zeros(k, dtype=bool)
@@ -166,8 +184,7 @@ def run_episodes(
             returns[restart] = 0.0
             episode_start[restart] = True
             if record:
-                for i in new_slots:
-                    traj[i] = {"obs": [obs[i]], "act": [], "rew": [], "term": [], "trunc": [], "succ": [], "viol": []}
+                buffers.start(restart, obs)
     return [s for s in summaries if s is not None]
 
 

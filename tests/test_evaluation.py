@@ -62,6 +62,27 @@ def test_recorded_trajectories_are_complete():
         assert by_seed[r.seed].length == len(r.actions)
 
 
+def test_recorded_trajectories_replay_on_a_single_env():
+    """Slots reused mid-run (the oracle finishes episodes in 1-3 steps, unevenly) record exactly the
+    transitions a single env gives for the same seed and actions."""
+    from cftool.envs.single import CavityFilterEnv
+
+    spec = resolve_spec("6p2z")
+    records = []
+    seeds = evaluation_seeds(3, 7)
+    run_episodes(make_policy("oracle", spec), spec, seeds, num_envs=3, record=True, on_episode=records.append)
+    assert len({len(r.actions) for r in records}) > 1  # uneven lengths: the buffers restart slots mid-run
+    env = CavityFilterEnv(spec=spec)
+    for r in records:
+        obs, _ = env.reset(seed=r.seed)
+        np.testing.assert_array_equal(obs, r.observations[0])
+        for t, action in enumerate(r.actions):
+            obs, reward, terminated, truncated, info = env.step(action)
+            np.testing.assert_allclose(obs, r.observations[t + 1], atol=1e-6)
+            assert reward == pytest.approx(r.rewards[t]) and terminated == r.terminations[t] and truncated == r.truncations[t]
+            assert info["is_success"] == r.success[t]
+
+
 def test_metrics_keys():
     spec = resolve_spec("6p2z")
     res = evaluate_policy(make_policy("zero", spec), spec, n=4, seed=0, num_envs=4)

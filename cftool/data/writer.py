@@ -417,6 +417,36 @@ class DatasetWriter:
             self._pending_bytes = 0
             raise
 
+    def _set_attrs(self, obj, values: Mapping[str, Any]) -> None:
+        """Scalar attributes by h5py's low-level API (a fifth of the cost of ``group.attrs[...]``,
+        measured; episodes carry 5-7 of them), with the types ``attrs[...]`` would give them:
+        int64, float64, bool (h5py's enum) and variable-length UTF-8 strings."""
+        import h5py
+
+        scalar = self._scalar_space
+        for key, value in values.items():
+            if isinstance(value, (bool, np.bool_)):
+                data = np.array(value, dtype=np.bool_)
+            elif isinstance(value, (int, np.integer)):
+                data = np.array(value, dtype=np.int64)
+            elif isinstance(value, (float, np.floating)):
+                data = np.array(value, dtype=np.float64)
+            elif isinstance(value, str):
+                data = np.array(value, dtype=h5py.string_dtype())
+            else:  # anything else (arrays, bytes): h5py's own conversion
+                h5py.AttributeManager(h5py.Group(obj))[key] = value
+                continue
+            attr = h5py.h5a.create(obj, key.encode(), self._type(data.dtype), scalar)
+            attr.write(data)
+
+    @property
+    def _scalar_space(self):
+        if "_scalar" not in self._types:
+            import h5py
+
+            self._types["_scalar"] = h5py.h5s.create(h5py.h5s.SCALAR)
+        return self._types["_scalar"]
+
     def _type(self, dtype: np.dtype):
         if dtype not in self._types:
             import h5py
@@ -460,22 +490,16 @@ class DatasetWriter:
 
         encoded = item.encoded.result() if isinstance(item.encoded, Future) else item.encoded
         index = self.total_episodes + len(self._written)
-        group = self._file.create_group(f"episode_{index}")
-        attrs = group.attrs
-        attrs.create("id", index)
-        attrs.create("total_steps", item.steps)
-        if item.seed is not None:
-            attrs.create("seed", item.seed)
-        for key, value in item.attrs.items():
-            attrs[key] = value
+        group = h5py.h5g.create(self._file.id, f"episode_{index}".encode())
+        self._set_attrs(group, {"id": index, "total_steps": item.steps, **({} if item.seed is None else {"seed": item.seed}), **item.attrs})
         subgroups = {}
         for name, array in item.arrays.items():
             parent, _, leaf = name.rpartition("/")
             if parent and parent not in subgroups:
-                subgroups[parent] = group.create_group(parent)
+                subgroups[parent] = h5py.h5g.create(group, parent.encode())
             location = subgroups[parent] if parent else group
             space = h5py.h5s.create_simple(array.shape, (h5py.h5s.UNLIMITED, *array.shape[1:]))
-            dset = h5py.h5d.create(location.id, leaf.encode(), self._type(array.dtype), space, dcpl=self._dcpl(item.chunks[name], array.dtype))
+            dset = h5py.h5d.create(location, leaf.encode(), self._type(array.dtype), space, dcpl=self._dcpl(item.chunks[name], array.dtype))
             if self._level is None:
                 dset.write(h5py.h5s.ALL, h5py.h5s.ALL, array)
                 continue
