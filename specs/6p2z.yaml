@@ -58,8 +58,14 @@ screws:
   tunable_ports: false
   crosstalk: {coupling_to_resonator: 0.1, resonator_to_coupling: 0.02}
   nonlinearity: 0.05
-  end_stop: 4.0
+  end_stop: 2.0  # +-1.2 on M_ii, +-24 % on couplings: 8p4z's travel; see below
 detuning: {resonator: 0.8, coupling: 0.15}
+# End stops: at 4.0 unit actions (+-2.4 on M_ii, +-48 % on couplings) a Dreamer agent (discount 0.9,
+# 24k steps) learned to drive six of the seven coupling screws into their stops and re-centre the
+# resonators: a wide-band response that passes the insertion-loss mask and halves the S11 violation,
+# reward -1.41 against -3.78 for the detuned start -- a local optimum no engineer would use. At 2.0
+# the same policy gets -2.77; the travel still covers the detuning (max 1.33 unit actions) and the
+# oracle tunes 100 % [99.6, 100] of 1000 instances in 1.83 steps.
 # Non-tunables, calibrated (benchmarks/env_calibration.py, seeds 0..): with Qu ±20 %, ports ±1 %,
 # parasitics 0.003 and drift ±0.1 MHz, returning every screw to θ* tuned 100 % of instances, so the
 # agent had nothing to infer. Ports ±3 %, parasitics ±0.01 and drift ±0.5 MHz: θ* tunes 44 %,
