@@ -479,10 +479,27 @@ def _cftool_experiments(c: "MlflowClient", filter_name: str | None) -> list[str]
     return [e.experiment_id for e in exps]
 
 
+def sqlite_store_path(uri: str) -> Path | None:
+    """The file of a ``sqlite:///`` tracking URI (None for other stores and in-memory SQLite)."""
+    if not uri.startswith("sqlite:///"):
+        return None
+    path = uri[len("sqlite:///"):].split("?", 1)[0]
+    return Path(path) if path and path != ":memory:" else None
+
+
+def _require_existing_store(uri: str, what: str) -> None:
+    """A lookup in a SQLite store that does not exist raises :class:`RunNotFound` instead of
+    letting MLflow create an empty ``mlflow.db`` as a side effect of a typo."""
+    path = sqlite_store_path(uri)
+    if path is not None and not path.exists():
+        raise RunNotFound(f"{what}: there is no tracking store at {describe_uri(uri)}")
+
+
 def find_run(ref: str, filter_name: str | None = None, tracking_uri: str | None = None) -> TrackedRun:
     """A run by id, or by name: the newest run of that name in the filter's experiment (in every
     ``cftool-*`` experiment when ``filter_name`` is None). Raises :class:`TrackingError` if none."""
     uri = resolve_tracking_uri(tracking_uri)
+    _require_existing_store(uri, f"no run with id or name {ref!r}")
     c = client(uri)
     try:
         if is_run_id(ref):

@@ -247,3 +247,14 @@ def test_mlflow_chatter_stays_off_the_console(tmp_path):
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=tmp_path, timeout=120)
     assert done.returncode == 0, done.stderr
     assert done.stdout == "" and done.stderr == ""
+
+
+def test_find_run_in_a_missing_sqlite_store_creates_nothing(tmp_path):
+    from cftool.tracking import RunNotFound, find_run, sqlite_store_path
+
+    db = tmp_path / "sub" / "mlflow.db"
+    uri = f"sqlite:///{db}"
+    assert sqlite_store_path(uri) == db and sqlite_store_path("http://host:5000") is None
+    with pytest.raises(RunNotFound, match="there is no tracking store at"):
+        find_run("some-run", "6p2z", uri)
+    assert not db.exists() and not db.parent.exists()
