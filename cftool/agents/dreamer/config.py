@@ -9,6 +9,17 @@ layers, 32 latents of 16 classes, 2 × 256 actor/critic, batch 16 × 32, imagina
 128 of the batch's posterior states, with the paper's changes: fully
 connected encoder/decoder, no termination head, and ``decoder_std = "learned"``.
 
+Three defaults differ from DreamerV2's after measurement on 6p2z (one seed each; success stayed 0 %
+in every run so far, so these are measured on returns and on the world model's accuracy):
+
+* ``discount`` 0.9 and ``actor_entropy`` 3e-3 (DreamerV2: 0.99 and 1e-4; the paper names exactly
+  these two as its most influential settings): evaluation return at 16k steps −174 against −907
+  with DreamerV2's values (6p2z with its former 4.0 end stops, 1000 filters; random policy −832).
+* Gaussian latents (``discrete = 0``, 32 dimensions) instead of 32 × 16 classes: a world model trained
+  on the same replay (1500 updates, fixed data) ranks the true one-step effect of seven candidate
+  actions per filter with Spearman ρ 0.60 against 0.42, reconstructs with MSE 0.019 against 0.025,
+  and updates ~25 % faster.
+
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
 A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
@@ -44,7 +55,7 @@ class ModelConfig:
     deter: int = 200  # GRU state
     rssm_hidden: int = 200
     stoch: int = 32  # latent variables
-    discrete: int = 16  # classes per latent; 0 = Gaussian latents of size ``stoch``
+    discrete: int = 0  # classes per latent; 0 = Gaussian latents of size ``stoch`` (measured better, see above)
     unimix: float = 0.01  # uniform mix of the discrete latents' probabilities
     gaussian_min_std: float = 0.1
     layer_norm: bool = True
@@ -74,7 +85,7 @@ class ModelConfig:
     ac_eps: float = 1e-5
     ac_clip: float = 100.0
     actor_grad: str = "dynamics"  # "dynamics" (backprop through the model) or "reinforce"
-    actor_entropy: float = 1e-4
+    actor_entropy: float = 3e-3  # DreamerV2: 1e-4 (see the module docstring)
     actor_init_std: float = 1.0  # pre-tanh std at initialisation
     actor_min_std: float = 0.05
     actor_max_std: float = 2.0
@@ -82,7 +93,7 @@ class ModelConfig:
     slow_target_every: int = 100
     slow_target_fraction: float = 1.0
     horizon: int = 12
-    discount: float = 0.99
+    discount: float = 0.9  # DreamerV2: 0.99 (see the module docstring)
     lambda_: float = 0.95
     imag_starts: int | None = 128  # posterior states the imagination starts from (None: all B·L)
 
