@@ -7,7 +7,9 @@ the same :class:`~cftool.data.DatasetWriter` (gzip, undo journal, one commit per
   :class:`~cftool.envs.core.TuningCore`, ``--episodes`` episodes (default 1000);
 * **single-env loop**: a :class:`~cftool.envs.single.CavityFilterEnv` stepped one action at a time
   (``reset(seed=...)`` per episode, the same training seeds), ``--single-episodes`` episodes; its
-  rate is scaled to the batched episode count.
+  rate is scaled to the batched episode count. It runs twice, with the writer compressing in its
+  background thread and synchronously in the loop; the faster of the two is the baseline (in a
+  Python-bound loop the background thread's GIL hand-offs can cost more than the compression).
 
 Steps/s count environment steps (all episodes of the random policy run to the 100-step horizon).
 The env-only rows repeat both without storing anything, to show what the dataset writing costs.
@@ -42,14 +44,16 @@ from cftool.evaluation import run_episodes, training_seeds
 from cftool.spec import resolve_spec
 
 
-def single_env_loop(spec, episodes: int, root: Path | None) -> tuple[int, float]:
-    """(steps, seconds) of a CavityFilterEnv loop; stores the episodes when ``root`` is given."""
+def single_env_loop(spec, episodes: int, root: Path | None, threaded: bool = True) -> tuple[int, float]:
+    """(steps, seconds) of a CavityFilterEnv loop; stores the episodes when ``root`` is given, with
+    the writer compressing in its background thread (``threaded``) or in the loop itself."""
     env = CavityFilterEnv(spec=spec)
     policy = RandomPolicy(spec, seed=0)
     writer = None
     if root is not None:
         obs_space, act_space = make_spaces(spec)
-        writer = DatasetWriter.create(root / "single" / "data", dataset_id="bench/single-v0", observation_space=obs_space, action_space=act_space)
+        writer = DatasetWriter.create(root / "single" / "data", dataset_id="bench/single-v0", observation_space=obs_space,
+                                      action_space=act_space, threaded=threaded)  # fmt: skip
     steps = 0
     start = time.perf_counter()
     for seed in training_seeds(1, episodes):
@@ -101,7 +105,7 @@ def main() -> None:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
         f"{args.filter}, random policy, horizon {spec.episode.horizon}; best of {args.repeats}"
     )
-    names = ["single-env loop + dataset", f"cftool collect, {args.num_envs} envs"]
+    names = ["single-env loop + dataset", f"cftool collect, {args.num_envs} envs", "single-env loop + dataset, sync writer"]
     if not args.skip_env_only:
         names += ["single-env loop, env only", f"run_episodes, {args.num_envs} envs, env only"]
     runs: dict[str, list[tuple[int, int, float]]] = {name: [] for name in names}  # (episodes, steps, seconds)
@@ -113,6 +117,11 @@ def main() -> None:
             steps, seconds = single_env_loop(spec, args.single_episodes, root / f"single{rep}")
             runs[names[0]].append((args.single_episodes, steps, seconds))
             shutil.rmtree(root / f"single{rep}", ignore_errors=True)
+            # The background compression thread competes with a Python-bound loop for the GIL
+            # (measured: it can halve the loop's rate), so the baseline is the faster of both writers.
+            steps, seconds = single_env_loop(spec, args.single_episodes, root / f"sync{rep}", threaded=False)
+            runs[names[2]].append((args.single_episodes, steps, seconds))
+            shutil.rmtree(root / f"sync{rep}", ignore_errors=True)
 
             start = time.perf_counter()
             result = collect(spec, "random", args.episodes, f"bench/batched{rep}-v0", root=root, num_envs=args.num_envs, seed=0)
@@ -123,10 +132,10 @@ def main() -> None:
 
             if not args.skip_env_only:
                 steps, seconds = single_env_loop(spec, args.single_episodes, None)
-                runs[names[2]].append((args.single_episodes, steps, seconds))
+                runs[names[3]].append((args.single_episodes, steps, seconds))
                 start = time.perf_counter()
                 summaries = run_episodes(RandomPolicy(spec), spec, training_seeds(2, args.episodes), num_envs=args.num_envs)
-                runs[names[3]].append((args.episodes, sum(s.length for s in summaries), time.perf_counter() - start))
+                runs[names[4]].append((args.episodes, sum(s.length for s in summaries), time.perf_counter() - start))
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -138,12 +147,13 @@ def main() -> None:
     for name in names:
         episodes, steps, seconds = best[name]
         print(f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {rate[name]:9,.0f} {median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s")
-    ratio = rate[names[1]] / rate[names[0]]
-    line = f"batched / single-env, both storing: {ratio:.1f}x"
+    single = max(rate[names[0]], rate[names[2]])  # the faster baseline
+    ratio = rate[names[1]] / single
+    line = f"batched / faster single-env loop, both storing: {ratio:.1f}x"
     if not args.skip_env_only:
-        line += f"; env only: {rate[names[3]] / rate[names[2]]:.1f}x"
+        line += f"; env only: {rate[names[4]] / rate[names[3]]:.1f}x"
     print(f"{line}; dataset {size_mb:.0f} MB for {args.episodes} episodes")
-    print(f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={rate[names[0]]:.0f} ratio={ratio:.2f}")
+    print(f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} ratio={ratio:.2f}")
 
 
 if __name__ == "__main__":
