@@ -67,7 +67,7 @@ detuning: {resonator: 0.8, coupling: 0.15}
 # the same policy gets -2.77; the travel still covers the detuning (max 1.33 unit actions) and the
 # oracle tunes 100 % [99.6, 100] of 1000 instances in 1.83 steps; zero and random 0 %, theta* 45.5 %.
 # SAC (same protocol as the screw steps above) at end stops 2.0: 0 % up to 35k (0.2 % at 15k),
-# 29.4 % at 40k, 0.4 % at 45k, 62 % at 50k, 99.6 % at 55k, 100 % at 60k (2.9 steps a filter).
+# 29.4 % at 40k, 0.4 % at 45k, 62 % at 50k, 99.6 % at 55k, 100 % at 60k-100k (2.3 steps at 100k).
 # Non-tunables, calibrated (benchmarks/env_calibration.py, seeds 0..): with Qu ±20 %, ports ±1 %,
 # parasitics 0.003 and drift ±0.1 MHz, returning every screw to θ* tuned 100 % of instances, so the
 # agent had nothing to infer. Ports ±3 %, parasitics ±0.01 and drift ±0.5 MHz: θ* tunes 44 %,
