@@ -48,11 +48,11 @@ def test_shapes_through_world_model_and_imagination(discrete):
     assert agent.wm.reward(feat).shape == (b, length)
     assert loss.ndim == 0 and torch.isfinite(loss)
     start = {k: post[k].reshape(-1, post[k].shape[-1]).detach() for k in ("deter", "stoch")}
-    feats, log_probs, entropies, actions = agent.ac.imagine(agent.wm, start, m.horizon)
+    feats, log_probs, entropies, actions, means = agent.ac.imagine(agent.wm, start, m.horizon)
     n = b * length
     assert feats.shape == (m.horizon + 1, n, m.deter + stoch_dim)
     assert log_probs.shape == entropies.shape == (m.horizon, n)
-    assert actions.shape == (m.horizon, n, ACT) and actions.abs().max() <= 1
+    assert actions.shape == means.shape == (m.horizon, n, ACT) and actions.abs().max() <= 1
     metrics = agent.update()
     for key in ("train/recon_nll", "train/reward_loss", "train/kl", "train/actor_loss", "train/critic_loss"):
         assert math.isfinite(metrics[key])
@@ -123,6 +123,31 @@ def test_sigma_stays_inside_its_bounds():
     with torch.no_grad():
         _, std = dec(feat)
     assert float(std.min()) >= lo * (1 - 1e-5) and float(std.mean()) < 0.05
+
+
+def test_mean_penalty_frees_a_saturated_actor():
+    from cftool.agents.dreamer.behavior import mean_penalty
+
+    mean = torch.tensor([[0.5, -1.5, 2.5, -4.0]])
+    assert float(mean_penalty(mean, 1.5)) == pytest.approx(1.0**2 + 2.5**2)
+    assert float(mean_penalty(mean, 5.0)) == 0.0
+    # One screw's pre-tanh mean pushed deep into the tail (the measured pinned-screw actor): without
+    # the penalty its gradient is ~0 and it stays there; with it, updates bring it back.
+    results = {}
+    for reg in (0.0, 1.0):
+        agent = _agent(actor_mean_reg=reg)
+        last = agent.ac.actor.net[-1]
+        with torch.no_grad():
+            last.bias[0] = 8.0  # action dimension 0's mean
+        agent.ac.actor_opt = torch.optim.Adam(agent.ac.actor.parameters(), lr=0.2)
+        for _ in range(40):
+            metrics = agent.update()
+        with torch.no_grad():
+            _, post, _ = agent.wm.loss(agent.sample_batch())
+            mean, _ = agent.ac.actor.dist(agent.wm.rssm.feat(post))
+        results[reg] = float(mean[..., 0].mean())
+        assert "train/actor_mean_abs" in metrics and 0.0 <= metrics["train/actor_saturated"] <= 1.0
+    assert results[1.0] < 4.0 < results[0.0]
 
 
 def test_parse_decoder_std_and_defaults():

@@ -7,7 +7,9 @@ From ``N`` start states (posterior states of a replay batch, detached) the actor
     R_H = v(s_H),   R_t = r(s_{t+1}) + γ_{t+1} · ((1 − λ) · v(s_{t+1}) + λ · R_{t+1})
 
 with γ_t = ``discount`` (times the predicted continue probability when the termination head is
-on). The actor maximises Σ_t w_t R_t + η · H[π(·|s_t)], w_t = Π_{k<t} γ_k, either by backpropagating
+on). The actor maximises Σ_t w_t (R_t + η · H[π(·|s_t)] − c · Σ_i max(|μ_i| − b, 0)²), w_t = Π_{k<t} γ_k
+(the last term keeps the pre-squash means μ out of tanh's flat tails, see :func:`mean_penalty`;
+c = ``actor_mean_reg``, b = ``actor_mean_bound``), either by backpropagating
 through the learned dynamics (``actor_grad = "dynamics"``, DreamerV1/V2 continuous control) or by
 REINFORCE with the critic as baseline; the critic regresses R_t (in symlog space with
 ``critic_symlog``) and its slow copy, refreshed every ``slow_target_every`` updates, gives the targets.
@@ -20,6 +22,7 @@ from __future__ import annotations
 
 import copy
 import math
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -49,8 +52,8 @@ class Actor(nn.Module):
             return torch.tanh(mean)
         return torch.tanh(mean + std * torch.randn_like(std))
 
-    def sample(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(action, log π(a|s) with the tanh correction, pre-squash entropy)."""
+    def sample(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(action, log π(a|s) with the tanh correction, pre-squash entropy, pre-squash mean)."""
         mean, std = self.dist(feat)
         eps = torch.randn_like(std)
         u = mean + std * eps
@@ -58,7 +61,7 @@ class Actor(nn.Module):
         log_prob = (-0.5 * eps.detach() ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
         log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
         entropy = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(std)).sum(-1)
-        return action, log_prob, entropy
+        return action, log_prob, entropy, mean
 
     def log_prob(self, feat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         mean, std = self.dist(feat)
@@ -82,6 +85,29 @@ class Critic(ScalarHead):
     def loss(self, feat: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         pred = self(feat)
         return 0.5 * (pred - (symlog(target) if self.use_symlog else target)) ** 2
+
+
+def mean_penalty(mean: torch.Tensor, bound: float) -> torch.Tensor:
+    """``Σ_i max(|μ_i| − bound, 0)²`` over the action dimensions of pre-squash means ``[…, m]``.
+
+    A mean deep in tanh's flat tail has no gradient, through the tanh or through the dynamics, so
+    an actor that once pushed a screw hard keeps pushing it whatever it observes, and its samples
+    (tanh of μ ± σ) stop exploring that screw. Measured on 6p2z: the default actor of 32k steps held
+    five coupling screws at |μ| ≈ 5–6, turning them +1 every step from the first one on, into their
+    end stops in every filter. The penalty is zero inside ``bound``.
+    """
+    return (mean.abs() - bound).clamp(min=0.0).square().sum(-1)
+
+
+class Imagined(NamedTuple):
+    """An imagined rollout: features ``[H+1, N, F]``; log-probs, entropies ``[H, N]``; actions and
+    pre-squash means ``[H, N, m]``."""
+
+    feats: torch.Tensor
+    log_probs: torch.Tensor
+    entropies: torch.Tensor
+    actions: torch.Tensor
+    means: torch.Tensor
 
 
 def lambda_returns(reward: torch.Tensor, value: torch.Tensor, discount: torch.Tensor, lam: float) -> torch.Tensor:
@@ -126,16 +152,16 @@ class ActorCritic(nn.Module):
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
         self.updates = 0
 
-    def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int):
-        """Features ``[H+1, N, F]``, log-probs and entropies ``[H, N]`` of an imagined rollout."""
+    def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int) -> Imagined:
+        """An imagined rollout of ``horizon`` steps from ``start`` (see :class:`Imagined`)."""
         rssm = world_model.rssm
         state = {"deter": start["deter"], "stoch": start["stoch"]}
         feats = [rssm.feat(state)]
-        log_probs, entropies, actions = [], [], []
+        log_probs, entropies, actions, means = [], [], [], []
         for _ in range(horizon):
             feat = feats[-1]
             inp = feat if self.cfg.actor_grad == "dynamics" else feat.detach()
-            action, log_prob, entropy = self.actor.sample(inp)
+            action, log_prob, entropy, mean = self.actor.sample(inp)
             if self.cfg.actor_grad != "dynamics":
                 action = action.detach()
             state = rssm.img_step(state, action)
@@ -143,12 +169,13 @@ class ActorCritic(nn.Module):
             log_probs.append(log_prob)
             entropies.append(entropy)
             actions.append(action)
-        return torch.stack(feats), torch.stack(log_probs), torch.stack(entropies), torch.stack(actions)
+            means.append(mean)
+        return Imagined(*(torch.stack(x) for x in (feats, log_probs, entropies, actions, means)))
 
     def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):
-            feats, log_probs, entropies, _ = self.imagine(world_model, start, cfg.horizon)
+            feats, log_probs, entropies, _, means = self.imagine(world_model, start, cfg.horizon)
             reward = world_model.reward(feats[1:])  # [H, N]
             discount = torch.full_like(reward, cfg.discount)
             if world_model.termination is not None:
@@ -161,7 +188,8 @@ class ActorCritic(nn.Module):
             else:
                 baseline = self.critic.value(feats[:-1])
                 objective = log_probs * (returns - baseline).detach()
-            actor_loss = -(weights * (objective + cfg.actor_entropy * entropies)).mean()
+            penalty = cfg.actor_mean_reg * mean_penalty(means, cfg.actor_mean_bound) if cfg.actor_mean_reg else 0.0
+            actor_loss = -(weights * (objective + cfg.actor_entropy * entropies - penalty)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.ac_clip)
@@ -184,6 +212,8 @@ class ActorCritic(nn.Module):
             "train/critic_loss": float(critic_loss.detach()),
             "train/actor_entropy": float(entropies.detach().mean()),
             "train/actor_grad_norm": float(actor_norm),
+            "train/actor_mean_abs": float(means.detach().abs().mean()),
+            "train/actor_saturated": float((means.detach().abs() > 3.0).float().mean()),
             "train/imag_return": float(returns.detach()[0].mean()),
             "train/imag_reward": float(reward.detach().mean()),
             "train/value_mean": float(value.detach().mean()),
