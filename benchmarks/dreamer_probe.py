@@ -11,7 +11,9 @@ For ``--n`` evaluation filters (fixed seeds) and a checkpoint (file, folder, or 
    (unchanged) reward: a model that learned "things get worse" from its own replay drifts here.
 3. **Where the policy goes.** The deterministic policy runs ``--steps`` steps; the script prints the
    violation per mask, the reward, and the mean / spread of the true screw offsets over filters
-   (unit actions): screws pinned at ±end stop with a small spread mark an end-stop optimum.
+   (unit actions): screws pinned at ±end stop with a small spread mark an end-stop optimum. The
+   last actions and the actor's pre-tanh |mean| per screw tell a policy that keeps pushing a
+   pinned screw (actions near ±1), and whether its tanh is saturated (|mean| ≫ 3: no gradient).
 
 Run: ``python benchmarks/dreamer_probe.py RUN_OR_CHECKPOINT [--tracking-uri URI] [--n 128] [--steps 12]``.
 The last line is machine-readable: ``probe rank_corr=<f> success=<f> reward=<f> pinned_screws=<k>``.
@@ -110,6 +112,10 @@ def main() -> None:
     print(f"  screw offsets mean: {offsets.mean(0)}")
     print(f"  screw offsets std:  {offsets.std(0)}")
     print(f"  pinned at the ±{stop:g} end stops: {[spec.screw_names[i] for i in pinned]}")
+    with torch.no_grad():  # the last decision's pre-tanh means: a pinned screw pushed by a saturated actor has |μ| ≫ 3
+        mean, _ = agent.ac.actor.dist(rssm.feat(state[0]))
+    print(f"  last actions mean:  {action.mean(0)}")
+    print(f"  actor pre-tanh |mean|: {mean.abs().mean(0).numpy()}")
     print(f"probe rank_corr={rank_corr:.3f} success={done.mean():.3f} reward={reward.mean():.3f} pinned_screws={len(pinned)}")
 
 
