@@ -150,6 +150,27 @@ def test_mean_penalty_frees_a_saturated_actor():
     assert results[1.0] < 4.0 < results[0.0]
 
 
+def test_action_cost_shrinks_the_actors_pushes():
+    # An actor that pushes screw 0 at +tanh(1) every step: the control cost alone brings it back,
+    # without it the push stays (the tiny model's reward gives it no reason to change).
+    pushes = {}
+    for cost in (0.0, 1.0):
+        agent = _agent(actor_action_cost=cost)
+        last = agent.ac.actor.net[-1]
+        with torch.no_grad():
+            last.bias[0] = 1.0
+        agent.ac.actor_opt = torch.optim.Adam(agent.ac.actor.parameters(), lr=0.05)
+        for _ in range(40):
+            agent.update()
+        with torch.no_grad():
+            _, post, _ = agent.wm.loss(agent.sample_batch())
+            mean, _ = agent.ac.actor.dist(agent.wm.rssm.feat(post))
+        pushes[cost] = float(torch.tanh(mean[..., 0]).abs().mean())
+    assert pushes[1.0] < 0.2 < 0.5 < pushes[0.0]
+    with pytest.raises(ValueError, match="actor_action_cost"):
+        tiny_config(actor_action_cost=-1.0).validate()
+
+
 def test_parse_decoder_std_and_defaults():
     assert parse_decoder_std("learned") == "learned" and parse_decoder_std("1.0") == 1.0 and parse_decoder_std(0.01) == 0.01
     with pytest.raises(ValueError):

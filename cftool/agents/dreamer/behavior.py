@@ -7,7 +7,10 @@ From ``N`` start states (posterior states of a replay batch, detached) the actor
     R_H = v(s_H),   R_t = r(s_{t+1}) + γ_{t+1} · ((1 − λ) · v(s_{t+1}) + λ · R_{t+1})
 
 with γ_t = ``discount`` (times the predicted continue probability when the termination head is
-on). The actor maximises Σ_t w_t (R_t + η · H[π(·|s_t)] − c · Σ_i max(|μ_i| − b, 0)²), w_t = Π_{k<t} γ_k
+on), and r(s_{t+1}) less the control cost ``actor_action_cost · ‖a_t‖²`` when that is set: a screw
+pushed against its end stop changes nothing, so the model's gradient for pushing on is zero and
+nothing would pull the actor back from an end stop it reached; the cost makes a push that changes
+nothing worse than none. The actor maximises Σ_t w_t (R_t + η · H[π(·|s_t)] − c · Σ_i max(|μ_i| − b, 0)²), w_t = Π_{k<t} γ_k
 (the last term keeps the pre-squash means μ out of tanh's flat tails, see :func:`mean_penalty`;
 c = ``actor_mean_reg``, b = ``actor_mean_bound``), either by backpropagating
 through the learned dynamics (``actor_grad = "dynamics"``, DreamerV1/V2 continuous control) or by
@@ -175,8 +178,10 @@ class ActorCritic(nn.Module):
     def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):
-            feats, log_probs, entropies, _, means = self.imagine(world_model, start, cfg.horizon)
+            feats, log_probs, entropies, actions, means = self.imagine(world_model, start, cfg.horizon)
             reward = world_model.reward(feats[1:])  # [H, N]
+            if cfg.actor_action_cost:  # a control cost c·‖a_t‖² on the step that earns r(s_{t+1})
+                reward = reward - cfg.actor_action_cost * actions.square().sum(-1)
             discount = torch.full_like(reward, cfg.discount)
             if world_model.termination is not None:
                 discount = discount * torch.sigmoid(world_model.termination(feats[1:]))
