@@ -171,6 +171,22 @@ def test_action_cost_shrinks_the_actors_pushes():
         tiny_config(actor_action_cost=-1.0).validate()
 
 
+def test_automatic_entropy_coefficient_tracks_its_target():
+    # α (SAC's rule) grows while the policy is more certain than the target and shrinks while it is
+    # less: a near-deterministic actor (pre-tanh σ 0.06) against a broad one (σ 1.9), target −1 a dimension.
+    alphas = {}
+    for std in (0.06, 1.9):
+        agent = _agent(actor_target_entropy=-1.0, actor_init_std=std, alpha_lr=0.05)
+        for _ in range(10):
+            metrics = agent.update()
+        alphas[std] = metrics["train/actor_alpha"]
+        state = agent.state_dict()
+        assert "alpha_opt" in state and "log_alpha" in str(list(state["actor_critic"]))
+    assert alphas[0.06] > 1.3 and alphas[1.9] < 0.7
+    fixed = _agent().update()
+    assert "train/actor_alpha" not in fixed
+
+
 def test_parse_decoder_std_and_defaults():
     assert parse_decoder_std("learned") == "learned" and parse_decoder_std("1.0") == 1.0 and parse_decoder_std(0.01) == 0.01
     with pytest.raises(ValueError):

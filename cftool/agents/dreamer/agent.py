@@ -98,6 +98,7 @@ class DreamerAgent:
             "actor_critic": self.ac.state_dict(),
             "actor_opt": self.ac.actor_opt.state_dict(),
             "critic_opt": self.ac.critic_opt.state_dict(),
+            **({"alpha_opt": self.ac.alpha_opt.state_dict()} if self.ac.alpha_opt is not None else {}),
             "ac_updates": self.ac.updates,
             "updates": self.updates,
             "rng": self.rng.bit_generator.state,
@@ -111,6 +112,8 @@ class DreamerAgent:
         self.ac.load_state_dict(state["actor_critic"])
         self.ac.actor_opt.load_state_dict(state["actor_opt"])
         self.ac.critic_opt.load_state_dict(state["critic_opt"])
+        if self.ac.alpha_opt is not None and "alpha_opt" in state:
+            self.ac.alpha_opt.load_state_dict(state["alpha_opt"])
         self.ac.updates = int(state["ac_updates"])
         self.updates = int(state["updates"])
         self.rng.bit_generator.state = state["rng"]

@@ -17,6 +17,13 @@ through the learned dynamics (``actor_grad = "dynamics"``, DreamerV1/V2 continuo
 REINFORCE with the critic as baseline; the critic regresses R_t (in symlog space with
 ``critic_symlog``) and its slow copy, refreshed every ``slow_target_every`` updates, gives the targets.
 
+With ``actor_target_entropy`` set, the fixed η·H is replaced by SAC's automatic coefficient: the
+bonus is α·(−log π(a|s)) of the imagined (squashed) actions, and log α follows the gradient of
+−log α·(log π + m·target), so α grows while the policy's entropy is below m·target (m action
+dimensions) and shrinks above it. SAC starts at α = 1 and explores almost at random until its
+critic knows better (measured on 6p2z: α 0.77 at 1k steps, 0.02 at 17k), while a fixed η = 3e-3
+let the Dreamer actor commit within 3k steps.
+
 The actor is a tanh-squashed Gaussian: ``a = tanh(μ + σ·ε)``; the deterministic action is
 ``tanh(μ)``; the entropy bonus uses the pre-squash Gaussian's entropy.
 """
@@ -145,6 +152,7 @@ class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg):
         super().__init__()
         self.cfg = cfg
+        self.action_dim = action_dim
         self.actor = Actor(feat_dim, action_dim, cfg.actor_units, cfg.actor_layers, cfg.actor_init_std, cfg.actor_min_std,
                            cfg.actor_max_std, cfg.layer_norm)  # fmt: skip
         self.critic = Critic(feat_dim, cfg.actor_units, cfg.critic_layers, cfg.layer_norm, cfg.critic_symlog)
@@ -153,6 +161,11 @@ class ActorCritic(nn.Module):
             p.requires_grad_(False)
         self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.ac_eps)
         self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
+        self.log_alpha: nn.Parameter | None = None
+        self.alpha_opt: torch.optim.Optimizer | None = None
+        if cfg.actor_target_entropy is not None:  # SAC's automatic entropy coefficient
+            self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.actor_alpha_init)))
+            self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
         self.updates = 0
 
     def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int) -> Imagined:
@@ -194,11 +207,25 @@ class ActorCritic(nn.Module):
                 baseline = self.critic.value(feats[:-1])
                 objective = log_probs * (returns - baseline).detach()
             penalty = cfg.actor_mean_reg * mean_penalty(means, cfg.actor_mean_bound) if cfg.actor_mean_reg else 0.0
-            actor_loss = -(weights * (objective + cfg.actor_entropy * entropies - penalty)).mean()
+            if self.log_alpha is None:
+                bonus = cfg.actor_entropy * entropies
+            else:  # α·(−log π(a|s)), the squashed policy's entropy estimate, as in SAC
+                bonus = self.log_alpha.detach().exp() * -log_probs
+            actor_loss = -(weights * (objective + bonus - penalty)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.ac_clip)
         self.actor_opt.step()
+
+        metrics = {}
+        if self.log_alpha is not None:  # α rises while the entropy is below target, falls above it
+            target = cfg.actor_target_entropy * self.action_dim  # per action dimension in the config
+            alpha_loss = -(self.log_alpha * (log_probs.detach() + target)).mean()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            metrics["train/actor_alpha"] = float(self.log_alpha.detach().exp())
+            metrics["train/actor_log_prob"] = float(log_probs.detach().mean())
 
         critic_loss = (weights * self.critic.loss(feats[:-1].detach(), returns.detach())).mean()
         self.critic_opt.zero_grad(set_to_none=True)
@@ -212,7 +239,7 @@ class ActorCritic(nn.Module):
             with torch.no_grad():
                 for s, p in zip(self.slow_critic.parameters(), self.critic.parameters()):
                     s.mul_(1 - frac).add_(frac * p)
-        return {
+        return metrics | {
             "train/actor_loss": float(actor_loss.detach()),
             "train/critic_loss": float(critic_loss.detach()),
             "train/actor_entropy": float(entropies.detach().mean()),

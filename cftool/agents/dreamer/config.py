@@ -86,6 +86,9 @@ class ModelConfig:
     ac_clip: float = 100.0
     actor_grad: str = "dynamics"  # "dynamics" (backprop through the model) or "reinforce"
     actor_entropy: float = 3e-3  # DreamerV2: 1e-4 (see the module docstring)
+    actor_target_entropy: float | None = None  # per action dim; set: SAC's automatic α instead of actor_entropy (SAC: -1)
+    actor_alpha_init: float = 1.0
+    alpha_lr: float = 3e-4
     actor_action_cost: float = 0.0  # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
     actor_mean_reg: float = 0.0  # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
     actor_mean_bound: float = 1.5  # tanh(1.5) = 0.905: full-size turns stay reachable
@@ -161,6 +164,8 @@ class DreamerConfig:
             raise ValueError("decoder_init_std must lie strictly between decoder_min_std and decoder_max_std")
         if m.actor_grad not in ("dynamics", "reinforce"):
             raise ValueError("actor_grad must be 'dynamics' or 'reinforce'")
+        if not m.actor_alpha_init > 0 or not m.alpha_lr > 0:
+            raise ValueError("actor_alpha_init and alpha_lr must be positive")
         if m.actor_action_cost < 0:
             raise ValueError("actor_action_cost must be >= 0")
         if m.actor_mean_reg < 0 or m.actor_mean_bound <= 0:
