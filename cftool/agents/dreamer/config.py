@@ -88,7 +88,7 @@ class ModelConfig:
     actor_entropy: float = 3e-3  # DreamerV2: 1e-4 (see the module docstring)
     actor_target_entropy: float | None = None  # per action dim; set: SAC's automatic α instead of actor_entropy (SAC: -1)
     actor_alpha_init: float = 1.0
-    alpha_lr: float = 3e-4
+    alpha_lr: float = 1.5e-3  # SAC: 3e-4 an update at one update an env step; Dreamer updates every 5 steps
     actor_action_cost: float = 0.0  # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
     actor_mean_reg: float = 0.0  # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
     actor_mean_bound: float = 1.5  # tanh(1.5) = 0.905: full-size turns stay reachable
