@@ -135,7 +135,7 @@ def test_mean_penalty_frees_a_saturated_actor():
     # the penalty its gradient is ~0 and it stays there; with it, updates bring it back.
     results = {}
     for reg in (0.0, 1.0):
-        agent = _agent(actor_mean_reg=reg)
+        agent = _agent(actor_mean_reg=reg, actor_action_cost=0.0, actor_target_entropy=None)
         last = agent.ac.actor.net[-1]
         with torch.no_grad():
             last.bias[0] = 8.0  # action dimension 0's mean
@@ -155,7 +155,7 @@ def test_action_cost_shrinks_the_actors_pushes():
     # without it the push stays (the tiny model's reward gives it no reason to change).
     pushes = {}
     for cost in (0.0, 1.0):
-        agent = _agent(actor_action_cost=cost)
+        agent = _agent(actor_action_cost=cost, actor_mean_reg=0.0, actor_target_entropy=None)
         last = agent.ac.actor.net[-1]
         with torch.no_grad():
             last.bias[0] = 1.0
@@ -183,7 +183,7 @@ def test_automatic_entropy_coefficient_tracks_its_target():
         state = agent.state_dict()
         assert "alpha_opt" in state and "log_alpha" in str(list(state["actor_critic"]))
     assert alphas[0.06] > 1.3 and alphas[1.9] < 0.7
-    fixed = _agent().update()
+    fixed = _agent(actor_target_entropy=None).update()
     assert "train/actor_alpha" not in fixed
 
 

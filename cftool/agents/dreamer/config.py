@@ -20,6 +20,19 @@ in every run so far, so these are measured on returns and on the world model's a
   actions per filter with Spearman ρ 0.60 against 0.42, reconstructs with MSE 0.019 against 0.025,
   and updates ~25 % faster.
 
+Three behaviour-learning defaults come from measuring why the actor failed (6p2z, seed 0, 1000
+filters; before them every variant tuned 0 % at 16k and 32k): its policy drove several coupling
+screws into their end stops in the first steps of every episode and left them there (pre-tanh means
+of 5–6, tanh saturated), though the reward improves monotonically on the way back to the nominal
+screws. A screw pushed against its stop changes nothing, so the model's gradient for it is zero
+and nothing pulled the actor back. With SAC's automatic entropy coefficient
+(``actor_target_entropy`` −1 a screw, α from 1 — SAC explores almost at random until its critic
+knows better), a control cost of 0.01·‖a‖² on imagined steps (``actor_action_cost``) and a penalty
+on pre-tanh means beyond ±1.5 (``actor_mean_reg``), the learned-σ Dreamer tuned 0.8 % at 24k,
+17.6 % at 28k (250 filters) and **57.1 % [54.0, 60.1] at 32k**, against 0 % for σ = 1.0 with the same
+settings and 0 % for SAC at 30k and 35k. Each alone (the cost, the penalty, or both with extra
+exploration noise) still left the screws pinned at 16k.
+
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
 A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
@@ -85,12 +98,12 @@ class ModelConfig:
     ac_eps: float = 1e-5
     ac_clip: float = 100.0
     actor_grad: str = "dynamics"  # "dynamics" (backprop through the model) or "reinforce"
-    actor_entropy: float = 3e-3  # DreamerV2: 1e-4 (see the module docstring)
-    actor_target_entropy: float | None = None  # per action dim; set: SAC's automatic α instead of actor_entropy (SAC: -1)
+    actor_entropy: float = 3e-3  # used only with actor_target_entropy = None (DreamerV2: 1e-4)
+    actor_target_entropy: float | None = -1.0  # per action dim: SAC's automatic α (None: the fixed actor_entropy)
     actor_alpha_init: float = 1.0
     alpha_lr: float = 1.5e-3  # SAC: 3e-4 an update at one update an env step; Dreamer updates every 5 steps
-    actor_action_cost: float = 0.0  # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
-    actor_mean_reg: float = 0.0  # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
+    actor_action_cost: float = 0.01  # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
+    actor_mean_reg: float = 1.0  # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
     actor_mean_bound: float = 1.5  # tanh(1.5) = 0.905: full-size turns stay reachable
     actor_init_std: float = 1.0  # pre-tanh std at initialisation
     actor_min_std: float = 0.05
