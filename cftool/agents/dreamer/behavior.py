@@ -25,7 +25,8 @@ critic knows better (measured on 6p2z: α 0.77 at 1k steps, 0.02 at 17k), while 
 let the Dreamer actor commit within 3k steps.
 
 The actor is a tanh-squashed Gaussian: ``a = tanh(μ + σ·ε)``; the deterministic action is
-``tanh(μ)``; the entropy bonus uses the pre-squash Gaussian's entropy.
+``tanh(μ)``; the fixed entropy bonus uses the pre-squash Gaussian's entropy, the automatic one
+−log π of the squashed sample (as SAC).
 """
 
 from __future__ import annotations

@@ -9,8 +9,8 @@ layers, 32 latents of 16 classes, 2 × 256 actor/critic, batch 16 × 32, imagina
 128 of the batch's posterior states, with the paper's changes: fully
 connected encoder/decoder, no termination head, and ``decoder_std = "learned"``.
 
-Three defaults differ from DreamerV2's after measurement on 6p2z (one seed each; success stayed 0 %
-in every run so far, so these are measured on returns and on the world model's accuracy):
+Three defaults differ from DreamerV2's after measurement on 6p2z (one seed each; success was 0 %
+in all of those runs, so these are measured on returns and on the world model's accuracy):
 
 * ``discount`` 0.9 and ``actor_entropy`` 3e-3 (DreamerV2: 0.99 and 1e-4; the paper names exactly
   these two as its most influential settings): evaluation return at 16k steps −174 against −907
@@ -30,8 +30,9 @@ and nothing pulled the actor back. With SAC's automatic entropy coefficient
 knows better), a control cost of 0.01·‖a‖² on imagined steps (``actor_action_cost``) and a penalty
 on pre-tanh means beyond ±1.5 (``actor_mean_reg``), the learned-σ Dreamer tuned 0.8 % at 24k,
 17.6 % at 28k (250 filters) and **57.1 % [54.0, 60.1] at 32k**, against 0 % for σ = 1.0 with the same
-settings and 0 % for SAC at 30k and 35k. Each alone (the cost, the penalty, or both with extra
-exploration noise) still left the screws pinned at 16k.
+settings and 0 % for SAC at 30k and 35k. The cost alone, the penalty alone and the two together
+(also with extra exploration noise) still left the screws pinned at 16k; the automatic coefficient
+alone was not measured.
 
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
