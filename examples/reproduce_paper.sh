@@ -10,15 +10,15 @@
 #
 # Expected run time on the 2-core machine (everything runs one after another; a second job at the same
 # time only halves the speed of both), from the measured speeds — SAC about 35 env steps/s on 6p2z,
-# Dreamer 6p2z 32k steps in about 90 min a seed, 8p4z 100k steps in about 5 h a seed, SAC 8p4z 1M
+# Dreamer 6p2z 32k steps in about 25 min a seed (22.7 min measured with a second training beside it), 8p4z 100k steps in about 5 h a seed, SAC 8p4z 1M
 # steps in about 8 h a seed, one 10 000-filter evaluation 1-3 min; the fixed-sigma Dreamer variants
 # are assumed as fast as the learned one (same networks):
 #
 #   6p2z (defaults: SAC 100k steps, Dreamer 32k steps)
 #     SAC      10 seeds x 50 min            =   8.3 h
-#     Dreamer  3 variants x 10 seeds x 90 min = 45.0 h
+#     Dreamer  3 variants x 10 seeds x 25 min = 12.5 h
 #     evaluate 40 runs x 1-3 min            =   0.7-2 h
-#     total                                 about 54-56 h (2.3 days)
+#     total                                 about 21.5-23 h (0.9 days)
 #   8p4z (defaults: SAC 1M steps, Dreamer 100k steps)
 #     SAC      10 seeds x 8 h               =  80 h
 #     Dreamer  3 variants x 10 seeds x 5 h  = 150 h
