@@ -30,7 +30,7 @@ and nothing pulled the actor back. With SAC's automatic entropy coefficient
 knows better), a control cost of 0.01·‖a‖² on imagined steps (``actor_action_cost``) and a penalty
 on pre-tanh means beyond ±1.5 (``actor_mean_reg``), the learned-σ Dreamer tuned 0.8 % at 24k,
 17.6 % at 28k (250 filters) and **57.1 % [54.0, 60.1] at 32k**, against 0 % for σ = 1.0 with the same
-settings and 0 % for SAC at 30k and 35k (seed 1: 0 % at 32k, so not yet robust). The cost alone, the penalty alone and the two together
+settings and 0 % for SAC at 30k and 35k (seeds 1–3: 0 %, 20.3 %, 0 % at 32k, so not yet robust). The cost alone, the penalty alone and the two together
 (also with extra exploration noise) still left the screws pinned at 16k; the automatic coefficient
 alone was not measured.
 
