@@ -153,7 +153,6 @@ class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg):
         super().__init__()
         self.cfg = cfg
-        self.action_dim = action_dim
         self.actor = Actor(feat_dim, action_dim, cfg.actor_units, cfg.actor_layers, cfg.actor_init_std, cfg.actor_min_std,
                            cfg.actor_max_std, cfg.layer_norm)  # fmt: skip
         self.critic = Critic(feat_dim, cfg.actor_units, cfg.critic_layers, cfg.layer_norm, cfg.critic_symlog)
@@ -220,7 +219,7 @@ class ActorCritic(nn.Module):
 
         metrics = {}
         if self.log_alpha is not None:  # α rises while the entropy is below target, falls above it
-            target = cfg.actor_target_entropy * self.action_dim  # per action dimension in the config
+            target = cfg.actor_target_entropy * means.shape[-1]  # per action dimension in the config
             alpha_loss = -(self.log_alpha * (log_probs.detach() + target)).mean()
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
