@@ -7,9 +7,9 @@ the same :class:`~cftool.data.DatasetWriter` (gzip, undo journal, one commit per
   :class:`~cftool.envs.core.TuningCore`, ``--episodes`` episodes (default 1000);
 * **single-env loop**: a :class:`~cftool.envs.single.CavityFilterEnv` stepped one action at a time
   (``reset(seed=...)`` per episode, the same training seeds), ``--single-episodes`` episodes; its
-  rate is scaled to the batched episode count. It runs twice, with the writer compressing in its
-  background thread and synchronously in the loop; the faster of the two is the baseline (in a
-  Python-bound loop the background thread's GIL hand-offs can cost more than the compression).
+  rate is scaled to the batched episode count. It runs twice, with the writer's background thread
+  (compressing and writing) and synchronously in the loop; the faster of the two is the baseline (in
+  a Python-bound loop the background thread's GIL hand-offs can cost more than the writing).
 
 Steps/s count environment steps (all episodes of the random policy run to the 100-step horizon).
 The env-only rows repeat both without storing anything, to show what the dataset writing costs.
@@ -46,7 +46,7 @@ from cftool.spec import resolve_spec
 
 def single_env_loop(spec, episodes: int, root: Path | None, threaded: bool = True) -> tuple[int, float]:
     """(steps, seconds) of a CavityFilterEnv loop; stores the episodes when ``root`` is given, with
-    the writer compressing in its background thread (``threaded``) or in the loop itself."""
+    the writer compressing and writing in its background thread (``threaded``) or in the loop itself."""
     env = CavityFilterEnv(spec=spec)
     policy = RandomPolicy(spec, seed=0)
     writer = None
@@ -117,7 +117,7 @@ def main() -> None:
             steps, seconds = single_env_loop(spec, args.single_episodes, root / f"single{rep}")
             runs[names[0]].append((args.single_episodes, steps, seconds))
             shutil.rmtree(root / f"single{rep}", ignore_errors=True)
-            # The background compression thread competes with a Python-bound loop for the GIL
+            # The background writer thread competes with a Python-bound loop for the GIL
             # (measured: it can halve the loop's rate), so the baseline is the faster of both writers.
             steps, seconds = single_env_loop(spec, args.single_episodes, root / f"sync{rep}", threaded=False)
             runs[names[2]].append((args.single_episodes, steps, seconds))

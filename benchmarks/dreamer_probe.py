@@ -14,6 +14,11 @@ For ``--n`` evaluation filters (fixed seeds) and a checkpoint (file, folder, or 
    (unit actions): screws pinned at ±end stop with a small spread mark an end-stop optimum. The
    last actions and the actor's pre-tanh |mean| per screw tell a policy that keeps pushing a
    pinned screw (actions near ±1), and whether its tanh is saturated (|mean| ≫ 3: no gradient).
+4. **Ways out, from where the policy stops.** On copies of the filters at that point: the true and
+   the predicted reward of the policy's next action, of no move, of turning the pinned screws back
+   from their stops, and of moving every screw 10 % / 30 % of the way to θ*. A model that predicts
+   the ways out worse than they are has not seen such moves (an exploration problem); one that
+   predicts them right while the policy stays put points at the actor.
 
 Run: ``python benchmarks/dreamer_probe.py RUN_OR_CHECKPOINT [--tracking-uri URI] [--n 128] [--steps 12]``.
 The last line is machine-readable: ``probe rank_corr=<f> success=<f> reward=<f> pinned_screws=<k>``.
@@ -116,6 +121,28 @@ def main() -> None:
         mean, _ = agent.ac.actor.dist(rssm.feat(state[0]))
     print(f"  last actions mean:  {action.mean(0)}")
     print(f"  actor pre-tanh |mean|: {mean.abs().mean(0).numpy()}")
+
+    # 4. Ways out: true (on copies of the filters) against predicted one-step rewards from here.
+    import copy
+
+    next_action, next_state = agent.predict(obs, state, start, deterministic=True)
+    sign = np.sign(offsets)
+    ways = {"the policy's next action": next_action, "no move": np.zeros_like(next_action)}
+    for turn in (0.25, 0.5, 1.0):
+        move = np.zeros_like(next_action)
+        move[:, pinned] = -turn * sign[:, pinned]
+        ways[f"pinned screws back {turn:g}"] = move
+    for frac in (0.1, 0.3):
+        ways[f"every screw {frac:.0%} toward θ*"] = np.clip(-frac * offsets, -1.0, 1.0)
+    print(f"{'ways out, from there':36s} {'true reward':>12s} {'predicted':>10s}")
+    for name, action in ways.items():
+        action = np.where(done[:, None], 0.0, action).astype(np.float32)
+        _, true_reward, *_ = copy.deepcopy(env).step(action)
+        with torch.no_grad():
+            prior = rssm.img_step(next_state[0], torch.as_tensor(action), sample=False)
+            predicted = wm.reward(rssm.feat(prior)).numpy()
+        live = ~done
+        print(f"  {name:34s} {np.clip(true_reward[live], -30, None).mean():12.3f} {predicted[live].mean():10.3f}")
     print(f"probe rank_corr={rank_corr:.3f} success={done.mean():.3f} reward={reward.mean():.3f} pinned_screws={len(pinned)}")
 
 

@@ -83,6 +83,17 @@ class _EpisodeBuffers:
 
     def add(self, slots: np.ndarray, obs, actions, reward, terminated, truncated, success, violation) -> None:
         t = self.length[slots]
+        if len(slots) == len(self.length) and (t == t[0]).all():  # all slots in step: slices (3x cheaper)
+            s = int(t[0])
+            self.obs[:, s + 1] = obs
+            self.act[:, s] = actions
+            self.rew[:, s] = reward
+            self.term[:, s] = terminated
+            self.trunc[:, s] = truncated
+            self.succ[:, s] = success
+            self.viol[:, s] = violation
+            self.length += 1
+            return
         self.obs[slots, t + 1] = obs[slots]
         self.act[slots, t] = actions[slots]
         self.rew[slots, t] = reward[slots]

@@ -274,6 +274,32 @@ def test_full_disk_keeps_listed_episodes(tmp_path, monkeypatch):
     assert Dataset(path).seeds() == [0, 1, 2]
 
 
+def test_failure_on_the_writer_thread_surfaces_later(tmp_path, monkeypatch):
+    """With the writer thread, append only queues: a refused write is raised by the next flush (or
+    append), then every append says the writer is broken; the listed episodes stay intact."""
+    path = tmp_path / "data"
+    writer = create(path, commit_interval=3600.0)  # appends return at once, episodes listed on flush
+    writer.append(**make_episode(0, 5, True), seed=0)
+    writer.append(**make_episode(1, 5, True), seed=1)
+    writer.flush()
+    assert writer.total_episodes == 2
+
+    def full(self, data):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(journal_module.JournaledFile, "write", full)
+    writer.append(**make_episode(2, 5, True), seed=2)  # queued: the write fails on the thread
+    with pytest.raises(OSError) as info:
+        writer.flush()
+    assert info.value.errno == errno.ENOSPC
+    with pytest.raises(DatasetError, match="earlier write failed"):
+        writer.append(**make_episode(3, 5, True), seed=3)
+    writer.abort()
+    monkeypatch.undo()
+    with Dataset(path) as ds:
+        assert len(ds) == 2 and ds.seeds() == [0, 1]
+
+
 def test_group_commit(tmp_path):
     """Episodes arriving faster than the commit interval are listed together, at the latest on flush."""
     path = tmp_path / "data"

@@ -109,7 +109,7 @@ def test_sigma_stays_inside_its_bounds():
     with torch.no_grad():
         dec.std_head.weight.zero_()
         dec.std_head.bias.fill_(-1e4)
-    assert float(dec(torch.randn(3, 5))[1].max()) == pytest.approx(lo, rel=1e-4)
+    assert float(dec(torch.randn(3, 5))[1].max().detach()) == pytest.approx(lo, rel=1e-4)
     # Gradient descent on the NLL of perfectly reconstructed data drives σ to the floor, not below.
     dec = Decoder(5, 11, 8, 1, std="learned", min_std=lo, max_std=hi, init_std=0.3)
     opt = torch.optim.Adam(dec.parameters(), lr=0.05)

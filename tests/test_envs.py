@@ -49,6 +49,24 @@ def test_same_seed_same_instance_as_filter_model():
     np.testing.assert_array_equal(info["qu"], nt.qu[0])
 
 
+@pytest.mark.parametrize("name", ["6p2z", "8p4z"])  # fixed and tunable port couplings
+def test_compiled_circuit_matrix_equals_assemble_then_prepare(name):
+    """The step's compiled FilterModel.prepared gives the bits of prepare(assemble(...)), parasitics,
+    drift, per-resonator Qu and port scales included."""
+    from cftool.sim.circuit import prepare
+    from cftool.sim.filter import FilterModel
+
+    spec = resolve_spec(name)
+    model = FilterModel(spec)
+    offsets, nt = model.sample(np.random.default_rng(11), 37)
+    assert np.abs(nt.parasitic).max() > 0 and np.abs(nt.drift_mhz).max() > 0
+    params = model.parameters(offsets)
+    expected = prepare(*model.assemble(params, nt), spec.f0_hz, spec.bw_hz)
+    for got, want in zip(model.prepared(params, nt), expected):
+        assert got.shape == want.shape and got.dtype == want.dtype
+        np.testing.assert_array_equal(got, want)
+
+
 def test_reward_termination_and_truncation():
     spec = resolve_spec("6p2z")
     env = CavityFilterEnv(spec=spec)

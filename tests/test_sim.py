@@ -327,8 +327,35 @@ def test_touchstone_needs_the_s2p_suffix(tmp_path):
         s.write_touchstone(tmp_path / "filter.txt")
 
 
+def test_kernel_split_over_threads_is_bit_identical(monkeypatch):
+    """A batch split over 1, 2 or 3 threads (uneven chunks, the one-at-a-time tail included) gives
+    the same bits; the thread count follows set_kernel_threads, then CFTOOL_SIM_THREADS."""
+    from cftool.sim import _kernels
+
+    M, m_s, m_l, qu = random_filters(np.random.default_rng(5), 4 * _kernels.PARALLEL_MIN_BATCH + 3, 6)
+    results = []
+    try:
+        for threads in (1, 2, 3):
+            _kernels.set_kernel_threads(threads)
+            assert _kernels.kernel_threads() == threads
+            results.append(s_parameters(M, m_s, m_l, qu, F0, BW, FREQ).stacked())
+        _kernels.set_kernel_threads(None)
+        monkeypatch.setenv("CFTOOL_SIM_THREADS", "3")
+        assert _kernels.kernel_threads() == 3
+        monkeypatch.setenv("CFTOOL_SIM_THREADS", "many")
+        with pytest.warns(UserWarning, match="not a positive integer"):
+            assert _kernels.kernel_threads() >= 1
+        with pytest.raises(ValueError, match=">= 1"):
+            _kernels.set_kernel_threads(0)
+    finally:
+        _kernels.set_kernel_threads(None)
+    np.testing.assert_array_equal(results[0], results[1])
+    np.testing.assert_array_equal(results[0], results[2])
+
+
 def test_parallel_kernel_leaves_torch_threads_alone():
-    """numba's OpenMP layer would reset torch's thread count; the kernel uses the work-queue layer."""
+    """numba's OpenMP layer would reset torch's thread count; the kernels split batches over Python
+    threads instead."""
     import torch
 
     from cftool.sim._kernels import PARALLEL_MIN_BATCH

@@ -14,12 +14,15 @@ Per episode ``i`` the group ``episode_{i}`` of ``data/main_data.hdf5`` holds
 
 and the attributes ``id``, ``total_steps``, ``seed`` plus whatever the caller adds (cftool adds
 ``filter``, ``policy``, ``success`` and ``return``). Every array is chunked (≤ 1 MiB per chunk,
-``maxshape=(None, …)`` as Minari writes them) and gzip-compressed with the shuffle filter. The
-compression runs in a background thread (``zlib`` releases the GIL) and the finished chunks are
-written with ``write_direct_chunk``, so compressing overlaps the simulation; byte planes that do not
-compress (the mantissa bits of noisy floats) go into stored deflate blocks (:func:`_deflate_planes`),
-which makes it ~4x cheaper than plain zlib at the same ratio. Any HDF5 reader decompresses the
-chunks as ordinary shuffle + gzip chunks.
+``maxshape=(None, …)`` as Minari writes them) and gzip-compressed with the shuffle filter. One
+writer thread compresses (``zlib`` releases the GIL), writes the finished chunks with
+``write_direct_chunk`` and commits, episode by episode in append order, so the writing overlaps the
+simulation; ``append`` only queues (with back-pressure at ``MAX_PENDING`` episodes or
+``MAX_PENDING_BYTES``), and a write that fails there is raised by the next ``append``, ``flush`` or
+``close``. Byte planes that do not compress (the mantissa bits of noisy floats) go into stored
+deflate blocks and skewed ones are Huffman-coded (:func:`_deflate_planes`), which makes it ~6x
+cheaper than plain zlib for ~2 % more bytes. Any HDF5 reader decompresses the chunks as ordinary
+shuffle + gzip chunks.
 
 Crash safety: an episode becomes part of the dataset only when ``metadata.json`` lists it. A commit
 flushes the HDF5 file, *then* replaces ``metadata.json`` atomically (temporary file + ``os.replace``)
@@ -85,7 +88,7 @@ class _Pending:
     steps: int
     arrays: dict[str, np.ndarray]  # "observations", …, "infos/success"
     chunks: dict[str, tuple[int, ...]]
-    encoded: Future | dict[str, list[bytes]] | None = field(default=None)
+    encoded: dict[str, list[bytes]] | None = field(default=None)  # the compressed chunks, once encoded
 
     @property
     def nbytes(self) -> int:
@@ -124,32 +127,39 @@ _PROBE_BYTES = 4096
 
 def _deflate_planes(planes: np.ndarray, level: int) -> bytes:
     """One zlib stream of the shuffled chunk ``planes`` ``[itemsize, n]`` (byte plane k = byte k of
-    every element), deflating only the planes that compress.
+    every element), spending deflate's time only where it pays.
 
     Noisy float32 observations have one compressible plane (sign and exponent) and three of random
     mantissa bits that no level shrinks; deflate would spend three quarters of its time on them.
-    Each plane is compressed separately (a probe of its first 4 KiB decides: deflate at ``level``,
-    Huffman coding only for skewed bytes without repeats, or stored blocks — level 0, at copying
-    speed — for random ones) and the raw deflate segments are concatenated — every
-    segment but the last ends on a sync flush, a non-final block — under one zlib header and the
-    Adler-32 of the whole chunk. The result is an ordinary zlib stream: HDF5's deflate filter (and
-    ``zlib.decompress``) reads it like any other.
+    Each plane is compressed separately (a probe of its first 4 KiB decides: stored blocks — level
+    0, at copying speed — for random bytes; Huffman coding alone for skewed bytes, unless matching
+    repeats saves more than a third of the Huffman size; else deflate at ``level``) and the raw deflate
+    segments are concatenated — every segment but the last ends on a sync flush, a non-final block —
+    under one zlib header and the Adler-32 of the whole chunk. The result is an ordinary zlib stream:
+    HDF5's deflate filter (and ``zlib.decompress``) reads it like any other. Planes of at most
+    ``2 × _PROBE_BYTES`` (small arrays) go through one ``zlib.compress`` call instead: there the
+    per-plane set-up would cost more than the coding.
+
+    The exponent plane of an 8p4z observation chunk: deflate (level 1) 36.6 kB in 1.12 ms, Huffman
+    alone 45.1 kB in 0.59 ms (whole episodes: 2.5 % more bytes for half the encoding time).
     """
+    planes = np.ascontiguousarray(planes)  # the shuffle: one transposing copy
+    if planes.shape[1] <= 2 * _PROBE_BYTES:
+        return zlib.compress(planes, level)
     pieces = [b"\x78\x01"]  # zlib header: deflate, 32 KiB window
     adler = 1
     last = len(planes) - 1
-    planes = np.ascontiguousarray(planes)  # the shuffle: one transposing copy
     for k in range(len(planes)):
         data = memoryview(planes[k])
         adler = zlib.adler32(data, adler)
-        plane_level, strategy = level, zlib.Z_DEFAULT_STRATEGY
-        if len(data) > 2 * _PROBE_BYTES:
-            probe = data[:_PROBE_BYTES]
-            ratio = len(zlib.compress(probe, level)) / len(probe)
-            if ratio > 0.97:  # random bits: stored blocks
-                plane_level = 0
-            elif ratio > 0.5:  # skewed bytes without repeats (exponents): entropy coding alone, 2.5x faster
-                strategy = zlib.Z_HUFFMAN_ONLY
+        probe = data[:_PROBE_BYTES]
+        huffman = zlib.compressobj(level, zlib.DEFLATED, -15, 8, zlib.Z_HUFFMAN_ONLY)
+        huffman_size = len(huffman.compress(probe) + huffman.flush())
+        plane_level, strategy = level, zlib.Z_HUFFMAN_ONLY
+        if huffman_size > 0.97 * len(probe):  # random bits: stored blocks
+            plane_level = 0
+        elif len(zlib.compress(probe, level)) < (2 / 3) * huffman_size:  # repeats worth matching
+            strategy = zlib.Z_DEFAULT_STRATEGY
         segment = zlib.compressobj(plane_level, zlib.DEFLATED, -15, 8, strategy)
         pieces.append(segment.compress(data))
         pieces.append(segment.flush(zlib.Z_FINISH if k == last else zlib.Z_SYNC_FLUSH))
@@ -179,8 +189,11 @@ class DatasetWriter:
         self.metadata = metadata
         self._file, self._journal = opened  # the h5py.File and the JournaledFile beneath it
         self._level = compression_level
-        self._executor = ThreadPoolExecutor(1, thread_name_prefix="cftool-compress") if threaded and compression_level is not None else None
-        self._pending: collections.deque[_Pending] = collections.deque()
+        # One writer thread compresses (zlib releases the GIL), writes and commits the episodes in
+        # order, so the caller's simulation (compiled, GIL-free) runs meanwhile. (A separate
+        # compressing thread was slower on 2 cores: 17.7-20.7k steps/s against 21.2-21.6k.)
+        self._executor = ThreadPoolExecutor(1, thread_name_prefix="cftool-writer") if threaded else None
+        self._queue: collections.deque[tuple[Future, int]] = collections.deque()  # (task, bytes) in order
         self._pending_bytes = 0
         self._types: dict = {}
         self._dcpls: dict = {}
@@ -337,7 +350,8 @@ class DatasetWriter:
 
     @property
     def pending(self) -> int:
-        return len(self._pending)
+        """Episodes appended but not yet written (still queued for the writer thread)."""
+        return sum(not future.done() for future, _ in self._queue)
 
     # --- writing ---------------------------------------------------------------------------------
     def append(
@@ -354,9 +368,13 @@ class DatasetWriter:
         """Queue one episode (T steps). It is listed at the first commit after it is written.
 
         ``observations`` has T+1 rows; ``actions``, ``rewards``, ``terminations``, ``truncations``
-        and every ``infos`` array T rows. Raises :class:`ValueError` for inconsistent shapes and
-        ``OSError`` if the disk refuses the data (the dataset keeps the episodes listed so far).
+        and every ``infos`` array T rows. The arrays are read later, on the writer thread: do not
+        modify them after the call. Raises :class:`ValueError` for inconsistent shapes and
+        ``OSError`` if the disk refuses the data, here or at a later call (the dataset keeps the
+        episodes listed so far).
         """
+        if self._file is not None:
+            self._reap(block=False)  # a failure on the writer thread surfaces here, as itself
         self._check_usable()
         obs = _as_stored(observations, self.observation_space.dtype, "observations")
         act = _as_stored(actions, self.action_space.dtype, "actions")
@@ -383,39 +401,68 @@ class DatasetWriter:
             arrays[f"infos/{key}"] = value
         chunks = {name: _chunk_shape(a.shape, a.dtype.itemsize) for name, a in arrays.items()}
         item = _Pending(None if seed is None else int(seed), dict(attrs or {}), steps, arrays, chunks)
-        if self._level is not None:
-            if self._executor is not None:
-                item.encoded = self._executor.submit(_encode, arrays, chunks, self._level)
-            else:
-                item.encoded = _encode(arrays, chunks, self._level)
-        self._pending.append(item)
-        self._pending_bytes += item.nbytes
         now = time.monotonic()
         idle = now - self._last_append >= self.commit_interval  # episodes come slowly: list each at once
         self._last_append = now
-        self._drain(keep=0 if idle else MAX_PENDING, commit=idle)
+        if self._executor is None:
+            self._guarded(self._store, item, idle)
+            return
+        self._reap(block=False)
+        idle = idle and not self._queue  # the writer keeps up: this episode is listed before append returns
+        while self._queue and (len(self._queue) >= MAX_PENDING or self._pending_bytes + item.nbytes > MAX_PENDING_BYTES):
+            self._reap_one()  # back-pressure: wait for the oldest
+        self._queue.append((self._executor.submit(self._store, item, idle), item.nbytes))
+        self._pending_bytes += item.nbytes
+        if idle:
+            self._reap(block=True)
 
     def flush(self) -> None:
         """Write and list every queued episode."""
-        self._drain(keep=0, commit=True)
+        self._reap(block=True)
+        if self._written:
+            self._guarded(self._commit)
 
-    def _drain(self, keep: int, commit: bool = False) -> None:
+    def _store(self, item: _Pending, commit: bool) -> None:
+        """Encode, write and (when due) commit one episode: on the writer thread, in append order."""
+        if self._broken is not None:
+            return
         try:
-            while self._pending:
-                head = self._pending[0]
-                ready = not isinstance(head.encoded, Future) or head.encoded.done()
-                if not ready and len(self._pending) <= keep and self._pending_bytes <= MAX_PENDING_BYTES:
-                    break
-                self._pending.popleft()
-                self._pending_bytes -= head.nbytes
-                self._write(head)
-            if self._written and (commit or time.monotonic() - self._last_commit >= self.commit_interval):
+            if self._level is not None:
+                item.encoded = _encode(item.arrays, item.chunks, self._level)
+            self._write(item)
+            if commit or time.monotonic() - self._last_commit >= self.commit_interval:
                 self._commit()
         except BaseException as exc:
             self._broken = exc
-            self._pending.clear()
-            self._pending_bytes = 0
             raise
+
+    def _guarded(self, fn, *args) -> None:
+        try:
+            fn(*args)
+        except BaseException as exc:
+            self._broken = exc
+            self._drop_queue()
+            raise
+
+    def _reap_one(self) -> None:
+        future, nbytes = self._queue.popleft()
+        self._pending_bytes -= nbytes
+        try:
+            future.result()
+        except BaseException:
+            self._drop_queue()
+            raise
+
+    def _reap(self, block: bool) -> None:
+        """Collect finished writes in order (all of them with ``block``); re-raise the first failure."""
+        while self._queue and (block or self._queue[0][0].done()):
+            self._reap_one()
+
+    def _drop_queue(self) -> None:
+        for future, _ in self._queue:
+            future.cancel()
+        self._queue.clear()
+        self._pending_bytes = 0
 
     def _set_attrs(self, obj, values: Mapping[str, Any]) -> None:
         """Scalar attributes by h5py's low-level API (a fifth of the cost of ``group.attrs[...]``,
@@ -488,7 +535,7 @@ class DatasetWriter:
         ``create_dataset`` per dataset, which adds up at hundreds of episodes a second)."""
         import h5py
 
-        encoded = item.encoded.result() if isinstance(item.encoded, Future) else item.encoded
+        encoded = item.encoded
         index = self.total_episodes + len(self._written)
         group = h5py.h5g.create(self._file.id, f"episode_{index}".encode())
         self._set_attrs(group, {"id": index, "total_steps": item.steps, **({} if item.seed is None else {"seed": item.seed}), **item.attrs})
@@ -557,8 +604,7 @@ class DatasetWriter:
 
         The journal stays in place, so the next open returns the file to its last commit.
         """
-        self._pending.clear()
-        self._pending_bytes = 0
+        self._drop_queue()
         self._shutdown_executor()
         if self._file is not None:
             file, self._file = self._file, None

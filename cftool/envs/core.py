@@ -29,7 +29,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from cftool.sim import _kernels
-from cftool.sim.circuit import EIG_CONDITION_LIMIT, direct_from_prepared, lowpass_frequency, prepare
+from cftool.sim.circuit import EIG_CONDITION_LIMIT, direct_from_prepared, lowpass_frequency
 from cftool.sim.filter import FilterModel, NonTunables
 from cftool.sim.masks import MaskEvaluator, MaskReport
 from cftool.sim.network import SParameters
@@ -126,9 +126,7 @@ class TuningCore:
             offsets, nt, keys, counters = self.offsets, self.non_tunables, self.keys.copy(), self.steps.copy()
         else:
             offsets, nt, keys, counters = self.offsets[indices], self.non_tunables[indices], self.keys[indices], self.steps[indices]
-        spec = self.spec
-        M, m_s, m_l, qu = self.model.assemble(self.model.parameters(offsets), nt)
-        prepared = prepare(M, m_s, m_l, qu, spec.f0_hz, spec.bw_hz)
+        prepared = self.model.prepared(self.model.parameters(offsets), nt)
         obs, worst, violation, _ = self._run(prepared, keys, counters, keep_measured=False)
         return obs, self.masks.report(worst, violation), _Measurement(self, prepared, keys, counters)
 

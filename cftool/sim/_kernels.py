@@ -2,8 +2,8 @@
 
 **Fast path** (:func:`pole_residue_batch`). LAPACK's ``zgeev`` costs ~30 µs on an 8×8 matrix, almost
 all of it call overhead; these kernels do the mathematics inside compiled loops over the batch
-(``prange`` over the cores), ``LANES`` instances at a time: every inner loop runs over the lanes in
-real arithmetic, so it compiles to SIMD instructions and one instance's chains of dependent
+(split over the cores by :func:`run_split`), ``LANES`` instances at a time: every inner loop runs
+over the lanes in real arithmetic, so it compiles to SIMD instructions and one instance's chains of dependent
 operations overlap with the others'. Per instance: a Householder reduction to Hessenberg form
 ``B = Q·H·Qᴴ`` (the reflectors are kept, Q is never formed); the eigenvalues by single-shift QR with
 Wilkinson shifts and deflation (eigenvalues only: no Schur vectors are accumulated); each eigenvector
@@ -32,15 +32,13 @@ sequence of the same (key, counter, stream).
 from __future__ import annotations
 
 import os
+import threading
+import warnings
+from concurrent.futures import ThreadPoolExecutor
+from itertools import count
 
 import numpy as np
-
-# numba's OpenMP layer shares libgomp with torch and resets torch's thread count on every parallel
-# call (measured: a pinned 1-thread Dreamer update went back to 2 threads and ran 25x slower on a
-# loaded machine). Its own work-queue layer leaves torch alone; a user's NUMBA_THREADING_LAYER wins.
-os.environ.setdefault("NUMBA_THREADING_LAYER", "workqueue")
-
-from numba import get_num_threads, njit, prange, uint32, uint64  # noqa: E402
+from numba import njit, uint32, uint64
 
 _EPS = 2.220446049250313e-16
 #: Reassociation and fused multiply-adds, but IEEE inf/nan semantics kept (the caller checks them).
@@ -918,28 +916,92 @@ def _forms_range(lo, hi, B, m_s, m_l, lam, out, condition):
         _store(b, w1[-2], out)
 
 
-def _n_chunks(batch: int) -> int:
-    """Chunks of whole lane groups for prange: about two per thread."""
-    groups = -(-batch // LANES)
-    return max(1, min(groups, 2 * get_num_threads()))
+@njit(nogil=True, **_OPTS)
+def _forms_chunk(lo, hi, B, m_s, m_l, lam, out, condition):
+    _forms_range(lo, hi, B, m_s, m_l, lam, out, condition)
 
 
-@njit(parallel=True, **_OPTS)
-def _batch_parallel(B, m_s, m_l, lam, out, condition, n_chunks):
-    groups = (B.shape[0] + LANES - 1) // LANES
-    per = (groups + n_chunks - 1) // n_chunks
-    for c in prange(n_chunks):
-        lo = c * per * LANES
-        _forms_range(lo, min(B.shape[0], lo + per * LANES), B, m_s, m_l, lam, out, condition)
-
-
-@njit(**_OPTS)
-def _batch_serial(B, m_s, m_l, lam, out, condition):
-    _forms_range(0, B.shape[0], B, m_s, m_l, lam, out, condition)
-
-
-#: Below this batch size the serial loop wins: starting the worker threads costs more than it saves.
+# --- splitting a batch over the cores ---------------------------------------------------------------------
+# Python threads over ``nogil`` kernels, not numba's ``prange``: numba's OpenMP layer shares libgomp
+# with torch and resets torch's thread count on every parallel call (measured: a pinned 1-thread
+# Dreamer update went back to 2 threads and ran 25x slower on a loaded machine), and its work-queue
+# layer scaled poorly inside the environment's step loop (an 8p4z step of 256 sub-envs: 11.1 µs an
+# instance in the kernel with 2 work-queue threads against 7.0 µs with two Python threads, 11.5 µs
+# serial; benchmarks/env_calibration.py measures the whole step).
+#: Below this batch size one thread does it all: handing chunks to another costs more than it saves.
 PARALLEL_MIN_BATCH = 32
+_SPLIT_THREADS: int | None = None
+_SPLIT_POOL: ThreadPoolExecutor | None = None
+_SPLIT_LOCK = threading.Lock()
+_WARNED: set[str] = set()
+
+
+def kernel_threads() -> int:
+    """Threads a batched kernel call uses: :func:`set_kernel_threads`, else ``CFTOOL_SIM_THREADS``,
+    else the cores this process may run on."""
+    if _SPLIT_THREADS is not None:
+        return _SPLIT_THREADS
+    env = os.environ.get("CFTOOL_SIM_THREADS")
+    if env:
+        try:
+            return _positive(int(env))
+        except ValueError:
+            if env not in _WARNED:
+                _WARNED.add(env)
+                warnings.warn(f"CFTOOL_SIM_THREADS={env!r} is not a positive integer; using every core", stacklevel=2)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on Linux
+        return max(1, os.cpu_count() or 1)
+
+
+def _positive(n: int) -> int:
+    if n < 1:
+        raise ValueError(f"kernel threads must be >= 1, got {n}")
+    return n
+
+
+def set_kernel_threads(n: int | None) -> None:
+    """Pin the kernels' thread count (``None``: back to the default of :func:`kernel_threads`)."""
+    global _SPLIT_THREADS
+    _SPLIT_THREADS = None if n is None else _positive(int(n))
+
+
+def _split_pool(workers: int) -> ThreadPoolExecutor:
+    global _SPLIT_POOL
+    with _SPLIT_LOCK:
+        if _SPLIT_POOL is None or _SPLIT_POOL._max_workers < workers:
+            if _SPLIT_POOL is not None:
+                _SPLIT_POOL.shutdown(wait=False)
+            _SPLIT_POOL = ThreadPoolExecutor(workers, thread_name_prefix="cftool-kernel")
+        return _SPLIT_POOL
+
+
+def run_split(kernel, batch: int, args: tuple) -> None:
+    """``kernel(lo, hi, *args)`` over ``[0, batch)`` in chunks of whole lane groups, on
+    :func:`kernel_threads` threads (the caller's among them). The chunks (two a thread, so a thread
+    that the OS delays does not hold the others up) go to whichever thread is free; each writes its
+    own rows of the outputs, so the result does not depend on the split."""
+    threads = kernel_threads()
+    groups = -(-batch // LANES)
+    if batch < PARALLEL_MIN_BATCH or threads == 1 or groups < 2:
+        kernel(0, batch, *args)
+        return
+    threads = min(threads, groups)
+    n_chunks = min(groups, 2 * threads)
+    per = -(-groups // n_chunks) * LANES
+    bounds = [(lo, min(batch, lo + per)) for lo in range(0, batch, per)]
+    ticket = count()
+
+    def worker() -> None:
+        while (i := next(ticket)) < len(bounds):  # next() on a count is atomic under the GIL
+            kernel(bounds[i][0], bounds[i][1], *args)
+
+    pool = _split_pool(threads - 1)
+    futures = [pool.submit(worker) for _ in range(threads - 1)]
+    worker()
+    for future in futures:
+        future.result()
 
 
 def pole_residue_batch(B, m_s, m_l, lam, out, condition) -> None:
@@ -948,10 +1010,7 @@ def pole_residue_batch(B, m_s, m_l, lam, out, condition) -> None:
     ``condition[b]`` receives the worst eigenvalue condition number (``inf`` when the instance must
     not use the pole–residue form); the caller redoes instances above its limit with the direct solve.
     """
-    if B.shape[0] >= PARALLEL_MIN_BATCH:
-        _batch_parallel(B, m_s, m_l, lam, out, condition, _n_chunks(B.shape[0]))
-    else:
-        _batch_serial(B, m_s, m_l, lam, out, condition)
+    run_split(_forms_chunk, B.shape[0], (B, m_s, m_l, lam, out, condition))
 
 
 # --- counter-based standard normals --------------------------------------------------------------------
@@ -1189,18 +1248,9 @@ def _measure_range(lo, hi, B, m_s, m_l, lam, keys, counters, sigma, masks, obs, 
             _measure_row(b, w1[-2], w1[-3], w1[-1], keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
 
 
-@njit(parallel=True, **_OPTS)
-def _measure_parallel(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition, n_chunks):
-    groups = (B.shape[0] + LANES - 1) // LANES
-    per = (groups + n_chunks - 1) // n_chunks
-    for c in prange(n_chunks):
-        lo = c * per * LANES
-        _measure_range(lo, min(B.shape[0], lo + per * LANES), B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
-
-
-@njit(**_OPTS)
-def _measure_serial(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
-    _measure_range(0, B.shape[0], B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+@njit(nogil=True, **_OPTS)
+def _measure_chunk(lo, hi, B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
+    _measure_range(lo, hi, B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
 
 
 def measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition) -> None:
@@ -1213,10 +1263,7 @@ def measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured,
     ``masks``: (parameter index, is-upper-bound, level dB, point offsets, point indices) arrays.
     """
     args = (B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
-    if B.shape[0] >= PARALLEL_MIN_BATCH:
-        _measure_parallel(*args, _n_chunks(B.shape[0]))
-    else:
-        _measure_serial(*args)
+    run_split(_measure_chunk, B.shape[0], args)
 
 
 @njit(**_OPTS)
@@ -1234,3 +1281,46 @@ def measure_rows(clean, rows, keys, counters, sigma, masks, obs, measured, worst
                 pm[8 * f + 2 * p] = clean[p, i, f].real
                 pm[8 * f + 2 * p + 1] = clean[p, i, f].imag
         _measure_row(b, pm, mrow, ubuf, keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
+
+
+# --- the circuit matrix of a batch (the environment's step, before the fast path) -------------------------
+@njit(cache=True)  # no fastmath: the same IEEE operations, in the same order, as FilterModel.assemble + prepare
+def prepared_batch(params, drift_mhz, parasitic, port_scale, qu, pairs, parasitic_pairs, tunable_ports,
+                   source_index, load_index, source_nominal, load_nominal, f0_hz, bw_hz, B, m_s, m_l):  # fmt: skip
+    """``B``, ``m_s``, ``m_l`` of :func:`cftool.sim.circuit.prepare` applied to
+    :meth:`cftool.sim.filter.FilterModel.assemble` — bit for bit, in one pass without temporaries.
+
+    ``params`` ``[batch, n_params]``, ``pairs`` / ``parasitic_pairs`` ``[·, 2]`` upper-triangle index
+    pairs, ``B`` ``[batch, N, N]`` complex and ``m_s`` / ``m_l`` ``[batch, N]`` are filled.
+    """
+    batch, n = B.shape[0], B.shape[1]
+    n_couplings = pairs.shape[0]
+    for b in range(batch):
+        for i in range(n):
+            for j in range(n):
+                B[b, i, j] = 0.0
+            m_s[b, i] = 0.0
+            m_l[b, i] = 0.0
+        shift = -2.0 * drift_mhz[b] * 1e6 / bw_hz
+        for c in range(n_couplings):
+            x = params[b, n + c]
+            B[b, pairs[c, 0], pairs[c, 1]] = x
+            B[b, pairs[c, 1], pairs[c, 0]] = x
+        for c in range(parasitic_pairs.shape[0]):
+            x = parasitic[b, c]
+            B[b, parasitic_pairs[c, 0], parasitic_pairs[c, 1]] = x
+            B[b, parasitic_pairs[c, 1], parasitic_pairs[c, 0]] = x
+        if tunable_ports:
+            src, load = params[b, params.shape[1] - 2], params[b, params.shape[1] - 1]
+        else:
+            src, load = source_nominal * port_scale[b, 0], load_nominal * port_scale[b, 1]
+        m_s[b, source_index] = src
+        m_l[b, load_index] = load
+        for i in range(n):
+            for j in range(n):
+                im = -(m_s[b, i] * m_s[b, j] + m_l[b, i] * m_l[b, j])
+                if i == j:
+                    im = im - f0_hz / (bw_hz * qu[b, i])
+                    B[b, i, i] = complex(params[b, i] + shift, im)
+                else:
+                    B[b, i, j] = complex(B[b, i, j].real, im)
