@@ -20,7 +20,7 @@ in all of those runs, so these are measured on returns and on the world model's 
   actions per filter with Spearman ρ 0.60 against 0.42, reconstructs with MSE 0.019 against 0.025,
   and updates ~25 % faster.
 
-Three behaviour-learning defaults come from measuring why the actor failed (6p2z, seed 0, 1000
+Four behaviour-learning defaults come from measuring why the actor failed (6p2z, seed 0, 1000
 filters; before them every variant tuned 0 % at 16k and 32k): its policy drove several coupling
 screws into their end stops in the first steps of every episode and left them there (pre-tanh means
 of 5–6, tanh saturated), though the reward improves monotonically on the way back to the nominal
@@ -30,9 +30,18 @@ and nothing pulled the actor back. With SAC's automatic entropy coefficient
 knows better), a control cost of 0.01·‖a‖² on imagined steps (``actor_action_cost``) and a penalty
 on pre-tanh means beyond ±1.5 (``actor_mean_reg``), the learned-σ Dreamer tuned 0.8 % at 24k,
 17.6 % at 28k (250 filters) and **57.1 % [54.0, 60.1] at 32k**, against 0 % for σ = 1.0 with the same
-settings and 0 % for SAC at 30k and 35k (seeds 1–3: 0 %, 20.3 %, 0 % at 32k, so not yet robust). The cost alone, the penalty alone and the two together
-(also with extra exploration noise) still left the screws pinned at 16k; the automatic coefficient
-alone was not measured.
+settings and 0 % for SAC at 30k and 35k — but seeds 1–3 tuned 0 %, 20.3 % and 0 % at 32k. The cost
+alone, the penalty alone and the two together (also with extra exploration noise) still left the
+screws pinned at 16k; the automatic coefficient alone was not measured.
+
+``alpha_lr`` 5e-4 instead of SAC's schedule (3e-4 an update × 5 env steps an update = 1.5e-3) made
+that robust. On the seeds that tuned nothing, the world model predicted the ways out of the pinned
+states worse than they are (seed 3 at 32k, from where its policy stops: moving every screw 30 % of
+the way to θ* truly improves the reward from −0.251 to −0.137, the model predicts −0.415 against
+−0.273 for no move; ``benchmarks/dreamer_probe.py``), because the near-deterministic policy (α 0.15
+at 8k) never tried such moves. With the slower rate α is 0.51 at 8k and 0.27 at 16k, the
+policy stays broader, and at 32k (1000 filters) seeds 0–3 tune 28.6 %, 59.4 %, 54.8 % and 58.1 %
+(mean 50.2 %, against 19.4 % at 1.5e-3).
 
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
@@ -102,7 +111,7 @@ class ModelConfig:
     actor_entropy: float = 3e-3  # used only with actor_target_entropy = None (DreamerV2: 1e-4)
     actor_target_entropy: float | None = -1.0  # per action dim: SAC's automatic α (None: the fixed actor_entropy)
     actor_alpha_init: float = 1.0
-    alpha_lr: float = 1.5e-3  # SAC: 3e-4 an update at one update an env step; Dreamer updates every 5 steps
+    alpha_lr: float = 5e-4  # α's Adam lr: SAC's schedule (1.5e-3 here) let α fall too fast; see the module docstring
     actor_action_cost: float = 0.01  # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
     actor_mean_reg: float = 1.0  # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
     actor_mean_bound: float = 1.5  # tanh(1.5) = 0.905: full-size turns stay reachable
