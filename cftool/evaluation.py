@@ -83,7 +83,7 @@ class _EpisodeBuffers:
 
     def add(self, slots: np.ndarray, obs, actions, reward, terminated, truncated, success, violation) -> None:
         t = self.length[slots]
-        if len(slots) == len(self.length) and (t == t[0]).all():  # all slots in step: slices (3x cheaper)
+        if len(slots) == len(self.length) and (t == t[0]).all():  # all in step: slices (0.20 ms vs 0.25, 256 8p4z)
             s = int(t[0])
             self.obs[:, s + 1] = obs
             self.act[:, s] = actions

@@ -407,7 +407,6 @@ class DatasetWriter:
         if self._executor is None:
             self._guarded(self._store, item, idle)
             return
-        self._reap(block=False)
         idle = idle and not self._queue  # the writer keeps up: this episode is listed before append returns
         while self._queue and (len(self._queue) >= MAX_PENDING or self._pending_bytes + item.nbytes > MAX_PENDING_BYTES):
             self._reap_one()  # back-pressure: wait for the oldest
