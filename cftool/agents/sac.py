@@ -574,6 +574,11 @@ class _Trainer:
                 self.run.name, total=c.total_steps, completed=start_step, sps="–", success=self._success_text()
             )
             self._progress.start()
+        if not getattr(model, "_custom_logger", False):
+            from stable_baselines3.common.logger import Logger
+
+            # Values only, no output: SB3's default logger creates an empty /tmp/SB3-<time> folder per learn().
+            model.set_logger(Logger(folder=None, output_formats=[]))
         try:
             with self.stop:
                 try:
