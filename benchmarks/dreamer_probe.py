@@ -27,6 +27,7 @@ The last line is machine-readable: ``probe rank_corr=<f> success=<f> reward=<f> 
 from __future__ import annotations
 
 import argparse
+import copy
 
 import numpy as np
 
@@ -123,8 +124,6 @@ def main() -> None:
     print(f"  actor pre-tanh |mean|: {mean.abs().mean(0).numpy()}")
 
     # 4. Ways out: true (on copies of the filters) against predicted one-step rewards from here.
-    import copy
-
     next_action, next_state = agent.predict(obs, state, start, deterministic=True)
     sign = np.sign(offsets)
     ways = {"the policy's next action": next_action, "no move": np.zeros_like(next_action)}
