@@ -124,6 +124,28 @@ def test_round_trip(tmp_path, options):
     assert not journal_path(path / "main_data.hdf5").exists()  # a clean close leaves no journal
 
 
+@pytest.mark.parametrize("level", [0, 1, 2, 3])
+def test_every_compression_level_compresses_and_reads_back(tmp_path, level):
+    # smooth, low-entropy observations: whatever the level, the chunks must come out smaller
+    obs = np.repeat(np.linspace(-1, 1, 6, dtype=np.float32)[:, None], OBS_SPACE.shape[0], axis=1)
+    ep = make_episode(0, 5, True)
+    path = tmp_path / "data"
+    with DatasetWriter.create(path, dataset_id="t/lvl-v0", observation_space=OBS_SPACE, action_space=ACT_SPACE, compression_level=level) as w:
+        w.append(obs, ep["actions"], ep["rewards"], ep["terminations"], ep["truncations"], seed=1)
+    with h5py.File(path / "main_data.hdf5", "r") as f:
+        dset = f["episode_0/observations"]
+        assert dset.compression == "gzip" and dset.shuffle
+        np.testing.assert_array_equal(dset[()], obs)  # HDF5's own deflate filter decodes the chunks
+        if level > 0:
+            assert dset.id.get_storage_size() < dset.dtype.itemsize * np.prod(dset.chunks)
+
+
+def test_unknown_compression_level_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="compression_level"):
+        DatasetWriter.create(tmp_path / "data", dataset_id="t/lvl-v0", observation_space=OBS_SPACE, action_space=ACT_SPACE, compression_level=9)
+    assert not (tmp_path / "data").exists()  # refused before anything was written
+
+
 def test_large_episode_spans_several_compressed_chunks(tmp_path):
     obs_dim = 4096  # 16 KiB rows: 64 rows per 1 MiB chunk, so 150 steps make 3 chunks (the last one partial)
     space = gym.spaces.Box(-1.0, 1.0, (obs_dim,), dtype=np.float32)

@@ -124,7 +124,7 @@ class JournaledFile(io.RawIOBase):
         return len(data)
 
     def write(self, data) -> int:
-        data = bytes(data)
+        data = memoryview(data).cast("B")  # h5py passes a view of HDF5's buffer: no copy
         self._save(self._pos, self._pos + len(data))
         _write_all(self._fd, data, self._pos)
         self._pos += len(data)

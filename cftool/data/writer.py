@@ -15,14 +15,11 @@ Per episode ``i`` the group ``episode_{i}`` of ``data/main_data.hdf5`` holds
 and the attributes ``id``, ``total_steps``, ``seed`` plus whatever the caller adds (cftool adds
 ``filter``, ``policy``, ``success`` and ``return``). Every array is chunked (≤ 1 MiB per chunk,
 ``maxshape=(None, …)`` as Minari writes them) and gzip-compressed with the shuffle filter. One
-writer thread compresses (``zlib`` releases the GIL), writes the finished chunks with
+writer thread compresses (ISA-L's deflate, which releases the GIL), writes the finished chunks with
 ``write_direct_chunk`` and commits, episode by episode in append order, so the writing overlaps the
 simulation; ``append`` only queues (with back-pressure at ``MAX_PENDING`` episodes or
 ``MAX_PENDING_BYTES``), and a write that fails there is raised by the next ``append``, ``flush`` or
-``close``. Byte planes that do not compress (the mantissa bits of noisy floats) go into stored
-deflate blocks and skewed ones are Huffman-coded (:func:`_deflate_planes`), which makes it ~6x
-cheaper than plain zlib for ~2 % more bytes. Any HDF5 reader decompresses the chunks as ordinary
-shuffle + gzip chunks.
+``close``. Any HDF5 reader decompresses the chunks as ordinary shuffle + gzip chunks.
 
 Crash safety: an episode becomes part of the dataset only when ``metadata.json`` lists it. A commit
 flushes the HDF5 file, *then* replaces ``metadata.json`` atomically (temporary file + ``os.replace``)
@@ -42,7 +39,6 @@ from __future__ import annotations
 import collections
 import os
 import time
-import zlib
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -68,8 +64,10 @@ from cftool.data.minari_format import (
 
 #: Target size of one HDF5 chunk (uncompressed).
 CHUNK_BYTES = 1 << 20
-#: gzip level: the observations are noisy float32 that gain ~15 % at any level, so level 1 (fastest).
+#: ISA-L deflate level (0-3; ``None``: uncompressed). The observations are noisy float32 that gain
+#: ~15 % at any level; level 1 compresses the sign and exponent bytes best of ISA-L's levels.
 DEFAULT_COMPRESSION_LEVEL = 1
+COMPRESSION_LEVELS = (0, 1, 2, 3)
 #: Episodes and bytes whose compression may be in flight before ``append`` waits for the oldest
 #: (room for a whole batch of episodes that finish at the same step, so compressing them overlaps
 #: the simulation of the next steps).
@@ -102,7 +100,15 @@ def _chunk_shape(shape: tuple[int, ...], itemsize: int) -> tuple[int, ...]:
 
 
 def _encode(arrays: dict[str, np.ndarray], chunks: dict[str, tuple[int, ...]], level: int) -> dict[str, list[bytes]]:
-    """HDF5's filter pipeline (shuffle, then deflate) applied to every chunk, by hand."""
+    """HDF5's filter pipeline (shuffle, then deflate) applied to every chunk, by hand.
+
+    The deflate is ISA-L's (``isal_zlib``: hand-written SIMD, and it releases the GIL), whose output
+    is an ordinary zlib stream that HDF5's deflate filter reads. On an 8p4z observation chunk
+    (101 × 968 noisy float32, shuffled) it takes 0.57 ms at level 1 and gives 334 kB; zlib takes
+    6.5 ms for 332 kB (``benchmarks/collect.py`` measures the effect on whole collections).
+    """
+    from isal import isal_zlib
+
     out: dict[str, list[bytes]] = {}
     for name, array in arrays.items():
         rows = chunks[name][0]
@@ -113,58 +119,16 @@ def _encode(arrays: dict[str, np.ndarray], chunks: dict[str, tuple[int, ...]], l
             if block.shape[0] < rows:  # HDF5 stores edge chunks at full size
                 block = np.concatenate([block, np.zeros((rows - block.shape[0], *block.shape[1:]), dtype=array.dtype)])
             raw = np.ascontiguousarray(block).view(np.uint8)
-            if itemsize == 1:
-                parts.append(zlib.compress(raw.tobytes(), level))
-            else:
-                parts.append(_deflate_planes(raw.reshape(-1, itemsize).T, level))
+            if itemsize > 1:  # the shuffle: byte k of every element together (one transposing copy)
+                raw = np.ascontiguousarray(raw.reshape(-1, itemsize).T)
+            parts.append(isal_zlib.compress(raw, level))
         out[name] = parts
     return out
 
 
-#: Byte planes smaller than this are always deflated; larger ones are probed first.
-_PROBE_BYTES = 4096
-
-
-def _deflate_planes(planes: np.ndarray, level: int) -> bytes:
-    """One zlib stream of the shuffled chunk ``planes`` ``[itemsize, n]`` (byte plane k = byte k of
-    every element), spending deflate's time only where it pays.
-
-    Noisy float32 observations have one compressible plane (sign and exponent) and three of random
-    mantissa bits that no level shrinks; deflate would spend three quarters of its time on them.
-    Each plane is compressed separately (a probe of its first 4 KiB decides: stored blocks — level
-    0, at copying speed — for random bytes; Huffman coding alone for skewed bytes, unless matching
-    repeats saves more than a third of the Huffman size; else deflate at ``level``) and the raw deflate
-    segments are concatenated — every segment but the last ends on a sync flush, a non-final block —
-    under one zlib header and the Adler-32 of the whole chunk. The result is an ordinary zlib stream:
-    HDF5's deflate filter (and ``zlib.decompress``) reads it like any other. Planes of at most
-    ``2 × _PROBE_BYTES`` (small arrays) go through one ``zlib.compress`` call instead: there the
-    per-plane set-up would cost more than the coding.
-
-    The exponent plane of an 8p4z observation chunk: deflate (level 1) 36.6 kB in 1.12 ms, Huffman
-    alone 45.1 kB in 0.59 ms (whole episodes: 2.5 % more bytes for half the encoding time).
-    """
-    planes = np.ascontiguousarray(planes)  # the shuffle: one transposing copy
-    if planes.shape[1] <= 2 * _PROBE_BYTES:
-        return zlib.compress(planes, level)
-    pieces = [b"\x78\x01"]  # zlib header: deflate, 32 KiB window
-    adler = 1
-    last = len(planes) - 1
-    for k in range(len(planes)):
-        data = memoryview(planes[k])
-        adler = zlib.adler32(data, adler)
-        probe = data[:_PROBE_BYTES]
-        huffman = zlib.compressobj(level, zlib.DEFLATED, -15, 8, zlib.Z_HUFFMAN_ONLY)
-        huffman_size = len(huffman.compress(probe) + huffman.flush())
-        plane_level, strategy = level, zlib.Z_HUFFMAN_ONLY
-        if huffman_size > 0.97 * len(probe):  # random bits: stored blocks
-            plane_level = 0
-        elif len(zlib.compress(probe, level)) < (2 / 3) * huffman_size:  # repeats worth matching
-            strategy = zlib.Z_DEFAULT_STRATEGY
-        segment = zlib.compressobj(plane_level, zlib.DEFLATED, -15, 8, strategy)
-        pieces.append(segment.compress(data))
-        pieces.append(segment.flush(zlib.Z_FINISH if k == last else zlib.Z_SYNC_FLUSH))
-    pieces.append(adler.to_bytes(4, "big"))
-    return b"".join(pieces)
+def _check_level(level: int | None) -> None:
+    if level is not None and level not in COMPRESSION_LEVELS:
+        raise ValueError(f"compression_level must be one of {COMPRESSION_LEVELS} (ISA-L's deflate levels) or None, got {level!r}")
 
 
 def _as_stored(array: Any, dtype: np.dtype, name: str) -> np.ndarray:
@@ -189,7 +153,7 @@ class DatasetWriter:
         self.metadata = metadata
         self._file, self._journal = opened  # the h5py.File and the JournaledFile beneath it
         self._level = compression_level
-        # One writer thread compresses (zlib releases the GIL), writes and commits the episodes in
+        # One writer thread compresses (ISA-L releases the GIL), writes and commits the episodes in
         # order, so the caller's simulation (compiled, GIL-free) runs meanwhile. (A separate
         # compressing thread was slower on 2 cores: 17.7-20.7k steps/s against 21.2-21.6k.)
         self._executor = ThreadPoolExecutor(1, thread_name_prefix="cftool-writer") if threaded else None
@@ -229,6 +193,7 @@ class DatasetWriter:
         ``extra`` goes into ``metadata.json`` as is (cftool puts its ``cftool`` block there).
         ``metadata.json`` is written first (0 episodes), then ``main_data.hdf5`` is created.
         """
+        _check_level(compression_level)
         data_path = Path(data_path)
         for name in (METADATA_FILE, MAIN_DATA_FILE):
             if (data_path / name).exists():
@@ -277,6 +242,7 @@ class DatasetWriter:
         :class:`DatasetError` if the metadata or the HDF5 file is unreadable or a listed episode is
         missing or damaged — the dataset is left as it was then.
         """
+        _check_level(compression_level)
         data_path = Path(data_path)
         metadata = read_metadata(data_path)
         try:
