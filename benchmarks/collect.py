@@ -13,9 +13,12 @@ the same :class:`~cftool.data.DatasetWriter` (gzip, undo journal, one commit per
 
 Steps/s count environment steps (all episodes of the random policy run to the 100-step horizon).
 The env-only rows repeat both without storing anything, to show what the dataset writing costs.
-The last line is machine-readable::
+The "CPU s" column is the process's CPU time (every thread, user + system): spread over every core
+it bounds the collection's time from below, and so the ratio from above (``cpu_bound_ratio``),
+however well the simulation, compression and HDF5 writing overlap. The last line is
+machine-readable::
 
-    8p4z collect_steps_per_s=<batched> single_steps_per_s=<single> ratio=<batched / single>
+    8p4z collect_steps_per_s=<batched> single_steps_per_s=<single> ratio=<batched / single> cpu_bound_ratio=<f>
 
 Each configuration runs ``--repeats`` times, alternating, and the best rate is reported (the run
 least disturbed by other jobs on a shared machine; the median is printed too).
@@ -108,34 +111,37 @@ def main() -> None:
     names = ["single-env loop + dataset", f"cftool collect, {args.num_envs} envs", "single-env loop + dataset, sync writer"]
     if not args.skip_env_only:
         names += ["single-env loop, env only", f"run_episodes, {args.num_envs} envs, env only"]
-    runs: dict[str, list[tuple[int, int, float]]] = {name: [] for name in names}  # (episodes, steps, seconds)
+    runs: dict[str, list[tuple[int, int, float, float]]] = {name: [] for name in names}  # (episodes, steps, seconds, CPU seconds)
     size_mb = 0.0
     try:
         single_env_loop(spec, 1, None)  # warm-up (imports, compiled kernels)
         run_episodes(RandomPolicy(spec), spec, list(range(8)), num_envs=8)
         for rep in range(args.repeats):
+            cpu = time.process_time()
             steps, seconds = single_env_loop(spec, args.single_episodes, root / f"single{rep}")
-            runs[names[0]].append((args.single_episodes, steps, seconds))
+            runs[names[0]].append((args.single_episodes, steps, seconds, time.process_time() - cpu))
             shutil.rmtree(root / f"single{rep}", ignore_errors=True)
             # The background writer thread competes with a Python-bound loop for the GIL
             # (measured: it can halve the loop's rate), so the baseline is the faster of both writers.
+            cpu = time.process_time()
             steps, seconds = single_env_loop(spec, args.single_episodes, root / f"sync{rep}", threaded=False)
-            runs[names[2]].append((args.single_episodes, steps, seconds))
+            runs[names[2]].append((args.single_episodes, steps, seconds, time.process_time() - cpu))
             shutil.rmtree(root / f"sync{rep}", ignore_errors=True)
 
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             result = collect(spec, "random", args.episodes, f"bench/batched{rep}-v0", root=root, num_envs=args.num_envs, seed=0)
-            runs[names[1]].append((result.new_episodes, result.new_steps, time.perf_counter() - start))
+            runs[names[1]].append((result.new_episodes, result.new_steps, time.perf_counter() - start, time.process_time() - cpu))
             folder = root / "bench" / f"batched{rep}-v0"
             size_mb = sum(p.stat().st_size for p in (folder / "data").iterdir()) / 1e6
             shutil.rmtree(folder, ignore_errors=True)
 
             if not args.skip_env_only:
+                cpu = time.process_time()
                 steps, seconds = single_env_loop(spec, args.single_episodes, None)
-                runs[names[3]].append((args.single_episodes, steps, seconds))
-                start = time.perf_counter()
+                runs[names[3]].append((args.single_episodes, steps, seconds, time.process_time() - cpu))
+                start, cpu = time.perf_counter(), time.process_time()
                 summaries = run_episodes(RandomPolicy(spec), spec, training_seeds(2, args.episodes), num_envs=args.num_envs)
-                runs[names[4]].append((args.episodes, sum(s.length for s in summaries), time.perf_counter() - start))
+                runs[names[4]].append((args.episodes, sum(s.length for s in summaries), time.perf_counter() - start, time.process_time() - cpu))
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -143,17 +149,23 @@ def main() -> None:
     rate = {name: b[1] / b[2] for name, b in best.items()}
     median = {name: float(np.median([x[1] / x[2] for x in r])) for name, r in runs.items()}
     per_episode = best[names[1]][1] / best[names[1]][0]
-    print(f"{'':38s} {'episodes':>8s} {'steps':>8s} {'time s':>7s} {'steps/s':>9s} {'median':>9s} {'1000 episodes':>14s}")
+    print(f"{'':38s} {'episodes':>8s} {'steps':>8s} {'time s':>7s} {'CPU s':>6s} {'steps/s':>9s} {'median':>9s} {'1000 episodes':>14s}")
     for name in names:
-        episodes, steps, seconds = best[name]
-        print(f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {rate[name]:9,.0f} {median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s")
+        episodes, steps, seconds, cpu = best[name]
+        print(f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {cpu:6.1f} {rate[name]:9,.0f} {median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s")
     single = max(rate[names[0]], rate[names[2]])  # the faster baseline
     ratio = rate[names[1]] / single
+    # The collection's CPU time (every thread, user + system) spread over every core bounds its time
+    # from below, so the ratio from above, however well the work overlaps.
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+    episodes, steps, _, cpu = best[names[1]]
+    ceiling = single and (steps / (cpu / cores)) / single
+    print(f"cftool collect used {cpu:.1f} CPU s: on {cores} cores at least {cpu / cores:.1f} s, so at most {ceiling:.1f}x the single-env loop")
     line = f"batched / faster single-env loop, both storing: {ratio:.1f}x"
     if not args.skip_env_only:
         line += f"; env only: {rate[names[4]] / rate[names[3]]:.1f}x"
     print(f"{line}; dataset {size_mb:.0f} MB for {args.episodes} episodes")
-    print(f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} ratio={ratio:.2f}")
+    print(f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} ratio={ratio:.2f} cpu_bound_ratio={ceiling:.2f}")
 
 
 if __name__ == "__main__":

@@ -8,15 +8,23 @@ alternate for ``--speed-rounds`` rounds and the best round of each counts (the o
 by other jobs on a shared machine; the median is printed too).
 
     python benchmarks/env_calibration.py [--filters 6p2z,8p4z] [--n 1000] [--n-oracle 200]
-    python benchmarks/env_calibration.py --speed-only [--speed-rounds 3] [--seconds 3]
+    python benchmarks/env_calibration.py --speed-only [--speed-rounds 3] [--seconds 3] [--ceiling]
 
-The last lines are ``<filter> oracle_success=<f> random_success=<f> zero_success=<f> batched_speedup=<f>``.
+``--ceiling`` (with ``--speed-only``) adds a third measurement: the batched core with its
+eigendecomposition made free — computed for the first lane group of each step only and reused for
+every other instance, so each env step costs only what the rest of the step costs now (pole sums,
+noise, masks, Python). Its ratio to the single env bounds what any faster eigensolver could reach on
+this machine (the observations are wrong: a timing experiment only).
+
+The last lines are ``<filter> oracle_success=<f> random_success=<f> zero_success=<f> batched_speedup=<f>``
+(``--speed-only``: ``<filter> batched_speedup=<f>``, plus ``eig_free_speedup=<f>`` with ``--ceiling``).
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
 
 import numpy as np
@@ -24,6 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cftool.agents.base import make_policy
+from cftool.sim import _kernels
 from cftool.envs import CavityFilterEnv
 from cftool.envs.core import TuningCore
 from cftool.evaluation import evaluate_policy, evaluation_seeds
@@ -59,18 +68,65 @@ def steps_per_second(spec, batched: int, seconds: float = 3.0) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def speed(spec, rounds: int = 3, seconds: float = 3.0, batched: int = 256) -> dict[str, float]:
-    """Single-env and batched steps/s, alternating for ``rounds`` rounds: best and median of each."""
-    single, batch = [], []
+def speed(spec, rounds: int = 3, seconds: float = 3.0, batched: int = 256, ceiling: bool = False) -> dict[str, float]:
+    """Single-env and batched steps/s (and, with ``ceiling``, batched with the eigendecomposition
+    free), alternating for ``rounds`` rounds: best and median of each."""
+    runs: dict[str, list[float]] = {"single": [], "batched": [], "eig_free": []}
     for _ in range(rounds):
-        single.append(steps_per_second(spec, 0, seconds))
-        batch.append(steps_per_second(spec, batched, seconds))
-    return {
-        "single": max(single),
-        "batched": max(batch),
-        "single_median": float(np.median(single)),
-        "batched_median": float(np.median(batch)),
-    }
+        runs["single"].append(steps_per_second(spec, 0, seconds))
+        runs["batched"].append(steps_per_second(spec, batched, seconds))
+        if ceiling:
+            real = _kernels.measure_batch
+            _kernels.measure_batch = _eig_free_measure_batch()
+            try:
+                runs["eig_free"].append(steps_per_second(spec, batched, seconds))
+            finally:
+                _kernels.measure_batch = real
+    out = {}
+    for key, values in runs.items():
+        if values:
+            out[key] = max(values)
+            out[f"{key}_median"] = float(np.median(values))
+    return out
+
+
+_EIG_FREE = None
+
+
+def _eig_free_measure_batch():
+    """``measure_batch`` with one eigendecomposition per call (the first lane group's), whose poles and
+    residues serve every instance (timing only; see ``--ceiling``)."""
+    global _EIG_FREE
+    if _EIG_FREE is None:
+        from numba import njit
+
+        @njit(nogil=True)
+        def chunk(lo, hi, w0, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
+            w = _kernels._lanes_work(w0[0].shape[0], lam.shape[0])
+            w[8][:] = w0[8]  # poles
+            w[9][:] = w0[9]
+            w[13][:] = w0[13]  # residues
+            w[14][:] = w0[14]  # conditions
+            for b in range(lo, hi):
+                condition[b] = _kernels._forms_lane((b - lo) % _kernels.LANES, lam, w)
+                _kernels._measure_row(b, w[17], w[16], w[18], keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
+
+        @njit
+        def first_group(B, m_s, m_l, lam):
+            w = _kernels._lanes_work(B.shape[1], lam.shape[0])
+            _kernels._eig_lanes(B, 0, w)
+            _kernels._residues_lanes(m_s, m_l, 0, w)
+            return w
+
+        def measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
+            if B.shape[0] < _kernels.LANES:
+                _kernels.measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+                return
+            args = (first_group(B, m_s, m_l, lam), lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+            _kernels.run_split(chunk, B.shape[0], args)
+
+        _EIG_FREE = measure_batch
+    return _EIG_FREE
 
 
 def mean_initial_reward(spec, n: int) -> float:
@@ -89,17 +145,21 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=3.0, help="timing window per speed measurement")
     parser.add_argument("--speed-rounds", type=int, default=3, help="alternating single/batched speed rounds (best counts)")
     parser.add_argument("--speed-only", action="store_true", help="only the steps/s comparison (no policies)")
+    parser.add_argument("--ceiling", action="store_true", help="with --speed-only: also batched with the eigendecomposition free")
     args = parser.parse_args()
-    console = Console()
+    console = Console() if sys.stdout.isatty() else Console(width=160)  # piped: room for every column
     lines = []
     if args.speed_only:
         load = os.getloadavg()[0]
         table = Table(title=f"env steps/s, random actions (best of {args.speed_rounds} alternating rounds of {args.seconds:g} s; load {load:.1f})")
-        for col in ("filter", "single env", "batched (256)", "speedup", "median single", "median batched", "median speedup"):
+        columns = ["filter", "single env", "batched (256)", "speedup", "median single", "median batched", "median speedup"]
+        if args.ceiling:
+            columns += ["batched, eig. free", "speedup, eig. free"]
+        for col in columns:
             table.add_column(col, justify="right")
         for name in args.filters.split(","):
-            sp = speed(resolve_spec(name), args.speed_rounds, args.seconds)
-            table.add_row(
+            sp = speed(resolve_spec(name), args.speed_rounds, args.seconds, ceiling=args.ceiling)
+            row = [
                 name,
                 f"{sp['single']:,.0f}",
                 f"{sp['batched']:,.0f}",
@@ -107,8 +167,13 @@ def main() -> None:
                 f"{sp['single_median']:,.0f}",
                 f"{sp['batched_median']:,.0f}",
                 f"{sp['batched_median'] / sp['single_median']:.1f}×",
-            )
-            lines.append(f"{name} batched_speedup={sp['batched'] / sp['single']:.2f}")
+            ]
+            line = f"{name} batched_speedup={sp['batched'] / sp['single']:.2f}"
+            if args.ceiling:
+                row += [f"{sp['eig_free']:,.0f}", f"{sp['eig_free'] / sp['single']:.1f}×"]
+                line += f" eig_free_speedup={sp['eig_free'] / sp['single']:.2f}"
+            table.add_row(*row)
+            lines.append(line)
         console.print(table)
         for line in lines:
             print(line)
