@@ -65,7 +65,7 @@ from cftool.data.minari_format import (
 #: Target size of one HDF5 chunk (uncompressed).
 CHUNK_BYTES = 1 << 20
 #: ISA-L deflate level (0-3; ``None``: uncompressed). The observations are noisy float32 that gain
-#: ~15 % at any level; level 1 compresses the sign and exponent bytes best of ISA-L's levels.
+#: ~15 % at any level; level 1 comes within 0.5 % of level 3's size in half its time (8p4z chunks).
 DEFAULT_COMPRESSION_LEVEL = 1
 COMPRESSION_LEVELS = (0, 1, 2, 3)
 #: Episodes and bytes whose compression may be in flight before ``append`` waits for the oldest
