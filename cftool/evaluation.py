@@ -39,6 +39,11 @@ def evaluation_seeds(seed: int, n: int) -> np.ndarray:
     return _EVAL_BASE + seed * _SEEDS_PER_RUN + np.arange(n, dtype=np.int64)
 
 
+def is_evaluation_seed(seed: int) -> bool:
+    """Whether an episode seed is one of the evaluation filters (never to be trained on)."""
+    return int(seed) >= _EVAL_BASE
+
+
 @dataclass
 class EpisodeSummary:
     seed: int

@@ -131,6 +131,7 @@ def train_seeds(
     starts, between seeds) stops the protocol like a Ctrl-C inside one.
     """
     from cftool import tracking
+    from cftool.agents import registry
 
     seeds = list(seeds)
     if not seeds:
@@ -139,7 +140,9 @@ def train_seeds(
     text = format_seeds(seeds)
     tags = tracking.standard_tags(algorithm, filter_name, text, variant, extra={
         tracking.RUN_KIND_TAG: tracking.RUN_KIND_PARENT, "seeds": ",".join(map(str, seeds)), **(extra_tags or {})})  # fmt: skip
-    name = "-".join([algorithm] + ([variant] if variant and algorithm != "sac" else []) + [f"seeds{text}"])
+    kind = registry.get(algorithm)
+    in_name = variant and (kind is None or kind.variant_in_run_name)
+    name = "-".join([algorithm] + ([variant] if in_name else []) + [f"seeds{text}"])
     parent = tracking.start_run(filter_name, name, tags=tags, tracking_uri=uri)
     out = MultiSeedResult(parent.run_id, parent.name, uri, seeds)
     status = "FAILED"
@@ -176,7 +179,7 @@ def train_seeds(
 def _resumable_child(parent, seed: int, uri: str) -> str | None:
     """The run of ``seed`` under ``parent`` if it holds a checkpoint to resume from, else None."""
     from cftool import tracking
-    from cftool.agents.sac import CHECKPOINT_TAG  # the same tag for Dreamer runs
+    from cftool.training.checkpoints import CHECKPOINT_TAG
 
     try:
         for run in tracking.list_runs(None, uri, filter_string=f"tags.`{PARENT_RUN_TAG}` = '{parent.run_id}'"):

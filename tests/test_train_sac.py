@@ -90,16 +90,17 @@ def test_incremental_replay_checkpoints_restore_the_buffer_exactly(tmp_path, num
 
     from cftool.spec import resolve_spec
 
-    sac.setup_torch(1)
-    env, _ = sac._make_env(resolve_spec("6p2z"), num_envs, seed=0, segment=0)
+    from cftool.training import setup_torch, step_dir
+
+    setup_torch(1)
+    env = sac.make_env(resolve_spec("6p2z"), num_envs, base_seed=0)
     model = SAC("MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=0, device="cpu")
     run = FolderRun(tmp_path)
     ckpt = sac.Checkpointer(run)
     for total in (30, 75, 200, 231):  # the buffer (60 // num_envs rows) wraps, once between two checkpoints
         model.learn(total - model.num_timesteps, reset_num_timesteps=False)
-        folder = ckpt.save(model, model.num_timesteps, {"segment": 0})
-    state = json.loads((tmp_path / folder / "state.json").read_text())
-    assert run.tags[sac.CHECKPOINT_TAG] == folder
+        state = {"step": model.num_timesteps, **ckpt.save(model, step_dir(model.num_timesteps), model.num_timesteps)}
+    assert (tmp_path / step_dir(231) / "model.zip").is_file() and (tmp_path / step_dir(231) / "rng.pkl").is_file()
 
     fresh = SAC("MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=1, device="cpu")
     restored = sac.Checkpointer.restore_buffer(run, fresh, state)
@@ -172,7 +173,19 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
     policy = sac.load_sac_policy(run.run_id, tracking_uri=uri)
     assert policy.num_timesteps == 300
     first = evaluate_policy(policy, spec, n=4, seed=0)
-    assert first.n == 4 and 0.0 <= first.success_rate <= 1.0
+    assert first.n == 4 and first.successes == int(first.success.sum()) == round(4 * first.success_rate)
+    from cftool.envs.single import CavityFilterEnv
+    from cftool.evaluation import evaluation_seeds
+
+    env = CavityFilterEnv(spec=spec)  # each evaluation episode replayed alone, by the policy's own actions
+    for seed, ret, length, success in zip(evaluation_seeds(0, 4), first.returns, first.lengths, first.success):
+        obs, _ = env.reset(seed=int(seed))
+        rewards, terminated, truncated = [], False, False
+        while not (terminated or truncated):
+            action, _ = policy.predict(obs[None], deterministic=True)
+            obs, reward, terminated, truncated, _ = env.step(action[0])
+            rewards.append(reward)
+        assert (len(rewards), terminated) == (length, success) and sum(rewards) == pytest.approx(ret, rel=1e-5)
     again = evaluate_policy(sac.load_sac_policy(artifacts / "checkpoints/step-000000300/model.zip"), spec, n=4, seed=0)
     np.testing.assert_array_equal(first.returns, again.returns)
     assert sac.load_sac_policy("sac-seed0", step=100, tracking_uri=uri, filter_name="6p2z").num_timesteps == 100

@@ -16,6 +16,47 @@ Modules, composed by :class:`~cftool.agents.dreamer.agent.DreamerAgent`:
 Torch is imported by the submodules, not here.
 """
 
+from __future__ import annotations
+
+from pathlib import Path
+
+from cftool.agents import registry
 from cftool.agents.dreamer.config import DreamerConfig, default_config, tiny_config
 
-__all__ = ["DreamerConfig", "default_config", "tiny_config"]
+AGENT_FILE = "agent.pt"
+
+
+def _is_model_file(path: Path) -> bool:
+    """A Dreamer ``agent.pt``: torch.save's zip format (a ``data.pkl`` member), or an older ``.pt``."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as archive:
+            return any(m.endswith("/data.pkl") or m == "data.pkl" for m in archive.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return path.suffix == ".pt" and path.is_file()
+
+
+def _load(model_file: Path, config: dict | None):
+    from cftool.agents.dreamer.train import load_agent_file
+
+    return load_agent_file(model_file, config)
+
+
+def _variant(config) -> str:
+    if config is None:
+        return "default"
+    if isinstance(config, dict):
+        from cftool.config import config_from_dict
+
+        config = config_from_dict(DreamerConfig, config)
+    return config.variant
+
+
+KIND = registry.register(registry.AgentKind(
+    name="dreamer", label="Dreamer", checkpoint_file=AGENT_FILE, load=_load, is_model_file=_is_model_file,
+    variant_of=_variant, config_class=DreamerConfig, train_command="train-dreamer", train_module="cftool.agents.dreamer.train",
+    run_tags=lambda config: {"decoder_std": config.model.decoder_std},
+))  # fmt: skip
+
+__all__ = ["KIND", "DreamerConfig", "default_config", "tiny_config"]

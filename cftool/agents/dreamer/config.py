@@ -58,6 +58,8 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
+from cftool.training.config import RunConfig
+
 #: Per-filter defaults that fit the paper (Dreamer: 99.72 % on 6p2z at 32k steps, 93.69 % on 8p4z at 70k).
 DEFAULT_STEPS = {"6p2z": 32_000, "8p4z": 100_000}
 DEFAULT_EVAL_EVERY = {"6p2z": 4_000, "8p4z": 10_000}
@@ -128,37 +130,28 @@ class ModelConfig:
 
 
 @dataclass
-class DreamerConfig:
-    """One Dreamer training run (``config.json`` of the run rebuilds it on ``--resume``)."""
+class DreamerConfig(RunConfig):
+    """One Dreamer training run (``config.json`` of the run rebuilds it on ``--resume``); the run
+    schedule fields (steps, evaluation, milestones, seed, threads) are :class:`RunConfig`'s."""
 
-    filter: str
-    total_steps: int
-    eval_every: int
-    spec_file: str | None = None
-    seed: int = 0
-    num_envs: int = 1
     prefill: int = 1000  # random-policy env steps before the first update
     pretrain: int = 100  # updates right after the prefill
-    train_every: int = 5  # env steps per update
+    train_every: int = 5  # env steps per update (used when train_ratio is None)
+    train_ratio: float | None = None  # replayed env steps per env step, DreamerV3's meaning (None: from train_every)
     batch_size: int = 16
     batch_length: int = 32
     expl_noise: float = 0.0  # extra Gaussian noise on the collected actions
-    eval_n: int = 250
-    eval_seed: int = 0  # the same evaluation filters for every run and agent
-    eval_num_envs: int = 256
-    milestone_every: int | None = None  # evaluate on ``milestone_n`` filters at these multiples
-    milestone_n: int = 1000
-    checkpoint_every: int | None = None  # None: at every evaluation
     log_every: int = 500  # training losses and throughput
     dataset: str | None = None  # warm-start the replay from this HDF5 (Minari layout) dataset id
     dataset_root: str | None = None
-    variant_suffix: str | None = None  # appended to the variant tag and run name, for ablations
-    threads: int | None = None  # torch threads (None: the cores other processes leave free, see train.auto_threads)
     model: ModelConfig = field(default_factory=ModelConfig)
 
     @property
-    def checkpoint_interval(self) -> int:
-        return self.checkpoint_every or self.eval_every
+    def replay_ratio(self) -> float:
+        """Replayed env steps per env step: ``train_ratio``, else batch_size·batch_length / train_every."""
+        if self.train_ratio is not None:
+            return float(self.train_ratio)
+        return self.batch_size * self.batch_length / self.train_every
 
     @property
     def variant(self) -> str:
@@ -167,18 +160,14 @@ class DreamerConfig:
         return f"{base}-{self.variant_suffix}" if self.variant_suffix else base
 
     def validate(self) -> None:
-        from cftool.evaluation import training_seeds
-
-        for name in ("total_steps", "eval_every", "eval_n", "num_envs", "eval_num_envs", "log_every", "train_every",
-                     "batch_size", "batch_length", "milestone_n"):  # fmt: skip
+        super().validate()
+        for name in ("train_every", "batch_size", "batch_length"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
         if self.prefill < 0 or self.pretrain < 0:
             raise ValueError("prefill and pretrain must be >= 0")
-        for name in ("checkpoint_every", "milestone_every"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"{name} must be at least 1")
+        if self.train_ratio is not None and not self.train_ratio > 0:
+            raise ValueError("train_ratio must be positive (replayed env steps per env step)")
         self.model.decoder_std = parse_decoder_std(self.model.decoder_std)
         m = self.model
         if not 0 < m.decoder_min_std < m.decoder_max_std:
@@ -195,7 +184,6 @@ class DreamerConfig:
             raise ValueError("actor_mean_reg must be >= 0 and actor_mean_bound > 0")
         if not 0.0 <= m.kl_balance <= 1.0:
             raise ValueError("kl_balance must be in [0, 1]")
-        training_seeds(self.seed, self.num_envs)  # raises for seeds outside the training range
 
 
 def parse_decoder_std(value: Any) -> str | float:

@@ -1,0 +1,86 @@
+"""The stable-baselines3 SAC baseline, with SB3's defaults, on the shared training layer.
+
+* :mod:`.config`   :class:`SACConfig` (SB3's hyperparameters, per-filter run defaults)
+* :mod:`.trainer`  training and resume (:func:`train_sac`, :func:`resume_sac`), SAC's checkpoint files
+
+Registers the ``sac`` agent kind (:mod:`cftool.agents.registry`). Importing this package imports
+neither torch nor stable-baselines3.
+"""
+
+from __future__ import annotations
+
+import zipfile
+from pathlib import Path
+
+from cftool.agents import registry
+from cftool.agents.sac.config import (
+    DEFAULT_EVAL_EVERY,
+    DEFAULT_EVAL_N,
+    DEFAULT_STEPS,
+    VARIANT,
+    SACConfig,
+    SACHyperparams,
+    config_from_options,
+    default_config,
+    parse_net_arch,
+)
+from cftool.agents.sac.trainer import Checkpointer, SACTrainer, make_env, resume_sac, train_sac
+from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG
+
+MODEL_FILE = "model.zip"
+
+
+def _is_model_file(path: Path) -> bool:
+    """stable-baselines3's ``model.zip``: a zip archive with ``data`` and ``policy.pth``."""
+    try:
+        with zipfile.ZipFile(path) as archive:
+            members = set(archive.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+    return {"data", "policy.pth"} <= members
+
+
+def _load(model_file: Path, config: dict | None = None):
+    from stable_baselines3 import SAC
+
+    return SAC.load(model_file, device="cpu")
+
+
+def _variant(config) -> str:
+    """``sb3-default``; ``sb3-default-<suffix>`` for a run with ``variant_suffix`` (an ablation)."""
+    suffix = config.get("variant_suffix") if isinstance(config, dict) else getattr(config, "variant_suffix", None)
+    return f"{VARIANT}-{suffix}" if suffix else VARIANT
+
+
+KIND = registry.register(registry.AgentKind(
+    name="sac", label="SAC", checkpoint_file=MODEL_FILE, load=_load, is_model_file=_is_model_file,
+    variant_of=_variant, config_class=SACConfig, train_command="train-sac", train_module="cftool.agents.sac.trainer", variant_in_run_name=False,
+))  # fmt: skip
+
+
+def load_sac_policy(ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None):
+    """A trained SAC model (it has SB3's ``predict``, so it *is* a :class:`cftool.agents.base.Policy`).
+
+    ``ref``: a ``model.zip``, a checkpoint folder, or a run id / run name (its newest checkpoint,
+    or the checkpoint at ``step``)."""
+    from cftool.training.checkpoints import step_dir
+
+    path = Path(ref)
+    if path.is_file():
+        return _load(path)
+    if path.is_dir() and (path / MODEL_FILE).is_file():
+        return _load(path / MODEL_FILE)
+    from cftool import tracking
+
+    run = tracking.find_run(str(ref), filter_name, tracking_uri)
+    folder = step_dir(step) if step is not None else run.tags.get(CHECKPOINT_TAG)
+    if not folder:
+        raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
+    return _load(run.fetch(f"{folder}/{MODEL_FILE}"))
+
+
+__all__ = [
+    "CHECKPOINT_STEP_TAG", "CHECKPOINT_TAG", "Checkpointer", "SACTrainer", "make_env", "DEFAULT_EVAL_EVERY", "DEFAULT_EVAL_N", "DEFAULT_STEPS", "KIND", "VARIANT",
+    "SACConfig", "SACHyperparams", "config_from_options", "default_config", "load_sac_policy", "parse_net_arch",
+    "resume_sac", "train_sac",
+]  # fmt: skip

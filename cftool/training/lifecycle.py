@@ -1,0 +1,293 @@
+"""The life of a tracked training run: create or resume it, stop it cleanly, finish it.
+
+:func:`start_run` creates the MLflow run (tags, params = the whole config, the spec snapshot the run
+trains on); :func:`resume_run` opens a run at its newest checkpoint with its own config (options the
+user gave must equal the run's own; only the total steps and the thread count may change).
+:func:`execute` runs a :class:`~cftool.training.trainer.Trainer` on either and ends the run:
+FINISHED, KILLED after SIGINT/SIGTERM (resumable: the trainer checkpointed), FAILED on an error;
+every ending run gets its learning-curve plot and summary metrics.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import signal
+import threading
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+from cftool.training.checkpoints import CHECKPOINT_TAG, STATE_FILE, CheckpointStore
+from cftool.training.config import RUN_ONLY_FIELDS
+from cftool.training.torch_setup import setup_torch
+
+
+@dataclass
+class TrainResult:
+    """What one invocation of training did (a new run, or one resumed)."""
+
+    run_id: str
+    run_name: str
+    experiment_id: str
+    tracking_uri: str
+    steps: int  # env steps the run has reached
+    total_steps: int
+    interrupted: bool
+    wall_seconds: float  # this invocation
+    evaluations: list[tuple[int, float]]  # (step, success rate) of this invocation
+    last_eval: Any = None  # the newest cftool.evaluation.EvaluationResult, if any
+    signal: int | None = None  # the signal that stopped the run (SIGINT also for a KeyboardInterrupt)
+    run_wall_seconds: float = 0.0  # every invocation of the run so far
+    updates: int | None = None  # gradient updates so far, for agents that count them apart from env steps
+
+
+class StopFlag:
+    """The first Ctrl-C (SIGINT) or SIGTERM asks the training to stop at the next step (it then
+    checkpoints); a second one raises KeyboardInterrupt (the checkpoint is still attempted).
+    Installable from the main thread only; elsewhere only KeyboardInterrupt stops the training."""
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self, on_request: Callable[[], None] | None = None):
+        self.requested = False
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+        self._on_request = on_request
+
+    def _handler(self, signum, frame):
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+        self.signum = signum
+        if self._on_request is not None:
+            self._on_request()
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in self.SIGNALS:
+                self._previous[sig] = signal.signal(sig, self._handler)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, previous in self._previous.items():
+            signal.signal(sig, previous)
+        self._previous = {}
+        return False
+
+
+@dataclass
+class RunSession:
+    """A run opened for training: new (``folder`` None) or resumed from checkpoint ``folder``."""
+
+    run: Any  # cftool.tracking.TrackedRun
+    config: Any  # the agent's RunConfig subclass
+    spec: Any  # the FilterSpec of the run's spec snapshot
+    kind: Any  # the cftool.agents.registry.AgentKind
+    console: Any
+    threads: int
+    step: int = 0  # env steps at the start of this invocation
+    segment: int = 0  # 0 for the first invocation, +1 per resume (fresh training seeds each)
+    folder: str | None = None  # the checkpoint resumed from
+    state: dict[str, Any] = field(default_factory=dict)  # its state.json
+    description: str = ""  # what trains, for the start line ("SAC", "Dreamer (decoder σ learned)")
+    details: str = ""  # the agent's own schedule, appended to the start line
+
+    @property
+    def resumed(self) -> bool:
+        return self.folder is not None
+
+    @property
+    def store(self) -> CheckpointStore:
+        return CheckpointStore(self.run)
+
+    @property
+    def env_seed(self) -> int:
+        """The training seed of the first sub-environment in this segment."""
+        return env_seed(self.config.seed, self.config.num_envs, self.segment)
+
+
+def env_seed(seed: int, num_envs: int, segment: int) -> int:
+    """Segment g of a run (0 = first, +1 per resume) starts its filters from fresh training seeds:
+    the ``num_envs·g``-th of :func:`cftool.evaluation.training_seeds` (disjoint from evaluation seeds)."""
+    from cftool.evaluation import training_seeds
+
+    return int(training_seeds(seed, num_envs * (segment + 1))[num_envs * segment])
+
+
+def make_console(console=None):
+    """Rich console on stderr (results go to stdout)."""
+    if console is not None:
+        return console
+    from rich.console import Console
+
+    return Console(stderr=True, soft_wrap=True)
+
+
+def _finish_quietly(run, status: str) -> None:
+    try:
+        run.finish(status)
+    except Exception:  # noqa: BLE001 - the original error matters more
+        pass
+
+
+def start_run(
+    kind,
+    config,
+    spec_path: str | Path,
+    tracking_uri: str | None = None,
+    console=None,
+    extra_tags: Mapping[str, Any] | None = None,
+    on_run: Callable[[Any], None] | None = None,
+) -> RunSession:
+    """Create the tracked run of a new training of ``kind`` (an AgentKind) with ``config``.
+
+    Every input is checked before the run exists (the config, the spec file, the tracking store), so a
+    start that fails on its inputs leaves nothing behind. ``extra_tags`` are added to the run's tags
+    (e.g. ``mlflow.parentRunId`` for a seed of ``--seeds``); ``on_run`` sees the run once it exists."""
+    from cftool import tracking
+    from cftool.spec import load_spec
+
+    config.validate()
+    spec_path = Path(spec_path)
+    text = spec_path.read_text()
+    load_spec(spec_path)  # raises SpecError before any run exists
+    console = make_console(console)
+    threads = setup_torch(config.threads)
+    uri = tracking.check_store(tracking_uri)  # an unusable store fails now, in seconds, with one line
+    variant = kind.variant_of_config(config)
+    tags = tracking.standard_tags(kind.name, config.filter, config.seed, variant=variant, extra={
+        tracking.SPEC_HASH_TAG: tracking.spec_hash(text), "total_steps": config.total_steps, "torch_threads": threads,
+        "env_seed": env_seed(config.seed, config.num_envs, 0), **kind.run_tags(config), **(extra_tags or {})})  # fmt: skip
+    name = tracking.run_name(kind.name, config.seed, variant if kind.variant_in_run_name else None)
+    run = tracking.start_run(config.filter, name, tags=tags, config=config, tracking_uri=uri)
+    if on_run is not None:
+        on_run(run)
+    try:
+        artifact = f"spec/{spec_path.name}"
+        spec = load_spec(run.write_text(artifact, text))  # train on exactly the stored snapshot
+        run.set_tags({"spec_artifact": artifact})
+    except BaseException:
+        _finish_quietly(run, "FAILED")
+        raise
+    return RunSession(run, config, spec, kind, console, threads)
+
+
+def resume_run(
+    kind,
+    run_ref: str,
+    total_steps: int | None = None,
+    filter_name: str | None = None,
+    tracking_uri: str | None = None,
+    console=None,
+    options: Mapping[str, tuple[str, Any]] | None = None,
+    settings: Sequence[str] | None = None,
+    threads: int | None = None,
+) -> RunSession:
+    """Open run ``run_ref`` (id or name) of ``kind`` at its newest checkpoint, with its own config.
+
+    ``options``: ``{"--eval-n": ("eval_n", 8), …}`` and ``settings`` (``--set KEY=VALUE`` texts) the
+    user gave; each must equal the run's own value (a resumed run keeps its settings: ValueError
+    otherwise). ``total_steps`` (default: the run's own) must lie beyond the checkpoint; ``threads``
+    may differ from the run's (it is about this machine, not the run)."""
+    from cftool import tracking
+    from cftool.config import apply_overrides, config_from_dict, flatten_config
+    from cftool.spec import load_spec
+
+    console = make_console(console)
+    run = tracking.find_run(run_ref, filter_name, tracking_uri, require_checkpoint=True)
+    if run.lookup_note:
+        console.print(f"[yellow]{run.lookup_note}[/yellow]")
+    tags = run.tags
+    who = f"run {run.name} ({run.run_id})"
+    if tags.get("algorithm") != kind.name:
+        raise tracking.TrackingError(f"{who} is not a {kind.label} run (algorithm={tags.get('algorithm')!r})")
+    folder = tags.get(CHECKPOINT_TAG)
+    if not folder:
+        raise tracking.TrackingError(f"{who} has no checkpoint to resume from")
+    config = config_from_dict(kind.config_class, json.loads(run.fetch("config.json").read_text()))
+    wanted = copy.deepcopy(config)
+    for option, (attribute, value) in (options or {}).items():
+        *parents, leaf = attribute.split(".")
+        node = wanted
+        for part in parents:
+            node = getattr(node, part)
+        setattr(node, leaf, value)
+    apply_overrides(wanted, list(settings or []))
+    own, asked = flatten_config(config), flatten_config(wanted)
+    differ = [key for key in asked if asked[key] != own.get(key) and key not in ("total_steps", "threads")]
+    if differ:
+        names = {attribute: option for option, (attribute, _) in (options or {}).items()}
+        shown = ", ".join(f"{names.get(key, '--set ' + key)} {own.get(key)}" for key in differ)
+        raise ValueError(f"{who} has {shown}: a resumed run keeps its settings (only --steps and --threads may change)")
+    state = CheckpointStore(run).read_json(f"{folder}/{STATE_FILE}")
+    step = int(state["step"])
+    if total_steps is not None:
+        config.total_steps = total_steps
+    if config.total_steps <= step:
+        raise ValueError(f"{who} is already at step {step:,d}: pass --steps larger than that to continue it")
+    if threads is not None:
+        config.threads = threads
+    config.validate()
+    spec = load_spec(run.fetch(tags.get("spec_artifact") or f"spec/{config.filter}.yaml"))
+    if run.get().info.status == "RUNNING":
+        console.print(f"[yellow]Warning: {who} is marked RUNNING (a crashed process, or one still training it).[/yellow]")
+    used = setup_torch(config.threads)
+    return RunSession(run, config, spec, kind, console, used, step=step, segment=int(state.get("segment", 0)) + 1,
+                      folder=folder, state=state)  # fmt: skip
+
+
+def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], progress: bool = True) -> TrainResult:
+    """Build the trainer (``make_trainer(session)``: the agent, its environment, its restored state)
+    and run it to the run's total steps or a stop; then end the run (see the module docstring).
+
+    A resumed run's checkpoint is loaded before the run is touched: a checkpoint that cannot be
+    loaded leaves the run as it was."""
+    from cftool import tracking
+
+    run, config, console = session.run, session.config, session.console
+    trainer = None
+    if session.resumed:
+        trainer = make_trainer(session)
+        run.mark_running()
+    try:
+        if trainer is None:
+            trainer = make_trainer(session)
+            console.print(
+                f"Run [bold]{run.name}[/bold] (id {run.run_id}) in experiment {tracking.experiment_name(config.filter)}"
+                f" at {tracking.describe_uri(run.tracking_uri)}: {session.description or session.kind.label} on {config.filter},"
+                f" {config.total_steps:,d} steps, {config.num_envs} env(s), evaluation every {config.eval_every:,d} steps"
+                f" on {config.eval_n} filters{session.details} ({session.threads} torch threads)",
+                highlight=False,
+            )
+        else:
+            run.write_config_files(config)
+            run.set_tags({"total_steps": config.total_steps, "torch_threads": session.threads,
+                          f"env_seed.{session.segment}": session.env_seed})  # fmt: skip
+            counters = f" ({trainer.updates:,d} updates)" if trainer.updates is not None else ""
+            console.print(
+                f"Resuming run [bold]{run.name}[/bold] (id {run.run_id}) at step {session.step:,d} of {config.total_steps:,d}"
+                f"{counters} from {session.folder}",
+                highlight=False,
+            )
+        result = trainer.train()
+    except BaseException:
+        _finish_quietly(run, "FAILED")
+        raise
+    _learning_curve_quietly(run, console)
+    if result.last_eval is not None:
+        try:
+            tracking.log_summary(run, result.last_eval, result.steps)
+        except Exception as exc:  # noqa: BLE001 - a finished training stands without its summary metrics
+            console.print(f"[yellow]Warning: no summary metrics ({type(exc).__name__}: {exc})[/yellow]")
+    run.finish("KILLED" if result.interrupted else "FINISHED")
+    return result
+
+
+def _learning_curve_quietly(run, console) -> None:
+    from cftool.training.plots import write_learning_curve
+
+    try:
+        write_learning_curve(run)
+    except Exception as exc:  # noqa: BLE001 - a missing plot must not fail a finished training
+        console.print(f"[yellow]Warning: no learning-curve plot ({type(exc).__name__}: {exc})[/yellow]")
