@@ -5,6 +5,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import resource
 import signal
 import subprocess
@@ -60,7 +61,7 @@ def check_complete(ds: Dataset, horizon: int) -> None:
 
 
 def test_minari_loads_what_collect_wrote(tmp_path, monkeypatch):
-    minari = pytest.importorskip("minari")
+    import minari  # a hard dependency: missing, the suite fails here
     result = collect("--filter", "6p2z", "--policy", "random", "--episodes", "12", "--num-envs", "5", "--dataset-id", "cftool/mini-v0", "--root", str(tmp_path))
     assert result.exit_code == 0, result.output
     assert "Wrote 12 episodes" in result.stdout
@@ -85,6 +86,39 @@ def test_minari_loads_what_collect_wrote(tmp_path, monkeypatch):
     env = dataset.recover_environment()  # the env_spec Minari stores brings back the same environment
     assert env.observation_space == obs_space
     env.close()
+
+
+def test_minari_reads_a_resumed_dataset_with_the_values_played(tmp_path, monkeypatch):
+    """4 episodes, then --resume to 9 with another --num-envs: Minari loads all 9, and each is what the
+    environment gives for its seed and stored actions (observations, rewards, ends, mask violations)."""
+    import minari
+
+    from cftool.envs.single import CavityFilterEnv
+
+    base = ["--filter", "6p2z", "--policy", "random", "--dataset-id", "cftool/resumed-v0", "--root", str(tmp_path)]
+    assert collect(*base, "--episodes", "4", "--num-envs", "3").exit_code == 0
+    resumed = collect(*base, "--episodes", "9", "--num-envs", "2", "--resume")
+    assert resumed.exit_code == 0 and "Wrote 5 episodes" in resumed.stdout, resumed.output
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    dataset = minari.load_dataset("cftool/resumed-v0")
+    assert dataset.total_episodes == 9
+    seeds = [m["seed"] for m in dataset.storage.get_episode_metadata(range(9))]
+    assert sorted(seeds) == [int(s) for s in training_seeds(0, 9)]
+    env = CavityFilterEnv(spec=SPEC)
+    total = 0
+    for episode, seed in zip(dataset.iterate_episodes(), seeds):
+        obs, _ = env.reset(seed=seed)
+        np.testing.assert_array_equal(episode.observations[0], obs)
+        for t, action in enumerate(episode.actions):
+            obs, reward, terminated, truncated, info = env.step(action)
+            np.testing.assert_allclose(episode.observations[t + 1], obs, rtol=0, atol=1e-6)
+            assert episode.rewards[t] == pytest.approx(reward, rel=1e-6, abs=1e-9)
+            assert (episode.terminations[t], episode.truncations[t]) == (terminated, truncated)
+            assert episode.infos["success"][t] == info["is_success"]
+            np.testing.assert_allclose(episode.infos["violation_db"][t], info["violation_db"], rtol=1e-6, atol=1e-9)
+        assert terminated or truncated
+        total += len(episode)
+    assert total == dataset.total_steps
 
 
 def test_default_root_is_minaris(tmp_path, monkeypatch):
@@ -127,6 +161,76 @@ def test_errors_are_one_line_and_keep_the_data(tmp_path, monkeypatch):
     assert corrupt.exit_code == 1 and "not valid JSON" in corrupt.output
     assert len(corrupt.output.strip().splitlines()) == 1
     assert digest(path) == broken
+
+
+def _one_usage_error(result, *needles: str) -> None:
+    """Exit 2 with the reason on stderr, naming each of ``needles``; nothing on stdout, no traceback.
+    (Click's own range checks print their line in a box, which rich may wrap: compared without it.)"""
+    assert result.exit_code == 2, result.output
+    assert result.stdout == "" and "Traceback" not in result.output
+    text = " ".join(re.sub("[│╭╮╰╯─]", " ", result.stderr).split())
+    for needle in needles:
+        assert needle in text, result.stderr
+
+
+@pytest.mark.parametrize("option, value", [("--episodes", "0"), ("--num-envs", "0"), ("--episodes", "-3")])
+def test_counts_below_one_are_usage_errors_and_create_nothing(tmp_path, monkeypatch, option, value):
+    monkeypatch.chdir(tmp_path)
+    args = {"--filter": "6p2z", "--policy": "zero", "--episodes": "2", "--num-envs": "2",
+            "--dataset-id": "cftool/none-v0", "--root": str(tmp_path / "root")}  # fmt: skip
+    args[option] = value
+    result = collect(*[x for pair in args.items() for x in pair])
+    _one_usage_error(result, option, "greater than or equal to 1")
+    assert not (tmp_path / "root").exists() and list(tmp_path.iterdir()) == []
+    # The library refuses them too (a caller that bypasses the CLI).
+    from cftool.collect import CollectError, collect as run_collect
+
+    counts = {"episodes": 2, "num_envs": 2}
+    counts[option.lstrip("-").replace("-", "_")] = int(value)
+    with pytest.raises(CollectError, match=f"{option} must be at least 1") as info:
+        run_collect(SPEC, "zero", counts["episodes"], "cftool/none-v0", root=tmp_path / "root",
+                    num_envs=counts["num_envs"])  # fmt: skip
+    assert info.value.usage and not (tmp_path / "root").exists()
+
+
+def test_resume_with_another_seed_is_refused_unchanged(tmp_path):
+    args = ["--filter", "6p2z", "--policy", "zero", "--episodes", "2", "--num-envs", "2",
+            "--dataset-id", "cftool/seeded-v0", "--root", str(tmp_path)]  # fmt: skip
+    assert collect(*args, "--seed", "3").exit_code == 0
+    path = data_path(tmp_path, "cftool/seeded-v0")
+    before = digest(path)
+    result = collect(*args[:5], "4", *args[6:], "--seed", "4", "--resume")
+    _one_usage_error(result, "collected with --seed 3, not 4")
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert digest(path) == before
+    same = collect(*args[:5], "4", *args[6:], "--resume")  # without --seed: the stored one
+    assert same.exit_code == 0, same.output
+    with Dataset(path) as ds:
+        assert sorted(ds.seeds()) == [int(s) for s in training_seeds(3, 4)]
+
+
+def test_foreign_dataset_is_refused_unchanged(tmp_path):
+    """A Minari-layout dataset that cftool collect did not write (no 'cftool' block) is neither
+    overwritten nor resumed."""
+    from cftool.data import DatasetWriter
+
+    path = data_path(tmp_path, "cftool/foreign-v0")
+    obs_space, act_space = make_spaces(SPEC)
+    with DatasetWriter.create(path, dataset_id="cftool/foreign-v0", observation_space=obs_space, action_space=act_space,
+                              algorithm_name="other") as w:  # fmt: skip
+        w.append(np.zeros((3, SPEC.obs_dim), np.float32), np.zeros((2, SPEC.n_screws), np.float32), np.zeros(2),
+                 np.array([False, True]), np.zeros(2, bool), seed=1)  # fmt: skip
+    before = digest(path)
+    args = ["--filter", "6p2z", "--policy", "zero", "--episodes", "3", "--dataset-id", "cftool/foreign-v0",
+            "--root", str(tmp_path)]  # fmt: skip
+    exists = collect(*args)
+    assert exists.exit_code == 1 and "already exists" in exists.stderr, exists.output
+    assert "Traceback" not in exists.output
+    resumed = collect(*args, "--resume")
+    assert resumed.exit_code == 1 and "Traceback" not in resumed.output, resumed.output
+    lines = resumed.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error:") and "not written by cftool collect" in lines[0]
+    assert digest(path) == before
 
 
 def test_resume_equals_an_uninterrupted_run(tmp_path):

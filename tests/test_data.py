@@ -92,7 +92,7 @@ def test_default_root_follows_minari(monkeypatch, tmp_path):
 
 
 def test_space_serialisation_matches_minari():
-    serialization = pytest.importorskip("minari.serialization")
+    from minari import serialization  # a hard dependency: missing, the suite fails here
     space = gym.spaces.Box(-1.0, 1.0, (808,), dtype=np.float32)
     assert serialize_space(space) == serialization.serialize_space(space)
     back = deserialize_space(serialize_space(space))
@@ -217,15 +217,15 @@ def test_corrupt_or_foreign_dataset_is_refused_unchanged(tmp_path, damage, messa
 
 
 # --- crash safety ------------------------------------------------------------------------------------
-def test_interrupted_write_is_undone(tmp_path):
-    """HDF5 structures clobbered mid-write (as by a kill during a flush) come back as they were committed."""
-    path = tmp_path / "data"
-    episodes = write_dataset(path, lengths=(5, 6))
+def _die_mid_write(path: Path) -> dict:
+    """In a child process: resume ``path``, commit a third episode (returned), start a fourth, wreck the
+    HDF5 file's superblock and root group through the journaled file, and die without closing."""
+    third = make_episode(2, 4, True)
     pid = os.fork()
-    if pid == 0:  # the writer: commits a third episode, starts a fourth, wrecks the file, dies
+    if pid == 0:
         try:
             writer = DatasetWriter.resume(path, threaded=False)
-            writer.append(**make_episode(2, 4, True), seed=102)
+            writer.append(**third, seed=102)
             group = writer._file.create_group("episode_3")
             group.create_dataset("observations", data=np.ones((50, OBS_DIM), np.float32))
             writer._file.flush()
@@ -235,6 +235,14 @@ def test_interrupted_write_is_undone(tmp_path):
         finally:
             os._exit(0)
     os.waitpid(pid, 0)
+    return third
+
+
+def test_interrupted_write_is_undone(tmp_path):
+    """HDF5 structures clobbered mid-write (as by a kill during a flush) come back as they were committed."""
+    path = tmp_path / "data"
+    episodes = write_dataset(path, lengths=(5, 6))
+    _die_mid_write(path)
     with pytest.raises(Exception):
         with h5py.File(path / "main_data.hdf5", "r") as f:
             f["episode_0/observations"][()]
@@ -245,6 +253,31 @@ def test_interrupted_write_is_undone(tmp_path):
     assert not journal_path(path / "main_data.hdf5").exists()
     with h5py.File(path / "main_data.hdf5", "r") as f:
         assert sorted(f.keys()) == ["episode_0", "episode_1", "episode_2"]
+
+
+def test_minari_reads_a_journal_recovered_dataset(tmp_path, monkeypatch):
+    """After cftool's reader has undone a killed writer's unfinished episode, Minari itself loads the
+    dataset: the committed episodes, with the values that were written (not only their shapes)."""
+    import minari
+
+    dataset_id = "test/unit-v0"
+    path = data_dir(dataset_id, tmp_path)
+    episodes = write_dataset(path, lengths=(5, 6))
+    episodes.append(_die_mid_write(path))
+    with Dataset(path) as ds:
+        assert ds.recovered and len(ds) == 3
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
+    dataset = minari.load_dataset(dataset_id)
+    assert dataset.total_episodes == 3 and dataset.total_steps == 5 + 6 + 4
+    assert dataset.observation_space == OBS_SPACE and dataset.action_space == ACT_SPACE
+    stored = list(dataset.iterate_episodes())
+    assert [ep.id for ep in stored] == [0, 1, 2]
+    for ep, written in zip(stored, episodes):
+        for key in ("observations", "actions", "rewards", "terminations", "truncations"):
+            np.testing.assert_array_equal(getattr(ep, key), written[key], err_msg=key)
+        np.testing.assert_array_equal(ep.infos["violation_db"], written["infos"]["violation_db"])
+        np.testing.assert_array_equal(ep.infos["success"], written["infos"]["success"])
+    assert [m["seed"] for m in dataset.storage.get_episode_metadata(range(3))] == [100, 101, 102]
 
 
 def test_stale_journal_is_dropped_without_undo(tmp_path):
@@ -445,12 +478,28 @@ def test_replay_buffer_timeouts(tmp_path):
         np.testing.assert_array_equal(buffer.dones[:7, 0], [0, 0, 1, 0, 0, 0, 1])
         np.testing.assert_array_equal(buffer.timeouts[:7, 0], [0, 0, 0, 0, 0, 0, 1])
         np.testing.assert_array_equal(buffer.next_observations[2, 0], ds[0].observations[3])
-        samples = buffer.sample(64)
-        assert samples.observations.shape == (64, OBS_DIM) and samples.dones.shape == (64, 1)
-        # SB3 bootstraps through truncations: the sampled done is 0 for the truncated step
-        assert set(samples.dones.numpy().ravel()) <= {0.0, 1.0}
+        # SB3 bootstraps through truncations, not through terminations: the done it samples (and multiplies
+        # the next state's value by 1 − done) is 1 for episode 0's terminal step, 0 for episode 1's truncated
+        # step and for every other step. Observations identify the step: obs = episode·1000 + t.
+        expected_done = {2.0: 1.0, 1003.0: 0.0}  # the last steps of episodes 0 and 1
+
+        def sampled_dones(buf) -> dict[float, set[float]]:
+            np.random.seed(0)  # SB3 samples with numpy's global generator
+            samples = buf.sample(256)
+            assert samples.observations.shape == (256, OBS_DIM) and samples.dones.shape == (256, 1)
+            out: dict[float, set[float]] = {}
+            for obs, done in zip(samples.observations[:, 0].numpy(), samples.dones[:, 0].numpy()):
+                out.setdefault(float(obs), set()).add(float(done))
+            return out
+
+        seen = sampled_dones(buffer)
+        assert set(seen) == {0.0, 1.0, 2.0, 1000.0, 1001.0, 1002.0, 1003.0}  # all 7 stored steps were drawn
+        assert seen == {obs: {expected_done.get(obs, 0.0)} for obs in seen}
+        # Without timeout handling the truncation is taken for a termination: no bootstrap there either.
         plain = make_replay_buffer(ds, handle_timeout_termination=False)
         np.testing.assert_array_equal(plain.timeouts[:7, 0], 0)
+        seen = sampled_dones(plain)
+        assert seen[2.0] == seen[1003.0] == {1.0} and all(seen[o] == {0.0} for o in (0.0, 1.0, 1000.0, 1001.0, 1002.0))
 
 
 def test_replay_buffer_optimize_memory_usage(tmp_path):

@@ -5,6 +5,7 @@ and the spec file writer keeps the rest of the file."""
 from __future__ import annotations
 
 import math
+import re
 import shutil
 
 import numpy as np
@@ -284,6 +285,72 @@ def test_rewrite_rejects_text_without_a_nominal_block():
     result = evaluate_design(spec, nominal_vector(spec))
     with pytest.raises(ValueError, match="nominal"):
         design.rewrite_spec_text("name: x\n", result, [])
+
+
+# --- the design, fast (CI) -----------------------------------------------------------------------------
+
+#: A coarser design than the stored one (3x grid instead of 10x, 100 evaluations per fit, 0.05 dB
+#: bisection, no all-pole comparison): ~6 s for 6p2z instead of minutes, and close to the stored values.
+FAST = dict(oversample=3, max_nfev=100, resolution_db=0.05, with_all_pole=False)
+
+
+@pytest.fixture(scope="module")
+def fast_design():
+    spec = resolve_spec("6p2z")
+    return spec, design.design_nominal(spec, **FAST)
+
+
+def test_fast_design_reproduces_the_stored_nominal(fast_design):
+    """Run again, coarser, the design lands next to the stored nominal and meets the design margins on
+    the 10x grid the stored one was measured on."""
+    spec, result = fast_design
+    stored = evaluate_design(spec, nominal_vector(spec))
+    assert not result.notes and result.all_pole_result is None
+    np.testing.assert_allclose(result.vector, nominal_vector(spec), atol=1e-2)
+    assert result.return_loss_db == pytest.approx(26.0, abs=0.01)
+    assert result.insertion_loss_db == pytest.approx(stored.insertion_loss_db, abs=0.01)
+    assert result.worst_rejection_margin_db == pytest.approx(stored.worst_rejection_margin_db, abs=0.3)
+    fine = evaluate_design(spec, result.vector, oversample=10)
+    assert fine.return_loss_db >= 25.8 and fine.worst_rejection_margin_db >= 1.0
+    assert fine.insertion_loss_margin_db >= 0.2
+    M, _, _ = design.spec_with_design(spec, result).nominal_matrices()
+    zeros = transmission_zeros(M, spec.source_index, spec.load_index).real
+    zeros = np.sort(lambda_to_mhz(zeros, spec.f0_hz, spec.bw_hz))
+    np.testing.assert_allclose(zeros, stored.zeros_mhz, atol=0.1)  # 883.23 and 916.72 MHz, one each side
+
+
+def test_cli_write_fast(fast_design, tmp_path, capsys, monkeypatch):
+    """``python -m cftool.design --spec X --write`` (its ``main``) with the fast design: the spec file is
+    rewritten with the design's values, stays valid, meets its masks, and records the command."""
+    spec, result = fast_design
+    calls = []
+
+    def fast(spec_arg, target, **kwargs):
+        calls.append((spec_arg.name, target, kwargs))
+        return result
+
+    monkeypatch.setattr(design, "design_nominal", fast)
+    path = tmp_path / "6p2z.yaml"
+    shutil.copy(SPEC_DIR / "6p2z.yaml", path)
+    assert design.main(["--spec", str(path), "--write"]) == 0
+    assert calls == [("6p2z", 26.0, {})]
+    out = capsys.readouterr().out
+    assert "single-screw tolerances" in out and f"wrote {path}" in out
+    written = load_spec(path)
+    np.testing.assert_allclose(nominal_vector(written), result.vector, rtol=1e-5, atol=1e-8)  # rounded to 6 digits
+    assert written.model_copy(update={"nominal": spec.nominal}) == spec  # nothing else changed
+    assert MaskEvaluator(written).evaluate(FilterModel(written).nominal_response()).tuned[0]
+    text = path.read_text()
+    assert f"python -m cftool.design --spec {path} --write" in text and "3x finer grid" in text
+    assert text.count(design.DESIGN_BLOCK_START) == 1 and "All-pole" not in text
+    # The tolerances written are those of the new nominal.
+    table = dict(re.findall(r"([RK][\d-]+) (\d+\.\d{4}) \(", text))
+    for name, value in single_screw_tolerances(written).items():
+        assert float(table[name]) == pytest.approx(value, abs=5.1e-5)
+    # Bad input: one line, exit 2, the file untouched.
+    before = path.read_text()
+    assert design.main(["--filter", "nosuchfilter", "--write"]) == 2
+    assert capsys.readouterr().err.startswith("Error:") and path.read_text() == before
 
 
 # --- the full design (slow) ---------------------------------------------------------------------------

@@ -53,9 +53,20 @@ def test_shapes_through_world_model_and_imagination(discrete):
     assert feats.shape == (m.horizon + 1, n, m.deter + stoch_dim)
     assert log_probs.shape == entropies.shape == (m.horizon, n)
     assert actions.shape == means.shape == (m.horizon, n, ACT) and actions.abs().max() <= 1
-    metrics = agent.update()
-    for key in ("train/recon_nll", "train/reward_loss", "train/kl", "train/actor_loss", "train/critic_loss"):
-        assert math.isfinite(metrics[key])
+    # One update: its metrics are the losses of the batch before the step (the same latent samples), and
+    # it moves the world model, the actor and the critic.
+    modules = {"world model": agent.wm, "actor": agent.ac.actor, "critic": agent.ac.critic}
+    before = {name: [p.detach().clone() for p in module.parameters()] for name, module in modules.items()}
+    torch.manual_seed(7)
+    with torch.no_grad():
+        _, _, losses = agent.wm.loss(batch)
+    torch.manual_seed(7)
+    metrics = agent.update(batch)
+    for key in ("train/recon_nll", "train/reward_loss", "train/kl", "train/model_loss"):
+        assert metrics[key] == pytest.approx(float(losses[key]), rel=1e-6), key
+    for name, module in modules.items():
+        assert any(not torch.equal(a, b) for a, b in zip(before[name], module.parameters())), f"{name} unchanged"
+    assert agent.updates == 1 and math.isfinite(metrics["train/actor_loss"] + metrics["train/critic_loss"])
     # the Policy protocol: K filters at once, recurrent state carried, reset at episode starts
     obs = np.random.default_rng(1).uniform(-1, 1, (5, OBS)).astype(np.float32)
     actions, state = agent.predict(obs, None, np.ones(5, bool), deterministic=True)
@@ -146,7 +157,11 @@ def test_mean_penalty_frees_a_saturated_actor():
             _, post, _ = agent.wm.loss(agent.sample_batch())
             mean, _ = agent.ac.actor.dist(agent.wm.rssm.feat(post))
         results[reg] = float(mean[..., 0].mean())
-        assert "train/actor_mean_abs" in metrics and 0.0 <= metrics["train/actor_saturated"] <= 1.0
+        # The share of pre-tanh means beyond |μ| = 3 over (horizon, starts, screws): without the penalty at least
+        # screw 0's (1 of 13) stays there, with it none does.
+        saturated = metrics["train/actor_saturated"]
+        assert "train/actor_mean_abs" in metrics
+        assert saturated >= 1 / ACT if reg == 0.0 else saturated == 0.0, saturated
     assert results[1.0] < 4.0 < results[0.0]
 
 
@@ -256,9 +271,13 @@ def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_p
         assert run.metric_history(key), f"{key} was not logged"
     assert _metric_steps(run, "eval/success_rate") == [30, 60]  # step = env steps
     assert _metric_steps(run, "train/recon_nll")[-1] == 60
-    std_min = run.metric_history("train/decoder_std_min")[-1][1]
-    std_max = run.metric_history("train/decoder_std_max")[-1][1]
-    assert cfg.model.decoder_min_std <= std_min <= std_max <= cfg.model.decoder_max_std
+    # σ starts at decoder_init_std in every dimension (zero std-head weights) and spreads out as it learns:
+    # each log's min and max bracket it, the mean stays near it, and the spread has grown by the last log.
+    stds = {k: [v for _, v in run.metric_history(f"train/decoder_std_{k}")] for k in ("min", "mean", "max")}
+    init = cfg.model.decoder_init_std
+    assert all(lo < init < hi and lo < mean < hi for lo, mean, hi in zip(stds["min"], stds["mean"], stds["max"]))
+    assert max(abs(mean - init) for mean in stds["mean"]) < 0.02
+    assert stds["max"][-1] - stds["min"][-1] > stds["max"][0] - stds["min"][0] > 0
     params = run.params
     assert params["model.decoder_std"] == "learned" and params["total_steps"] == "60" and params["train_every"] == "5"
     tags = run.tags
@@ -282,8 +301,12 @@ def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_p
 
     policy = load_dreamer_policy(run.run_id, tracking_uri=uri)
     assert policy.updates == resumed.updates
-    ev = evaluate_policy(policy, resolve_spec("6p2z"), n=3, seed=0, num_envs=3)
-    assert ev.n == 3
+    # The checkpoint is the agent evaluated at step 100: the same evaluation gives the logged numbers.
+    ev = evaluate_policy(policy, resolve_spec("6p2z"), n=cfg.eval_n, seed=cfg.eval_seed, num_envs=cfg.eval_num_envs)
+    assert ev.n == cfg.eval_n == 4
+    for key, value in ev.metrics().items():
+        step, logged = run.metric_history(key)[-1]
+        assert step == 100 and logged == pytest.approx(value, rel=1e-6, nan_ok=True), key
 
 
 def test_ctrl_c_checkpoints_and_resume_continues(tmp_path, monkeypatch):

@@ -93,8 +93,7 @@ def test_tuned_filter_gets_bonus_and_terminates():
     core = env.core
     core.non_tunables = core.model.nominal_non_tunables(1)
     core.offsets[:] = 0.0
-    if not core.masks.evaluate(core.model.nominal_response()).tuned[0]:
-        pytest.skip("nominal design does not meet the spec")
+    assert core.masks.evaluate(core.model.nominal_response()).tuned[0], "the nominal design must meet its spec"
     _, reward, terminated, truncated, info = env.step(np.zeros(spec.n_screws, dtype=np.float32))
     assert terminated and not truncated and info["is_success"] and reward == spec.episode.success_bonus
 
@@ -159,15 +158,30 @@ def test_render_rgb_array():
     assert frame.dtype == np.uint8 and frame.ndim == 3 and frame.shape[2] == 3
 
 
-def test_sac_smoke_on_sb3_vec_env():
+def test_sac_learns_on_the_sb3_vec_env():
+    """SAC on the adapter: 150 steps of 2 envs fill 150 buffer rows; each env is truncated at the horizon
+    (step 100), where SB3 stores the adapter's terminal observation (not the reset one) as the next state
+    and marks the timeout, and the actor is trained after ``learning_starts``."""
+    import torch
     from stable_baselines3 import SAC
 
+    spec = resolve_spec("6p2z")
     env = make_sb3_vec_env(2, filter_name="6p2z", seed=0)
     model = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, buffer_size=1000, policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    actor = [p.detach().clone() for p in model.actor.parameters()]
     model.learn(total_timesteps=300)
-    assert model.num_timesteps >= 300
+    assert model.num_timesteps == 300
+    buf, rows, end = model.replay_buffer, 150, spec.episode.horizon - 1
+    assert buf.pos == rows and not buf.full
+    assert (buf.rewards[:rows] < 0).all()  # untuned filters: minus the scaled mask violation
+    for i in range(2):
+        np.testing.assert_array_equal(np.flatnonzero(buf.dones[:rows, i]), [end])
+        np.testing.assert_array_equal(np.flatnonzero(buf.timeouts[:rows, i]), [end])
+        np.testing.assert_array_equal(buf.next_observations[:end, i], buf.observations[1 : end + 1, i])
+        assert not np.allclose(buf.next_observations[end, i], buf.observations[end + 1, i])  # a new filter starts
+    assert any(not torch.equal(a, b) for a, b in zip(actor, model.actor.parameters()))
     actions, _ = model.predict(env.reset(), deterministic=True)
-    assert actions.shape == (2, 13)
+    assert actions.shape == (2, 13) and np.abs(actions).max() <= 1
 
 
 def _cores(name, k, seed):
@@ -220,10 +234,42 @@ def test_measured_response_is_what_the_agent_sees(name):
     np.testing.assert_allclose(result.report.worst_db, report.worst_db, rtol=0, atol=1e-9)
     np.testing.assert_allclose(result.report.violation_db, report.violation_db, rtol=0, atol=1e-9)
     np.testing.assert_array_equal(result.report.passed, report.passed)
-    # The noise is the spec's: complex Gaussian with the configured standard deviation per part.
-    noise = (m.s21 - core.clean_response().s21).ravel()
-    assert np.std(noise.real) == pytest.approx(spec.noise.measurement, rel=0.05)
     assert core.last_measured is not None and np.array_equal(core.last_measured.s11, m.s11)
+
+
+@pytest.mark.parametrize("name", ["6p2z", "8p4z"])
+def test_measurement_is_the_simulated_response_plus_unbiased_noise(name):
+    """Without noise the measured response is the simulator's (the direct solve of the assembled
+    circuit, to 1e-12); with it, the difference is zero-mean complex Gaussian noise of the spec's σ in
+    each of the 8 real parts, independent between parts."""
+    from cftool.envs.core import TuningCore
+    from cftool.sim import s_parameters_direct
+
+    spec = resolve_spec(name)
+    quiet = spec.model_copy(update={"noise": spec.noise.model_copy(update={"measurement": 0.0})})
+    k, sigma = 40, spec.noise.measurement
+    actions = np.random.default_rng(0).uniform(-1, 1, (k, spec.n_screws))
+    results = {}
+    for label, s in (("noisy", spec), ("quiet", quiet)):
+        core = TuningCore(s, num_envs=k)
+        for i in range(k):
+            core.seed(i, 3 + i)
+        core.reset()
+        results[label] = (core.step(actions).measured, core)
+    measured, core = results["quiet"]
+    model = core.model
+    M, m_s, m_l, qu = model.assemble(model.parameters(core.offsets), core.non_tunables)
+    simulated = s_parameters_direct(M, m_s, m_l, qu, spec.f0_hz, spec.bw_hz, model.freq_hz)
+    np.testing.assert_allclose(measured.stacked(), simulated.stacked(), rtol=0, atol=1e-12)
+    noisy, noisy_core = results["noisy"]
+    np.testing.assert_array_equal(noisy_core.offsets, core.offsets)  # same instances: only the noise differs
+    noise = noisy.stacked() - measured.stacked()  # [K, F, 4] complex
+    parts = np.concatenate([noise.real, noise.imag], axis=-1).reshape(-1, 8)  # [K·F, 8] real parts
+    n = parts.shape[0]
+    assert np.abs(parts.mean(axis=0)).max() < 4 * sigma / np.sqrt(n)  # unbiased (a bias of σ/10 fails)
+    np.testing.assert_allclose(parts.std(axis=0), sigma, rtol=0.05)
+    correlation = np.corrcoef(parts.T)
+    assert np.abs(correlation - np.eye(8)).max() < 4 / np.sqrt(n)
 
 
 def test_direct_solve_fallback_draws_the_same_noise(monkeypatch):

@@ -263,8 +263,26 @@ def test_seeds_on_train_dreamer(uri, monkeypatch):
     assert result.exit_code == 0, result.output
     parent = tracking.find_run("dreamer-learned-seeds5,7", "6p2z", uri)
     assert tracking.run_kind(parent.tags) == tracking.RUN_KIND_PARENT and parent.tags["variant"] == "learned"
+    assert parent.get().info.status == "FINISHED" and parent.tags["seeds"] == "5,7"
     children = tracking.list_runs("6p2z", uri, filter_string=f"tags.`mlflow.parentRunId` = '{parent.run_id}'")
     assert sorted(r.info.run_name for r in children) == ["dreamer-learned-seed5", "dreamer-learned-seed7"]
+    # Each seed trained its own 40 steps (evaluations at 20 and 40, a checkpoint at 40) under its own seed,
+    # and the parent's summary reports each child's own final evaluation.
+    summary = {row["seed"]: row for row in json.loads(parent.fetch("seeds.json").read_text())["runs"]}
+    assert sorted(summary) == [5, 7]
+    for child in children:
+        seed = int(child.data.tags["seed"])
+        run = tracking.find_run(child.info.run_id, tracking_uri=uri)
+        assert child.info.run_name == f"dreamer-learned-seed{seed}" and run.params["seed"] == str(seed)
+        assert child.info.status == "FINISHED" and parent.tags[f"child.{seed}"] == child.info.run_id
+        assert [s for s, _ in run.metric_history("eval/success_rate")] == [20, 40]
+        assert run.tags["cftool.checkpoint_step"] == "40" and run.params["total_steps"] == "40"
+        row = summary[seed]
+        assert (row["run_id"], row["steps"], row["total_steps"]) == (child.info.run_id, 40, 40)
+        assert (row["interrupted"], row["eval_n"]) == (False, 4)
+        logged = [run.metric_history(f"eval/{k}")[-1][1] for k in ("success_rate", "success_ci_low", "success_ci_high")]
+        assert [row["success_rate"], row["ci_low"], row["ci_high"]] == logged
+        assert f"seed {seed}: {child.info.run_id}" in result.stdout  # the closing "Run ids:" line
 
 
 def test_ctrl_c_during_seeds_stops_after_the_checkpoint_and_says_how_to_resume(uri, monkeypatch):

@@ -39,7 +39,26 @@ def test_same_seed_same_numbers_and_independent_of_num_envs():
     d = evaluate_policy(make_policy("zero", spec), spec, n=10, seed=3, num_envs=3)
     np.testing.assert_allclose(c.returns, d.returns, rtol=1e-9)
     assert c.n == 10 and c.success_rate == 0.0 and np.isnan(c.mean_steps)
-    assert sum(c.failures_per_mask.values()) >= 10
+    # Returns and the masks failed at the end, replayed on a single env per seed (the zero policy never
+    # tunes: every episode runs to the horizon).
+    from cftool.envs.single import CavityFilterEnv
+
+    env = CavityFilterEnv(spec=spec)
+    failures = {m.label: 0 for m in spec.masks}
+    returns = []
+    for seed in evaluation_seeds(3, 10):
+        env.reset(seed=int(seed))
+        total, truncated = 0.0, False
+        while not truncated:
+            _, reward, terminated, truncated, info = env.step(np.zeros(spec.n_screws, np.float32))
+            assert not terminated
+            total += reward
+        returns.append(total)
+        for label, violation in zip(failures, info["violation_db"]):
+            failures[label] += int(violation > 0)
+    np.testing.assert_allclose(c.returns, returns, rtol=1e-9)
+    np.testing.assert_array_equal(c.lengths, spec.episode.horizon)
+    assert c.failures_per_mask == failures and sum(failures.values()) >= 10
     e = evaluate_policy(make_policy("zero", spec), spec, n=10, seed=4, num_envs=10)
     assert not np.allclose(c.returns, e.returns)
 

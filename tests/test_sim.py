@@ -304,7 +304,7 @@ def test_lowpass_frequency_maps_the_band_edges_to_plus_minus_one():
 
 @pytest.mark.parametrize("name, points", [("6p2z", 101), ("8p4z", 121)])
 def test_touchstone_round_trip(tmp_path, name, points):
-    skrf = pytest.importorskip("skrf")
+    import skrf  # a hard dependency: missing, the suite fails here
     spec = resolve_spec(name)
     model = FilterModel(spec)
     offsets, nt = model.sample(np.random.default_rng(0), 3)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -12,7 +13,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cftool.cli import app
-from cftool.spec import resolve_spec
+from cftool.spec import SPEC_DIR, resolve_spec
 
 REPO = Path(__file__).resolve().parent.parent
 CUSTOM = REPO / "examples" / "custom_filter.yaml"
@@ -84,18 +85,16 @@ def test_json_schema():
         assert row["band_mhz"] == list(mask.band_mhz) and row["level_db"] == mask.level_db
         assert row["passed"] == (row["margin_db"] >= 0)
     assert data["tuned"] == all(row["passed"] for row in data["masks"])
+    # The single-screw tolerances are the ones the design recorded in the spec file's comment
+    # ("R1 0.2158 (233 deg), ..."), to the 4 decimals written there, in screw order.
     tolerances = data["single_screw_tolerances"]
-    try:
-        from cftool.design import single_screw_tolerances  # noqa: F401
-    except ImportError:
-        assert tolerances is None
-    else:
-        assert tolerances is not None
-        assert set(tolerances) == set(spec.screw_names)
-        for value in tolerances.values():
-            if value["unit_actions"] is not None:
-                assert value["unit_actions"] >= 0
-                assert value["degrees"] == pytest.approx(value["unit_actions"] * 1080.0)
+    recorded = re.findall(r"([RK][\d-]+) (\d+\.\d{4}) \((\d+) deg\)", (SPEC_DIR / "6p2z.yaml").read_text())
+    assert [name for name, _, _ in recorded] == spec.screw_names == list(tolerances)
+    for name, unit_actions, degrees in recorded:
+        value = tolerances[name]
+        assert value["unit_actions"] == pytest.approx(float(unit_actions), abs=5.1e-5)
+        assert value["degrees"] == pytest.approx(value["unit_actions"] * 1080.0, rel=1e-12)
+        assert value["degrees"] == pytest.approx(float(degrees), abs=0.51)
 
 
 def test_unknown_filter_is_one_line_exit_2():
@@ -128,6 +127,17 @@ def test_touchstone_needs_s2p_suffix(tmp_path):
     result = run("--filter", "6p2z", "--touchstone", str(tmp_path / "out.txt"))
     assert result.exit_code == 2
     assert ".s2p" in result.stderr
+
+
+@pytest.mark.parametrize("name", ["x.gif", "x.tiff", "x"])
+def test_plot_in_an_unsupported_format_is_one_line_exit_2(tmp_path, name):
+    target = tmp_path / name
+    result = run("--filter", "6p2z", "--plot", str(target), "--json")
+    assert result.exit_code == 2 and result.stdout == "" and "Traceback" not in result.output
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: --plot") and "unsupported image format" in lines[0]
+    assert ".png" in lines[0] and str(target) in lines[0]
+    assert list(tmp_path.iterdir()) == []  # refused before anything was simulated or written
 
 
 def test_plot_writes_png(tmp_path):
@@ -221,8 +231,9 @@ def test_cli_import_stays_light():
 @pytest.mark.parametrize("name", ["6p2z", "8p4z"])
 def test_detuned_seed_matches_env_reset(name):
     """``cftool simulate --detuned --seed N`` shows the filter ``env.reset(seed=N)`` starts from."""
-    gym = pytest.importorskip("gymnasium")
-    pytest.importorskip("cftool.envs")
+    import gymnasium as gym
+
+    import cftool.envs  # noqa: F401  (registers the ids; an ImportError here is a failure, not a skip)
     from cftool.simulate import simulate
 
     env = gym.make(f"cftool/CavityFilter-{name}-v0")

@@ -144,9 +144,41 @@ def test_standard_tags():
     assert tags["algorithm"] == "sac" and tags["variant"] == "sb3-default"
     assert tags["filter"] == "6p2z" and tags["seed"] == "2" and tags["total_steps"] == "100"
     assert tags["cftool_version"] == __version__
-    commit, _ = tracking.git_state()
-    if commit is not None:  # running from a git checkout
-        assert tags["git_commit"] == commit and len(commit) == 40
+
+
+def test_standard_tags_record_the_git_commit_and_dirty_state(tmp_path, monkeypatch, request):
+    """A checkout made here (git_state looks at the folder above the package): its HEAD commit is
+    tagged, clean and then dirty; outside a checkout no commit tag is written. (git_state is cached
+    per process: cleared at each change, and afterwards, so other tests see the real checkout.)"""
+    request.addfinalizer(tracking.git_state.cache_clear)
+    checkout = tmp_path / "checkout"
+    (checkout / "cftool").mkdir(parents=True)
+    (checkout / "cftool" / "tracking.py").write_text("# tracked\n")
+
+    def git(*args: str) -> str:
+        command = ["git", "-C", str(checkout), "-c", "user.name=t", "-c", "user.email=t@example.com", *args]
+        return subprocess.run(command, capture_output=True, text=True, check=True).stdout.strip()
+
+    git("init", "-q")
+    git("add", "cftool/tracking.py")
+    git("commit", "-q", "-m", "first")
+    head = git("rev-parse", "HEAD")
+    monkeypatch.setattr(tracking, "__file__", str(checkout / "cftool" / "tracking.py"))
+    tracking.git_state.cache_clear()
+    assert tracking.git_state() == (head, False) and len(head) == 40
+    tags = tracking.standard_tags("sac", "6p2z", 0)
+    assert tags["git_commit"] == tags["mlflow.source.git.commit"] == head and tags["git_dirty"] == "false"
+    (checkout / "cftool" / "tracking.py").write_text("# changed after the commit\n")
+    tracking.git_state.cache_clear()
+    assert tracking.standard_tags("sac", "6p2z", 0)["git_dirty"] == "true"
+    git("commit", "-q", "-am", "second")
+    tracking.git_state.cache_clear()
+    second = tracking.standard_tags("sac", "6p2z", 0)
+    assert second["git_commit"] == git("rev-parse", "HEAD") != head and second["git_dirty"] == "false"
+    monkeypatch.setattr(tracking, "__file__", str(tmp_path / "elsewhere" / "cftool" / "tracking.py"))
+    tracking.git_state.cache_clear()
+    assert tracking.git_state() == (None, None)
+    assert not {"git_commit", "git_dirty", "mlflow.source.git.commit"} & set(tracking.standard_tags("sac", "6p2z", 0))
 
 
 def test_local_path_of():
