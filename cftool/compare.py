@@ -11,13 +11,15 @@ What is read (the run contract of :mod:`cftool.tracking`)
     newest finished one that has evaluated is used, else the newest one that has evaluated; the
     others are listed as notes. Runs that have not evaluated yet are left out (a note says so).
     *Evaluation runs* (``run_kind`` evaluation) with a ``training_run_id`` give the final success
-    rate of that training run: the evaluation at the highest training step evaluated (the newest one
-    among evaluations of the same step), with its ``eval/n`` filters. A training run without an
-    evaluation run falls back to its last in-training evaluation (``eval/n``, else the ``eval_n``
-    param, filters); the ``final from`` column says which. Evaluation runs without a training run
-    (baseline policies: random, oracle, ...) are rows of their own, with a final success and no
-    steps: the newest evaluation per ``seed`` tag, pooled over seeds (an evaluation of a checkpoint
-    file outside the store is such a row too, labelled ``<group> (checkpoints)``).
+    rate of that training run: the evaluation at the highest training step evaluated (among
+    evaluations of the same step the largest, most filters, then the newest), with its ``eval/n``
+    filters. A training run without an evaluation run falls back to its last in-training evaluation
+    (``eval/n``, else the ``eval_n`` param, filters); the ``final from`` column says which.
+    Evaluation runs without a training run (baseline policies: random, oracle, extract, ...) are
+    rows of their own, with a final success and no steps: per ``seed`` tag the largest evaluation
+    (most filters; the newest among equals, so a quick 20-filter check does not replace a 200-filter
+    one), pooled over seeds (an evaluation of a checkpoint file outside the store is such a row too,
+    labelled ``<group> (checkpoints)``).
     *Parent* runs of multi-seed trainings and earlier *comparison* runs are ignored. Runs of another
     version of the filter's spec file (``spec_sha256`` tag) are left out unless asked for: a
     recalibrated spec is another task.
@@ -25,15 +27,21 @@ What is read (the run contract of :mod:`cftool.tracking`)
 What is computed, per group (algorithm, variant)
     Final success: successes and filters pooled over the seeds (``round(rate · n)`` per seed) with a
     95 % Wilson interval (:func:`cftool.evaluation.wilson_interval`), and the mean of the per-seed
-    rates.
+    rates. Beside them, the field's aggregate (Agarwal et al. 2021, the ``rliable`` package): the
+    interquartile mean (IQM) of the seeds' final success rates with a 95 % stratified-bootstrap
+    interval (one task, so the strata are the seeds; :data:`RLIABLE_RESAMPLES` resamples, fixed seed),
+    and a performance profile (fraction of seeds whose final success exceeds τ, with its bootstrap
+    band) in ``profiles.png``/``profiles.csv``. Training groups only: a baseline's seeds are
+    evaluation seeds, not training runs.
 
     Steps to a target: per seed, the first evaluation step whose success rate is at least the target
-    (the in-training evaluations only, not the 10 000-filter evaluation runs). The rule for seeds
-    that never reach the target: they are counted (``reached`` = k of N) and the group's median and
-    interval are reported **only when every seed reached it**. A median over the seeds that reached
-    it would be biased low (it drops exactly the slow seeds), and a censored median would need every
-    unreached seed to have trained longer than the steps the median uses, which runs of different
-    lengths do not guarantee; so a group with an unreached seed shows "k/N reached" and no number.
+    (the in-training evaluations only, not the 10 000-filter evaluation runs). A seed that never
+    reaches it is censored at its last evaluated step L: it needs more than L steps (``>L`` in
+    ``_per_seed``). The group's median and its interval are reported **only when every seed reached
+    it**: a median over the seeds that reached it would be biased low (it drops exactly the slow
+    seeds). Otherwise the group has a **lower bound**, the median of the per-seed values with each
+    unreached seed at its L (each true value is at least its entry, and a median cannot fall when
+    its values rise), printed "≥ 300k (k/N reached)" and never as a median.
     The interval is a percentile bootstrap over seeds of the median (``scipy.stats.bootstrap``,
     9 999 resamples, fixed seed :data:`BOOTSTRAP_SEED`: reproducible, and always within the seeds'
     minimum and maximum; BCa is unstable for the few, tied values of 10 seeds); with one seed, or
@@ -41,7 +49,11 @@ What is computed, per group (algorithm, variant)
 
     Ratio against SAC: the reference group's median steps divided by the group's (the paper's
     "4× fewer steps"); the reference is algorithm ``sac`` with variant ``sb3-default`` or
-    ``default`` (else the only SAC group there is). Undefined (NaN) where either median is.
+    ``default`` (else the only SAC group there is). Where SAC only has a lower bound (it did not
+    reach the target within its steps) and the group a median, the ratio is a lower bound,
+    "≥ 4.28×" (rounded down); where the group only has a lower bound and SAC a median, an upper
+    bound, "≤ 0.72×" (rounded up); where both have only bounds, nothing is known ("–", NaN).
+    ``ratio_vs_sac_T_bound`` says which: ``exact``, ``lower``, ``upper`` or empty.
 
     Curve: at every evaluation step common to the group's seeds, the mean success rate over the seeds
     and a 95 % t-interval over seeds (``scipy.stats.t``; clipped to [0, 1]); with one seed the band
@@ -52,6 +64,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Iterable, Sequence
@@ -70,16 +83,25 @@ DEFAULT_TARGETS = (0.9, 0.99)
 BOOTSTRAP_SEED = 0
 BOOTSTRAP_RESAMPLES = 9999
 CONFIDENCE = 0.95
+#: Resamples of rliable's stratified bootstrap (the IQM interval and the performance-profile band):
+#: rliable's own default for profiles. Its bootstrap calls the statistic once per resample in Python
+#: (measured here: 0.7 s of CPU for 2000 IQM resamples of 3 seeds), so 50 000 would add ~20 s per group.
+RLIABLE_RESAMPLES = 2000
+#: Thresholds τ of the performance profile, in percent of filters tuned (0.1 % apart: success rates
+#: crowd near 100 %).
+PROFILE_TAUS = tuple(t / 10 for t in range(1001))
 #: Variants of SAC that are the reference of the ratios.
 REFERENCE_ALGORITHM = "sac"
 REFERENCE_VARIANTS = ("sb3-default", "default")
 #: Files written to ``--out`` and logged to the comparison run.
-OUTPUT_FILES = ("summary.csv", "summary.md", "curves.csv", "curves.png")
+OUTPUT_FILES = ("summary.csv", "summary.md", "curves.csv", "curves.png", "profiles.csv", "profiles.png")
 _EPS = 1e-12
 
 RUN_COLUMNS = ["run_id", "algorithm", "variant", "seed", "status", "start_time", "eval_n"]
 CURVE_COLUMNS = ["run_id", "step", "success_rate", "ci_low", "ci_high", "n"]
 EVAL_COLUMNS = ["run_id", "training_run_id", "algorithm", "variant", "seed", "step", "n", "success_rate", "start_time"]
+#: Per-seed final success of the training groups (:attr:`Comparison.finals`).
+FINAL_COLUMNS = ["group", "seed", "run_id", "step", "n", "successes", "success_rate", "source"]
 
 
 class CompareError(ValueError):
@@ -108,7 +130,9 @@ class CompareData:
 
 @dataclass
 class Comparison:
-    """The result: one summary row per group, the mean curves, and notes for the user."""
+    """The result: one summary row per group, the mean curves, the training groups' per-seed final
+    success (:data:`FINAL_COLUMNS`, what the IQM and the performance profile are taken over), and
+    notes for the user."""
 
     filter_name: str
     targets: tuple[float, ...]
@@ -116,6 +140,7 @@ class Comparison:
     curves: "pd.DataFrame"
     reference: str | None  # label of the SAC reference group, None if there is none
     notes: list[str] = field(default_factory=list)
+    finals: "pd.DataFrame | None" = None
 
 
 def empty_frames() -> tuple["pd.DataFrame", "pd.DataFrame", "pd.DataFrame"]:
@@ -135,7 +160,9 @@ def parse_targets(text: str) -> tuple[float, ...]:
         try:
             value = float(part)
         except ValueError:
-            raise CompareError(f"--targets {text!r}: {part!r} is not a number (give success rates such as 0.9,0.99)") from None
+            raise CompareError(
+                f"--targets {text!r}: {part!r} is not a number (give success rates such as 0.9,0.99)"
+            ) from None
         if not (0.0 < value <= 1.0) or math.isnan(value):
             raise CompareError(f"--targets {text!r}: {part} is not a success rate in (0, 1] (e.g. 0.9 for 90 %)")
         if value not in targets:
@@ -184,9 +211,14 @@ def select_training_runs(runs: "pd.DataFrame", evaluated: set[str] | None = None
         )
     for row in keep.itertuples():
         if row.status != "FINISHED":
-            notes.append(f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} is {row.status}; its evaluations so far are used")
+            notes.append(
+                f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} is {row.status}; "
+                "its evaluations so far are used"
+            )
     keep = keep.drop(columns=["_evaluated", "_finished"])
-    keep = keep.assign(_key=keep["seed"].map(_seed_key)).sort_values(["algorithm", "variant", "_key"]).drop(columns="_key")
+    keep = (
+        keep.assign(_key=keep["seed"].map(_seed_key)).sort_values(["algorithm", "variant", "_key"]).drop(columns="_key")
+    )
     return keep.reset_index(drop=True), notes
 
 
@@ -221,7 +253,12 @@ def median_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> 
     from scipy import stats
 
     result = stats.bootstrap(
-        (x,), np.median, n_resamples=BOOTSTRAP_RESAMPLES, confidence_level=confidence, method="percentile", **_bootstrap_kwargs()
+        (x,),
+        np.median,
+        n_resamples=BOOTSTRAP_RESAMPLES,
+        confidence_level=confidence,
+        method="percentile",
+        **_bootstrap_kwargs(),
     )
     low, high = float(result.confidence_interval.low), float(result.confidence_interval.high)
     return median, min(low, median), max(high, median)
@@ -242,6 +279,123 @@ def t_band(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[flo
     return mean, max(0.0, float(low)), min(1.0, float(high))
 
 
+def _rliable():
+    """rliable's ``library``, ``metrics`` and ``plot_utils`` modules, imported on first use (they pull
+    in arch, statsmodels, seaborn and pyplot: seconds). Raises CompareError if they cannot be imported.
+
+    rliable 1.2 requires arch < 8, and arch 7 calls pandas' private ``deprecate_kwarg(old, new)`` when
+    it is imported; pandas 3 made that ``deprecate_kwarg(klass, old, new)``. Under pandas 3 the old
+    form is passed on with ``klass=FutureWarning`` for the duration of that one import, and the
+    function is restored after it.
+    """
+    import sys
+
+    if "rliable.library" not in sys.modules:
+        import pandas
+        from pandas.util import _decorators
+
+        original = getattr(_decorators, "deprecate_kwarg", None)
+        adapt = original is not None and int(pandas.__version__.split(".")[0]) >= 3 and "arch" not in sys.modules
+        if adapt:
+
+            def deprecate_kwarg(*args: Any, **kwargs: Any) -> Any:
+                if args and isinstance(args[0], str):  # arch's (old_arg_name, new_arg_name)
+                    args = (FutureWarning, *args)
+                return original(*args, **kwargs)
+
+            _decorators.deprecate_kwarg = deprecate_kwarg
+        try:
+            import rliable.library  # noqa: F401
+            import rliable.metrics  # noqa: F401
+            import rliable.plot_utils  # noqa: F401
+        except Exception as exc:  # noqa: BLE001 - a broken install: one line, not arch's traceback
+            raise CompareError(
+                f"cannot import rliable (the IQM and performance profiles): {type(exc).__name__}: {exc}"
+            ) from exc
+        finally:
+            if adapt:
+                _decorators.deprecate_kwarg = original
+    import rliable.library
+    import rliable.metrics
+    import rliable.plot_utils
+
+    return rliable.library, rliable.metrics, rliable.plot_utils
+
+
+def _stratified_bootstrap(scores: np.ndarray, statistic, confidence: float) -> tuple[np.ndarray, np.ndarray]:
+    """rliable's point estimate and percentile interval of ``statistic`` over ``scores`` (runs × 1 task),
+    from :data:`RLIABLE_RESAMPLES` resamples. Returns (point, [low, high] rows).
+
+    rliable 1.2's ``StratifiedBootstrap`` draws its resamples from NumPy's global generator (it
+    ignores the ``random_state`` it is given), so the global generator is seeded with
+    :data:`BOOTSTRAP_SEED` for the call and its state restored after it: reproducible, the same
+    resamples for every group, and no change to anyone else's random numbers."""
+    library, _, _ = _rliable()
+    state = np.random.get_state()
+    np.random.seed(BOOTSTRAP_SEED)
+    try:
+        with warnings.catch_warnings():  # arch deprecates the RandomState that rliable passes it
+            warnings.filterwarnings("ignore", message="random_state is deprecated", category=FutureWarning)
+            point, interval = library.get_interval_estimates(
+                {"scores": scores},
+                func=statistic,
+                reps=RLIABLE_RESAMPLES,
+                confidence_interval_size=confidence,
+                random_state=np.random.RandomState(BOOTSTRAP_SEED),
+            )
+    finally:
+        np.random.set_state(state)
+    return np.asarray(point["scores"], dtype=float), np.asarray(interval["scores"], dtype=float)
+
+
+def iqm_interval(values: Sequence[float], confidence: float = CONFIDENCE) -> tuple[float, float, float]:
+    """(IQM, low, high): rliable's interquartile mean of ``values`` (one per seed) and its
+    stratified-bootstrap percentile interval; NaN for no values or a NaN among them. One value, or
+    values that all agree, have every resample equal to them: the interval is the IQM itself."""
+    x = np.asarray(values, dtype=float)
+    if x.size == 0 or np.isnan(x).any():
+        return float("nan"), float("nan"), float("nan")
+    _, metrics, _ = _rliable()
+
+    def statistic(scores: np.ndarray) -> np.ndarray:
+        return np.array([metrics.aggregate_iqm(scores)])
+
+    if np.all(x == x[0]):
+        iqm = float(statistic(x.reshape(-1, 1))[0])
+        return iqm, iqm, iqm
+    point, interval = _stratified_bootstrap(x.reshape(-1, 1), statistic, confidence)
+    return float(point[0]), float(interval[0, 0]), float(interval[1, 0])
+
+
+def performance_profile(
+    values: Sequence[float], taus: Sequence[float] = PROFILE_TAUS, confidence: float = CONFIDENCE
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """rliable's score distribution: the fraction of ``values`` (final success per seed, %) above each
+    τ of ``taus`` (ascending, %), with its stratified-bootstrap band. Returns (fraction, low, high).
+
+    rliable evaluates it at the distinct values (and the first τ) only: a resample holds only the
+    seeds' own values, so every resample's profile, and hence each percentile of them, is constant
+    from one value up to the next; the profile at each τ is the one at the largest of these points
+    not above it. Resamples do not depend on the thresholds, so this is what rliable gives on the
+    whole grid, for 1 000 thresholds at the cost of ~10."""
+    library, _, _ = _rliable()
+    x = np.asarray(values, dtype=float)
+    tau = np.asarray(taus, dtype=float)
+    points = np.unique(np.concatenate([tau[:1], x[(x >= tau[0]) & (x <= tau[-1])]]))
+
+    def statistic(scores: np.ndarray) -> np.ndarray:
+        return library.score_distributions(scores, points)
+
+    if np.all(x == x[0]):
+        point = statistic(x.reshape(-1, 1))
+        low, high = point, point
+    else:
+        point, interval = _stratified_bootstrap(x.reshape(-1, 1), statistic, confidence)
+        low, high = interval[0], interval[1]
+    at = np.searchsorted(points, tau, side="right") - 1
+    return np.asarray(point, dtype=float)[at], np.asarray(low, dtype=float)[at], np.asarray(high, dtype=float)[at]
+
+
 def _successes(rate: float, n: float) -> int:
     return int(round(float(rate) * float(n)))
 
@@ -259,10 +413,17 @@ def _final_per_run(runs: "pd.DataFrame", curves: "pd.DataFrame", evaluations: "p
         mine = evals[evals["training_run_id"] == run.run_id].dropna(subset=["n", "success_rate"])
         mine = mine[mine["n"] > 0]
         if not mine.empty:
-            last = mine.sort_values(["step", "start_time"]).iloc[-1]
+            last = mine.sort_values(["step", "n", "start_time"]).iloc[-1]
             n = int(last["n"])
-            rows.append({"run_id": run.run_id, "step": float(last["step"]), "n": n, "successes": _successes(last["success_rate"], n),
-                         "source": "evaluate"})  # fmt: skip
+            rows.append(
+                {
+                    "run_id": run.run_id,
+                    "step": float(last["step"]),
+                    "n": n,
+                    "successes": _successes(last["success_rate"], n),
+                    "source": "evaluate",
+                }
+            )
             continue
         curve = curves[curves["run_id"] == run.run_id].sort_values("step")
         if curve.empty:
@@ -272,8 +433,15 @@ def _final_per_run(runs: "pd.DataFrame", curves: "pd.DataFrame", evaluations: "p
         if pd.isna(n) or n <= 0:
             continue
         n = int(n)
-        rows.append({"run_id": run.run_id, "step": float(last["step"]), "n": n, "successes": _successes(last["success_rate"], n),
-                     "source": "training"})  # fmt: skip
+        rows.append(
+            {
+                "run_id": run.run_id,
+                "step": float(last["step"]),
+                "n": n,
+                "successes": _successes(last["success_rate"], n),
+                "source": "training",
+            }
+        )
     return pd.DataFrame(rows, columns=["run_id", "step", "n", "successes", "source"])
 
 
@@ -282,8 +450,17 @@ def _final_stats(finals: "pd.DataFrame") -> dict[str, Any]:
 
     if finals.empty:
         nan = float("nan")
-        return {"final_source": "", "final_n": 0, "final_successes": 0, "final_success": nan, "final_ci_low": nan,
-                "final_ci_high": nan, "final_seed_mean": nan, "final_step_min": nan, "final_step_max": nan}  # fmt: skip
+        return {
+            "final_source": "",
+            "final_n": 0,
+            "final_successes": 0,
+            "final_success": nan,
+            "final_ci_low": nan,
+            "final_ci_high": nan,
+            "final_seed_mean": nan,
+            "final_step_min": nan,
+            "final_step_max": nan,
+        }
     n, k = int(finals["n"].sum()), int(finals["successes"].sum())
     low, high = wilson_interval(k, n)
     sources = sorted(set(finals["source"]))
@@ -300,8 +477,24 @@ def _final_stats(finals: "pd.DataFrame") -> dict[str, Any]:
     }
 
 
-def _format_seed_steps(values: Iterable[float]) -> str:
-    return ";".join("-" if math.isnan(v) else str(int(v)) for v in values)
+def _format_seed_steps(values: Iterable[float], last_steps: Iterable[float]) -> str:
+    """``40000;>300000``: a seed's steps to the target, or ``>L`` for one not there at its last evaluation L."""
+    return ";".join(f">{int(last)}" if math.isnan(v) else str(int(v)) for v, last in zip(values, last_steps))
+
+
+def ratio_against(reference_steps: float, reference_exact: bool, steps: float, exact: bool) -> tuple[float, str]:
+    """(ratio, kind) of the reference's steps to a target over a group's (see the module docstring).
+
+    ``*_steps`` is a median when ``*_exact``, else a lower bound. ``kind``: ``exact``; ``lower`` (the
+    reference has only a bound, so the ratio is at least the value); ``upper`` (the group has only a
+    bound); ``""`` with NaN when both have only bounds or a value is missing.
+    """
+    if math.isnan(reference_steps) or math.isnan(steps) or steps <= 0 or reference_steps <= 0:
+        return float("nan"), ""
+    if not (reference_exact or exact):
+        return float("nan"), ""
+    kind = "exact" if reference_exact and exact else ("lower" if exact else "upper")
+    return reference_steps / steps, kind
 
 
 def reference_group(groups: Sequence[tuple[str, str]]) -> tuple[str, str] | None:
@@ -313,19 +506,46 @@ def reference_group(groups: Sequence[tuple[str, str]]) -> tuple[str, str] | None
     return sac[0] if len(sac) == 1 else None
 
 
-def summarize(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> "pd.DataFrame":
-    """One row per group: seeds, final success, steps to each target and the ratio against SAC.
+def _selected_runs(data: CompareData) -> "pd.DataFrame":
+    """The training runs a comparison uses: one per group and seed, and only those that evaluated."""
+    evaluated = set(data.curves["run_id"])
+    runs, _ = select_training_runs(data.runs, evaluated)
+    return runs[runs["run_id"].isin(evaluated)]
+
+
+def final_per_seed(data: CompareData) -> "pd.DataFrame":
+    """The final success of every seed of the training groups (:data:`FINAL_COLUMNS`), one row per seed."""
+    import pandas as pd
+
+    runs = _selected_runs(data)
+    finals = _final_per_run(runs, data.curves, data.evaluations)
+    labels = {r.run_id: (group_label(r.algorithm, r.variant), r.seed) for r in runs.itertuples()}
+    finals = finals.assign(
+        group=[labels[i][0] for i in finals["run_id"]],
+        seed=[labels[i][1] for i in finals["run_id"]],
+        success_rate=finals["successes"] / finals["n"].where(finals["n"] > 0),
+    )
+    return pd.DataFrame(finals, columns=FINAL_COLUMNS).reset_index(drop=True)
+
+
+def summarize(
+    data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS, finals: "pd.DataFrame | None" = None
+) -> "pd.DataFrame":
+    """One row per group: seeds, final success, its IQM, steps to each target and the ratio against SAC.
 
     Columns: ``group, algorithm, variant, kind`` (training | baseline), ``seeds`` (count),
-    ``seed_list``, ``final_*`` (see :func:`_final_stats`), and per target label ``T`` (``90``):
-    ``steps_to_T_median``, ``_ci_low``, ``_ci_high``, ``_reached`` (seeds that reached it),
-    ``_per_seed`` (``40000;50000;-``), ``ratio_vs_sac_T``.
+    ``seed_list``, ``final_*`` (see :func:`_final_stats`), ``final_iqm``, ``final_iqm_ci_low``,
+    ``final_iqm_ci_high`` (rliable, over the seeds' final rates; NaN for baselines), and per target
+    label ``T`` (``90``): ``steps_to_T_median``, ``_ci_low``, ``_ci_high`` (NaN unless every seed
+    reached it), ``steps_to_T_lower_bound`` (NaN when every seed reached it), ``_reached`` (seeds
+    that reached it), ``_per_seed`` (``40000;50000;>100000``), ``ratio_vs_sac_T`` and
+    ``ratio_vs_sac_T_bound`` (``exact``, ``lower``, ``upper`` or empty; see :func:`ratio_against`).
+    ``finals``: :func:`final_per_seed` of ``data``, if already computed.
     """
     import pandas as pd
 
-    runs, _ = select_training_runs(data.runs, set(data.curves["run_id"]))
-    runs = runs[runs["run_id"].isin(set(data.curves["run_id"]))]
-    finals = _final_per_run(runs, data.curves, data.evaluations)
+    runs = _selected_runs(data)
+    finals = final_per_seed(data) if finals is None else finals
     rows: list[dict[str, Any]] = []
     groups = list(dict.fromkeys(zip(runs["algorithm"], runs["variant"])))
     ref = reference_group(groups)
@@ -334,27 +554,59 @@ def summarize(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> 
         groups.insert(0, ref)
     for algorithm, variant in groups:
         members = runs[(runs["algorithm"] == algorithm) & (runs["variant"] == variant)]
-        row: dict[str, Any] = {"group": group_label(algorithm, variant), "algorithm": algorithm, "variant": variant, "kind": "training",
-                               "seeds": len(members), "seed_list": ";".join(members["seed"].astype(str))}  # fmt: skip
-        row.update(_final_stats(finals[finals["run_id"].isin(set(members["run_id"]))]))
+        row: dict[str, Any] = {
+            "group": group_label(algorithm, variant),
+            "algorithm": algorithm,
+            "variant": variant,
+            "kind": "training",
+            "seeds": len(members),
+            "seed_list": ";".join(members["seed"].astype(str)),
+        }
+        mine = finals[finals["run_id"].isin(set(members["run_id"]))]
+        row.update(_final_stats(mine))
+        iqm, low, high = iqm_interval(mine["success_rate"].to_numpy())
+        row.update({"final_iqm": iqm, "final_iqm_ci_low": low, "final_iqm_ci_high": high})
         for target in targets:
             label = target_label(target)
-            per_seed = []
+            per_seed, last_steps = [], []
             for run_id in members["run_id"]:
                 curve = data.curves[data.curves["run_id"] == run_id]
                 per_seed.append(steps_to_target(curve["step"].to_numpy(), curve["success_rate"].to_numpy(), target))
+                last_steps.append(float(curve["step"].max()))
             reached = int(sum(not math.isnan(v) for v in per_seed))
-            median, low, high = median_interval(per_seed) if reached == len(per_seed) else (float("nan"),) * 3
-            row.update({f"steps_to_{label}_median": median, f"steps_to_{label}_ci_low": low, f"steps_to_{label}_ci_high": high,
-                        f"steps_to_{label}_reached": reached, f"steps_to_{label}_per_seed": _format_seed_steps(per_seed)})  # fmt: skip
+            if reached == len(per_seed):
+                median, low, high = median_interval(per_seed)
+                bound = float("nan")
+            else:  # each unreached seed needs more than its last evaluated step
+                median = low = high = float("nan")
+                bound = float(np.median([last if math.isnan(v) else v for v, last in zip(per_seed, last_steps)]))
+            row.update(
+                {
+                    f"steps_to_{label}_median": median,
+                    f"steps_to_{label}_ci_low": low,
+                    f"steps_to_{label}_ci_high": high,
+                    f"steps_to_{label}_lower_bound": bound,
+                    f"steps_to_{label}_reached": reached,
+                    f"steps_to_{label}_per_seed": _format_seed_steps(per_seed, last_steps),
+                }
+            )
         rows.append(row)
     for target in targets:
         label = target_label(target)
-        ref_median = rows[0][f"steps_to_{label}_median"] if ref is not None else float("nan")
+        median, bound = f"steps_to_{label}_median", f"steps_to_{label}_lower_bound"
+        reference = rows[0] if ref is not None else None
         for row in rows:
-            median = row[f"steps_to_{label}_median"]
-            ok = not (math.isnan(ref_median) or math.isnan(median) or median <= 0)
-            row[f"ratio_vs_sac_{label}"] = ref_median / median if ok else float("nan")
+            if reference is None:
+                ratio, kind = float("nan"), ""
+            else:
+                ref_exact, exact = not math.isnan(reference[median]), not math.isnan(row[median])
+                ratio, kind = ratio_against(
+                    reference[median] if ref_exact else reference[bound],
+                    ref_exact,
+                    row[median] if exact else row[bound],
+                    exact,
+                )
+            row[f"ratio_vs_sac_{label}"], row[f"ratio_vs_sac_{label}_bound"] = ratio, kind
     trained = {row["group"] for row in rows}
     for row in _baseline_rows(data.evaluations, targets):
         if row["group"] in trained:  # e.g. `cftool evaluate --checkpoint FILE` of a run not in the store
@@ -364,24 +616,52 @@ def summarize(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> 
 
 
 def _baseline_rows(evaluations: "pd.DataFrame", targets: Sequence[float]) -> list[dict[str, Any]]:
-    """Rows of the evaluation runs of baseline policies (no training run): final success only."""
+    """Rows of the evaluation runs of baseline policies (no training run): final success only, from
+    the largest evaluation of each seed (most filters; the newest among equals)."""
     base = evaluations[evaluations["training_run_id"].astype(str) == ""].dropna(subset=["n", "success_rate"])
     base = base[base["n"] > 0]
     rows = []
+    nan = float("nan")
     for (algorithm, variant), members in base.groupby(["algorithm", "variant"], sort=True):
-        newest = members.sort_values("start_time").drop_duplicates("seed", keep="last")
-        newest = newest.assign(_key=newest["seed"].map(_seed_key)).sort_values("_key")
-        finals = newest.assign(n=newest["n"].astype(int), successes=[_successes(r, n) for r, n in zip(newest["success_rate"], newest["n"])],
-                               source="evaluate")  # fmt: skip
-        row: dict[str, Any] = {"group": group_label(algorithm, variant), "algorithm": algorithm, "variant": variant, "kind": "baseline",
-                               "seeds": len(newest), "seed_list": ";".join(newest["seed"].astype(str))}  # fmt: skip
+        largest = members.sort_values(["n", "start_time"]).drop_duplicates("seed", keep="last")
+        largest = largest.assign(_key=largest["seed"].map(_seed_key)).sort_values("_key")
+        finals = largest.assign(
+            n=largest["n"].astype(int),
+            successes=[_successes(r, n) for r, n in zip(largest["success_rate"], largest["n"])],
+            source="evaluate",
+        )
+        row: dict[str, Any] = {
+            "group": group_label(algorithm, variant),
+            "algorithm": algorithm,
+            "variant": variant,
+            "kind": "baseline",
+            "seeds": len(largest),
+            "seed_list": ";".join(largest["seed"].astype(str)),
+        }
         row.update(_final_stats(finals))
-        row["final_step_min"] = row["final_step_max"] = float("nan")
+        row.update(
+            {
+                "final_step_min": nan,
+                "final_step_max": nan,
+                "final_iqm": nan,
+                "final_iqm_ci_low": nan,
+                "final_iqm_ci_high": nan,
+            }
+        )
         for target in targets:
             label = target_label(target)
-            row.update({f"steps_to_{label}_median": float("nan"), f"steps_to_{label}_ci_low": float("nan"),
-                        f"steps_to_{label}_ci_high": float("nan"), f"steps_to_{label}_reached": 0,
-                        f"steps_to_{label}_per_seed": "", f"ratio_vs_sac_{label}": float("nan")})  # fmt: skip
+            row.update(
+                {
+                    f"steps_to_{label}_median": nan,
+                    f"steps_to_{label}_ci_low": nan,
+                    f"steps_to_{label}_ci_high": nan,
+                    f"steps_to_{label}_lower_bound": nan,
+                    f"steps_to_{label}_reached": 0,
+                    f"steps_to_{label}_per_seed": "",
+                    f"ratio_vs_sac_{label}": nan,
+                    f"ratio_vs_sac_{label}_bound": "",
+                }
+            )
         rows.append(row)
     return rows
 
@@ -396,8 +676,7 @@ def curve_summary(data: CompareData) -> "pd.DataFrame":
 
     from cftool.evaluation import wilson_interval
 
-    runs, _ = select_training_runs(data.runs, set(data.curves["run_id"]))
-    runs = runs[runs["run_id"].isin(set(data.curves["run_id"]))]
+    runs = _selected_runs(data)
     rows = []
     for (algorithm, variant), members in runs.groupby(["algorithm", "variant"], sort=False):
         ids = list(members["run_id"])
@@ -410,13 +689,28 @@ def curve_summary(data: CompareData) -> "pd.DataFrame":
                 low, high = point["ci_low"], point["ci_high"]
                 if pd.isna(low) or pd.isna(high):
                     n = point["n"] if pd.notna(point["n"]) else members["eval_n"].iloc[0]
-                    low, high = wilson_interval(_successes(mean, n), int(n)) if pd.notna(n) and n > 0 else (float("nan"), float("nan"))
+                    low, high = (
+                        wilson_interval(_successes(mean, n), int(n))
+                        if pd.notna(n) and n > 0
+                        else (float("nan"), float("nan"))
+                    )
                 band = "wilson"
             else:
                 mean, low, high = t_band(values.to_numpy())
                 band = "t"
-            rows.append({"group": group_label(algorithm, variant), "algorithm": algorithm, "variant": variant, "step": int(step),
-                         "seeds": len(ids), "mean": mean, "low": float(low), "high": float(high), "band": band})  # fmt: skip
+            rows.append(
+                {
+                    "group": group_label(algorithm, variant),
+                    "algorithm": algorithm,
+                    "variant": variant,
+                    "step": int(step),
+                    "seeds": len(ids),
+                    "mean": mean,
+                    "low": float(low),
+                    "high": float(high),
+                    "band": band,
+                }
+            )
     return pd.DataFrame(rows, columns=["group", "algorithm", "variant", "step", "seeds", "mean", "low", "high", "band"])
 
 
@@ -428,47 +722,93 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
     runs, notes = select_training_runs(data.runs, evaluated)
     for row in runs.itertuples():
         if row.run_id not in evaluated:
-            notes.append(f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} has no evaluations yet; left out")
+            notes.append(
+                f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} has no evaluations yet; "
+                "left out"
+            )
     if not evaluated & set(runs["run_id"]):
         raise CompareError(f"no training run of filter {data.filter_name!r} has evaluated yet (no eval/success_rate)")
     known = set(data.runs["run_id"])
-    orphans = data.evaluations[(data.evaluations["training_run_id"].astype(str) != "") & ~data.evaluations["training_run_id"].isin(known)]
+    orphans = data.evaluations[
+        (data.evaluations["training_run_id"].astype(str) != "") & ~data.evaluations["training_run_id"].isin(known)
+    ]
     for row in orphans.itertuples():
-        notes.append(f"evaluation run {row.run_id} evaluated training run {row.training_run_id}, which is not in this experiment; left out")
-    summary = summarize(data, targets)
-    ref = reference_group(list(zip(summary.loc[summary["kind"] == "training", "algorithm"], summary.loc[summary["kind"] == "training", "variant"])))
+        notes.append(
+            f"evaluation run {row.run_id} evaluated training run {row.training_run_id}, which is not in this "
+            "experiment; left out"
+        )
+    finals = final_per_seed(data)
+    summary = summarize(data, targets, finals)
+    ref = reference_group(
+        list(
+            zip(
+                summary.loc[summary["kind"] == "training", "algorithm"],
+                summary.loc[summary["kind"] == "training", "variant"],
+            )
+        )
+    )
     if ref is None:
         notes.append("no SAC training runs: the ratios against SAC are left empty")
     curves = curve_summary(data)
     order = {group: i for i, group in enumerate(summary["group"])}  # the table's order: SAC first
-    curves = curves.sort_values(["group", "step"], key=lambda c: c.map(order) if c.name == "group" else c, kind="stable").reset_index(drop=True)
-    return Comparison(data.filter_name, tuple(targets), summary, curves, None if ref is None else group_label(*ref), data.notes + notes)
+    curves = curves.sort_values(
+        ["group", "step"], key=lambda c: c.map(order) if c.name == "group" else c, kind="stable"
+    ).reset_index(drop=True)
+    return Comparison(
+        data.filter_name,
+        tuple(targets),
+        summary,
+        curves,
+        None if ref is None else group_label(*ref),
+        data.notes + notes,
+        finals=finals,
+    )
 
 
 # --- formatting ----------------------------------------------------------------------------------
 
 
-def format_steps(steps: float) -> str:
-    """``16000`` → ``16k``, ``1000000`` → ``1M``, ``12500`` → ``12.5k``."""
+def format_steps(steps: float, round_down: bool = False) -> str:
+    """``16000`` → ``16k``, ``1000000`` → ``1M``, ``12500`` → ``12.5k`` (4 significant digits).
+
+    ``round_down``: truncate instead of rounding, for a lower bound (``1234567`` → ``1.234M``), so
+    the printed bound never exceeds the true one."""
     if steps is None or math.isnan(steps):
         return "–"
-    if abs(steps) >= 1e6:
-        return f"{steps / 1e6:.4g}M"
-    if abs(steps) >= 1e3:
-        return f"{steps / 1e3:.4g}k"
-    return f"{steps:.4g}"
+    scale, suffix = (1e6, "M") if abs(steps) >= 1e6 else (1e3, "k") if abs(steps) >= 1e3 else (1.0, "")
+    value = steps / scale
+    if round_down and value > 0:
+        quantum = 10.0 ** (4 - (math.floor(math.log10(value)) + 1))
+        value = math.floor(value * quantum + 1e-9) / quantum
+    return f"{value:.4g}{suffix}"
+
+
+def format_ratio(ratio: float, kind: str) -> str:
+    """``5.00×``; a lower bound ``≥ 4.28×`` rounded down, an upper bound ``≤ 0.72×`` rounded up; ``–`` if none."""
+    if math.isnan(ratio) or not kind:
+        return "–"
+    if kind == "lower":
+        return f"≥ {math.floor(ratio * 100 + 1e-9) / 100:.2f}×"
+    if kind == "upper":
+        return f"≤ {math.ceil(ratio * 100 - 1e-9) / 100:.2f}×"
+    return f"{ratio:.2f}×"
 
 
 def _percent(x: float) -> str:
     return f"{100 * x:.2f}"
 
 
+#: The columns before the per-target ones (the final success part of the table).
+_FINAL_HEADERS = ["Group", "Seeds", "Final success % [95 % CI]", "IQM % [95 % CI]", "n", "at step"]
+
+
 def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
-    """Headers and cells of the paper-style table (shared by the Rich and Markdown tables)."""
-    headers = ["Group", "Seeds", "Final success % [95 % CI]", "n", "at step"]
+    """Headers and cells of the paper-style table (shared by the Rich and Markdown tables): the
+    :data:`_FINAL_HEADERS` columns, then per target its steps and its ratio against SAC."""
+    headers = list(_FINAL_HEADERS)
     for target in comparison.targets:
         label = target_label(target)
-        headers += [f"Steps to {label} % median [95 % CI]", f"vs SAC ({label} %)"]
+        headers += [f"Steps to {label} % [95 % CI]", f"vs SAC ({label} %)"]
     rows = []
     for r in comparison.summary.to_dict("records"):
         if r["final_n"]:
@@ -478,13 +818,18 @@ def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
             n = f"{int(r['final_n']):,d}"
         else:
             final, n = "–", "–"
+        iqm = (
+            "–"
+            if math.isnan(r["final_iqm"])
+            else f"{_percent(r['final_iqm'])} [{_percent(r['final_iqm_ci_low'])}, {_percent(r['final_iqm_ci_high'])}]"
+        )
         if math.isnan(r["final_step_min"]):
             at = "–"
         elif r["final_step_min"] == r["final_step_max"]:
             at = format_steps(r["final_step_min"])
         else:
             at = f"{format_steps(r['final_step_min'])}–{format_steps(r['final_step_max'])}"
-        cells = [r["group"], str(r["seeds"]), final, n, at]
+        cells = [r["group"], str(r["seeds"]), final, iqm, n, at]
         for target in comparison.targets:
             label = target_label(target)
             if r["kind"] != "training":
@@ -492,12 +837,12 @@ def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
                 continue
             median = r[f"steps_to_{label}_median"]
             if math.isnan(median):
-                steps = f"{r[f'steps_to_{label}_reached']}/{r['seeds']} seeds reached"
+                bound = format_steps(r[f"steps_to_{label}_lower_bound"], round_down=True)
+                steps = f"≥ {bound} ({r[f'steps_to_{label}_reached']}/{r['seeds']} reached)"
             else:
                 low, high = r[f"steps_to_{label}_ci_low"], r[f"steps_to_{label}_ci_high"]
                 steps = f"{format_steps(median)} [{format_steps(low)}, {format_steps(high)}]"
-            ratio = r[f"ratio_vs_sac_{label}"]
-            cells += [steps, "–" if math.isnan(ratio) else f"{ratio:.2f}×"]
+            cells += [steps, format_ratio(r[f"ratio_vs_sac_{label}"], r[f"ratio_vs_sac_{label}_bound"])]
         rows.append(cells)
     return headers, rows
 
@@ -507,77 +852,277 @@ def table_caption(comparison: Comparison) -> str:
     text = (
         f"Filter {comparison.filter_name}. Final success: successes pooled over seeds, 95 % Wilson interval, from the "
         "evaluation runs (* marks a group where some seed has none and its last in-training evaluation is used). "
-        "Steps to a target: first evaluation step at or above it, median over seeds with a 95 % bootstrap interval; "
-        "shown only when every seed reached it."
+        f"IQM: interquartile mean of the seeds' final success rates, 95 % stratified-bootstrap interval (rliable, "
+        f"{RLIABLE_RESAMPLES} resamples). "
+        "Steps to a target: first evaluation step at or above it, median over seeds with a 95 % bootstrap interval "
+        'when every seed reached it; else "≥ x (k/N reached)", a lower bound: the median with each unreached seed '
+        "at its last evaluated step."
     )
     if comparison.reference:
-        text += f" vs SAC: median steps of {comparison.reference} / median steps of the group."
+        text += (
+            f' vs SAC: median steps of {comparison.reference} / median steps of the group; "≥" where '
+            f"{comparison.reference} has only a lower bound (it did not reach the target within its steps), "
+            '"≤" where the group has only one, "–" where both have.'
+        )
     return text
 
 
-def rich_table(comparison: Comparison) -> "Table":
-    """The table in the paper's form, for the console."""
-    from rich.table import Table
+class FittedTable:
+    """The paper-style table as a Rich renderable that fits the width it is printed in.
 
-    headers, rows = table_rows(comparison)
-    table = Table(title=f"Sample complexity on {comparison.filter_name}", caption=table_caption(comparison), caption_justify="left")
-    for i, header in enumerate(headers):
-        table.add_column(header, justify="left" if i == 0 else "right")
-    for cells in rows:
-        table.add_row(*cells)
-    return table
+    When the whole table fits (its natural width, nothing wrapped), it is one table. Otherwise it is
+    printed as several tables that each repeat the group column: the final-success columns, then as
+    many targets (steps and ratio) per table as fit; a part that is still too wide wraps its cells
+    at spaces, and a word wider than its column is folded, never cut to "…"."""
+
+    def __init__(self, comparison: Comparison) -> None:
+        self.headers, self.rows = table_rows(comparison)
+        self.title, self.caption = f"Sample complexity on {comparison.filter_name}", table_caption(comparison)
+
+    def part(self, columns: Sequence[int], title: str | None = None, caption: str | None = None) -> "Table":
+        from rich.table import Table
+
+        table = Table(title=title, caption=caption, caption_justify="left")
+        for i in columns:
+            table.add_column(self.headers[i], justify="left" if i == 0 else "right", overflow="fold")
+        for cells in self.rows:
+            table.add_row(*(cells[i] for i in columns))
+        return table
+
+    def _natural(self, console, columns: Sequence[int]) -> int:
+        return console.measure(self.part(columns), options=console.options.update(width=100_000)).maximum
+
+    def parts(self, console, width: int) -> list[list[int]]:
+        """The column indices of each table printed at ``width`` characters."""
+        everything = list(range(len(self.headers)))
+        if self._natural(console, everything) <= width:
+            return [everything]
+        first = len(_FINAL_HEADERS)
+        parts: list[list[int]] = [list(range(first))]
+        current = [0]
+        for start in range(first, len(self.headers), 2):
+            candidate = current + [start, start + 1]
+            if len(current) > 1 and self._natural(console, candidate) > width:
+                parts.append(current)
+                candidate = [0, start, start + 1]
+            current = candidate
+        if len(current) > 1:
+            parts.append(current)
+        return parts
+
+    def __rich_console__(self, console, options):
+        from rich.text import Text
+
+        parts = self.parts(console, options.max_width)
+        if len(parts) == 1:
+            yield self.part(parts[0], self.title, self.caption)
+            return
+        for i, columns in enumerate(parts):
+            yield self.part(columns, self.title if i == 0 else None)
+        yield Text(self.caption)  # the full width, not that of the last part
+
+
+def rich_table(comparison: Comparison) -> FittedTable:
+    """The table in the paper's form, for the console (:class:`FittedTable`: one table, or several
+    when the console is narrower than the table)."""
+    return FittedTable(comparison)
 
 
 def markdown_table(comparison: Comparison) -> str:
     """The same table as GitHub Markdown, with its legend."""
     headers, rows = table_rows(comparison)
-    lines = [f"## Sample complexity on {comparison.filter_name}", "", "| " + " | ".join(headers) + " |",
-             "|" + "|".join(["---"] + ["---:"] * (len(headers) - 1)) + "|"]  # fmt: skip
+    lines = [
+        f"## Sample complexity on {comparison.filter_name}",
+        "",
+        "| " + " | ".join(headers) + " |",
+        "|" + "|".join(["---"] + ["---:"] * (len(headers) - 1)) + "|",
+    ]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |" for cells in rows]
     lines += ["", table_caption(comparison), ""]
     return "\n".join(lines)
 
 
-def curves_figure(comparison: Comparison, log_x: bool = False):
-    """Mean success curve with its 95 % band per training group (matplotlib Figure, Agg canvas)."""
-    from matplotlib.figure import Figure
+def _group_colors(comparison: Comparison) -> dict[str, str]:
+    """One colour per training group (matplotlib's default cycle, in the table's order), shared by both figures."""
+    training = (
+        comparison.summary.loc[comparison.summary["kind"] == "training", "group"]
+        if not comparison.summary.empty
+        else []
+    )
+    return {group: f"C{i % 10}" for i, group in enumerate(training)}
 
-    fig = Figure(figsize=(7.5, 4.5))
+
+def _steps_axis(ax) -> None:
+    from matplotlib.ticker import FuncFormatter
+
+    ax.xaxis.set_major_formatter(FuncFormatter(lambda x, _: format_steps(x) if x else "0"))
+
+
+def curves_figure(comparison: Comparison, log_x: bool = False):
+    """Mean success curve (%) with its 95 % band per training group, the targets, and every baseline
+    (random, oracle, extract, ...) as a labelled horizontal line (matplotlib Figure, Agg canvas).
+
+    The y axis reaches below 0 % so a curve that stays at 0 is drawn above the x axis, not on it; the
+    legend sits outside the axes, so it covers no band."""
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import PercentFormatter
+
+    fig = Figure(figsize=(9, 4.8))
     ax = fig.add_subplot()
+    colors = _group_colors(comparison)
     for group, curve in comparison.curves.groupby("group", sort=False):
         curve = curve.sort_values("step")
         seeds = int(curve["seeds"].iloc[0])
-        (line,) = ax.plot(curve["step"], 100 * curve["mean"], label=f"{group} ({seeds} seed{'s' if seeds != 1 else ''})")
-        ax.fill_between(curve["step"], 100 * curve["low"], 100 * curve["high"], color=line.get_color(), alpha=0.2, linewidth=0)
+        color = colors.get(group)
+        ax.plot(
+            curve["step"],
+            100 * curve["mean"],
+            color=color,
+            marker="o",
+            markersize=3,
+            linewidth=1.6,
+            zorder=3,
+            label=f"{group} ({seeds} seed{'s' if seeds != 1 else ''})",
+        )
+        ax.fill_between(
+            curve["step"], 100 * curve["low"], 100 * curve["high"], color=color, alpha=0.2, linewidth=0, zorder=2
+        )
+    baselines = (
+        comparison.summary[(comparison.summary["kind"] == "baseline") & (comparison.summary["final_n"] > 0)]
+        if not comparison.summary.empty
+        else []
+    )
+    styles = [":", "-.", (0, (5, 2, 1, 2)), (0, (1, 3))]
+    for i, row in enumerate(baselines.to_dict("records") if len(baselines) else []):
+        ax.axhline(
+            100 * row["final_success"],
+            color=f"C{(len(colors) + i) % 10}",
+            linestyle=styles[i % len(styles)],
+            linewidth=1.4,
+            zorder=1,
+            label=f"{row['group']}: {_percent(row['final_success'])} % of {int(row['final_n']):,d} filters",
+        )
     for target in comparison.targets:
-        ax.axhline(100 * target, color="grey", linestyle="--", linewidth=0.8)
-        ax.annotate(f"{target_label(target)} %", (0, 100 * target), xycoords=("axes fraction", "data"), xytext=(2, -9),
-                    textcoords="offset points", fontsize=7, color="grey")  # fmt: skip
+        ax.axhline(100 * target, color="grey", linestyle="--", linewidth=0.8, zorder=0)
+        ax.annotate(
+            f"{target_label(target)} %",
+            (1, 100 * target),
+            xycoords=("axes fraction", "data"),
+            xytext=(3, 0),
+            textcoords="offset points",
+            fontsize=7,
+            color="grey",
+            va="center",
+        )
     if log_x:
         ax.set_xscale("log")
+    else:
+        _steps_axis(ax)
     ax.set_xlabel("environment steps")
-    ax.set_ylabel("success rate (%)")
-    ax.set_ylim(0, 100.5)
-    ax.set_title(f"{comparison.filter_name}: mean success over seeds, 95 % interval")
+    ax.set_ylabel("success rate")
+    ax.yaxis.set_major_formatter(PercentFormatter(100, decimals=0))
+    ax.set_ylim(-4, 104)
+    ax.set_title(
+        f"{comparison.filter_name}: mean success over seeds, 95 % interval; baselines as horizontal lines", fontsize=10
+    )
     ax.grid(True, alpha=0.3)
-    if not comparison.curves.empty:
-        ax.legend(loc="lower right")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.06, 1.0), fontsize=8, frameon=False)
     return fig
+
+
+def performance_profiles(comparison: Comparison) -> "pd.DataFrame":
+    """rliable's performance profile of each training group over its seeds' final success
+    (:func:`performance_profile` at :data:`PROFILE_TAUS`): columns ``group, seeds, tau`` (%),
+    ``fraction`` (of seeds with final success > τ), ``low, high`` (95 % stratified-bootstrap band)."""
+    import pandas as pd
+
+    columns = ["group", "seeds", "tau", "fraction", "low", "high"]
+    finals = comparison.finals
+    if finals is None or finals.empty:
+        return pd.DataFrame(columns=columns)
+    frames = []
+    for group in comparison.summary.loc[comparison.summary["kind"] == "training", "group"]:
+        values = 100 * finals.loc[finals["group"] == group, "success_rate"].to_numpy(dtype=float)
+        if values.size == 0 or np.isnan(values).any():
+            continue
+        fraction, low, high = performance_profile(values)
+        frames.append(
+            pd.DataFrame(
+                {
+                    "group": group,
+                    "seeds": values.size,
+                    "tau": PROFILE_TAUS,
+                    "fraction": fraction,
+                    "low": low,
+                    "high": high,
+                }
+            )
+        )
+    return pd.concat(frames, ignore_index=True)[columns] if frames else pd.DataFrame(columns=columns)
+
+
+def profiles_figure(comparison: Comparison, profiles: "pd.DataFrame"):
+    """The performance profiles (rliable's ``plot_performance_profiles``) on a matplotlib Figure."""
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import PercentFormatter
+
+    _, _, plot_utils = _rliable()
+    fig = Figure(figsize=(8, 4.5))
+    ax = fig.add_subplot()
+    colors = _group_colors(comparison)
+    curves, bands, names = {}, {}, {}
+    for group, frame in profiles.groupby("group", sort=False):
+        seeds = int(frame["seeds"].iloc[0])
+        name = f"{group} ({seeds} seed{'s' if seeds != 1 else ''})"
+        names[name] = colors.get(group, "C0")
+        curves[name] = frame["fraction"].to_numpy(dtype=float)
+        bands[name] = (frame["low"].to_numpy(dtype=float), frame["high"].to_numpy(dtype=float))
+    plot_utils.plot_performance_profiles(
+        curves,
+        np.asarray(PROFILE_TAUS),
+        performance_profile_cis=bands,
+        ax=ax,
+        colors=names,
+        xticks=[0, 20, 40, 60, 80, 90, 100],
+        xlabel="final success rate τ",
+        ylabel="fraction of seeds with final success > τ",
+        labelsize="medium",
+        ticklabelsize="small",
+        alpha=0.2,
+    )
+    ax.xaxis.set_major_formatter(PercentFormatter(100, decimals=0))
+    ax.set_xlim(0, 100)
+    ax.set_ylim(-0.03, 1.03)
+    ax.set_title(
+        f"{comparison.filter_name}: performance profiles over seeds (rliable), 95 % stratified-bootstrap bands",
+        fontsize=10,
+    )
+    if curves:
+        ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), fontsize=8, frameon=False)
+    return fig
+
+
+def _save_figure(fig, path: Path) -> None:
+    import os
+
+    tmp = path.with_name(f".tmp{os.getpid()}-{path.name}")
+    fig.savefig(tmp, dpi=120, bbox_inches="tight")
+    os.replace(tmp, path)
 
 
 def write_outputs(comparison: Comparison, out_dir: Path, log_x: bool = False) -> list[Path]:
     """Write :data:`OUTPUT_FILES` to ``out_dir`` (created); returns their paths. Raises OSError."""
-    import os
-
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / name for name in OUTPUT_FILES]
     comparison.summary.to_csv(paths[0], index=False)
     paths[1].write_text(markdown_table(comparison))
     comparison.curves.to_csv(paths[2], index=False)
-    tmp = paths[3].with_name(f".tmp{os.getpid()}-{paths[3].name}")
-    curves_figure(comparison, log_x=log_x).savefig(tmp, dpi=120, bbox_inches="tight")
-    os.replace(tmp, paths[3])
+    _save_figure(curves_figure(comparison, log_x=log_x), paths[3])
+    profiles = performance_profiles(comparison)
+    profiles.to_csv(paths[4], index=False)
+    _save_figure(profiles_figure(comparison, profiles), paths[5])
     return paths
 
 
@@ -591,7 +1136,9 @@ def _float_or_nan(value: Any) -> float:
         return float("nan")
 
 
-def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: str | set[str] | None = None) -> CompareData:
+def load_store(
+    filter_name: str, tracking_uri: str | None = None, spec_sha256: str | set[str] | None = None
+) -> CompareData:
     """Read the filter's training and evaluation runs from the store (see the module docstring).
 
     ``spec_sha256``: keep only runs of that version of the spec (their ``spec_sha256`` tag is this
@@ -616,10 +1163,17 @@ def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: s
                 other_spec["training"] += 1
                 continue
             kept_training.add(run.info.run_id)
-        base = {"run_id": run.info.run_id, "algorithm": tags.get("algorithm", "unknown"), "variant": tags.get("variant", "default") or "default",
-                "seed": tags.get("seed", "?"), "start_time": run.info.start_time or 0}  # fmt: skip
+        base = {
+            "run_id": run.info.run_id,
+            "algorithm": tags.get("algorithm", "unknown"),
+            "variant": tags.get("variant", "default") or "default",
+            "seed": tags.get("seed", "?"),
+            "start_time": run.info.start_time or 0,
+        }
         if kind == tracking.RUN_KIND_TRAINING:
-            train_rows.append({**base, "status": run.info.status, "eval_n": _float_or_nan(run.data.params.get("eval_n"))})
+            train_rows.append(
+                {**base, "status": run.info.status, "eval_n": _float_or_nan(run.data.params.get("eval_n"))}
+            )
         elif kind == tracking.RUN_KIND_EVALUATION and run.info.status == "FINISHED":
             eval_rows.append((base, tags.get(tracking.TRAINING_RUN_TAG, ""), run))
     if wanted is not None:
@@ -649,8 +1203,9 @@ def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: s
     notes = []
     if other_spec["training"] or other_spec["evaluation"]:
         notes.append(
-            f"left out {other_spec['training']} training and {other_spec['evaluation']} evaluation run(s) of other versions of "
-            f"the {filter_name} spec (their spec_sha256 differs from the spec file's); --all-specs includes them"
+            f"left out {other_spec['training']} training and {other_spec['evaluation']} evaluation run(s) "
+            f"of other versions of the {filter_name} spec (their spec_sha256 differs from the spec file's); "
+            "--all-specs includes them"
         )
     evaluations = []
     for base, training_run_id, run in eval_rows:
@@ -661,7 +1216,15 @@ def load_store(filter_name: str, tracking_uri: str | None = None, spec_sha256: s
             notes.append(f"evaluation run {base['run_id']} has no eval/success_rate or eval/n; left out")
             continue
         step, rate = history[-1]
-        evaluations.append({**base, "training_run_id": training_run_id, "step": float(step), "n": float(n), "success_rate": float(rate)})
+        evaluations.append(
+            {
+                **base,
+                "training_run_id": training_run_id,
+                "step": float(step),
+                "n": float(n),
+                "success_rate": float(rate),
+            }
+        )
     evals = pd.DataFrame(evaluations, columns=EVAL_COLUMNS)
     return CompareData(filter_name, runs, curves, evals, notes)
 
