@@ -6,18 +6,97 @@ Heavy packages (torch, mlflow, stable-baselines3, matplotlib) are imported insid
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Optional
 
 import typer
+from typer.core import TyperGroup
+
+try:  # typer 0.2x carries its own copy of click, whose exceptions its parser raises
+    from typer._click import exceptions as _click_errors
+except ImportError:  # pragma: no cover - a typer that runs on the click package
+    from click import exceptions as _click_errors
+
+
+class _CftoolGroup(TyperGroup):
+    """cftool's command group: a usage error that click finds (an unknown option, a value out of
+    range) is one ``Error: ...`` line, as every error cftool finds itself, and flags show no
+    ``<bool>`` type in ``--help``."""
+
+    def get_command(self, ctx, cmd_name: str):
+        command = super().get_command(ctx, cmd_name)
+        if command is not None:
+            _untyped_flags(command, ctx)
+        return command
+
+    def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        _untyped_flags(self, _HelpNames(self.context_settings.get("help_option_names", ["--help"])))
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except _click_errors.NoArgsIsHelpError as exc:  # the help is printed already
+            sys.exit(exc.exit_code)
+        except _click_errors.ClickException as exc:
+            ctx = getattr(exc, "ctx", None)
+            usage = isinstance(exc, _click_errors.UsageError) and ctx is not None
+            hint = f" (see: {ctx.command_path} --help)" if usage else ""
+            typer.echo(f"Error: {' '.join(exc.format_message().split())}{hint}", err=True)
+            sys.exit(exc.exit_code)
+        except typer.Abort:
+            typer.echo("Aborted.", err=True)
+            sys.exit(1)
+        sys.exit(code if isinstance(code, int) else 0)
+
+
+class _HelpNames:
+    """What ``Command.get_help_option`` reads of a context, for the group's own help option."""
+
+    def __init__(self, names):
+        self.help_option_names = list(names)
+
+
+def _untyped_flags(command, ctx) -> None:
+    """Give the flags of ``command`` (its help option included) an empty metavar: typer 0.29 shows
+    ``<bool>`` beside every flag, as if it took a value."""
+    params = list(command.params)
+    if ctx is not None:
+        help_option = command.get_help_option(ctx)  # cached on the command: the one its help shows
+        if help_option is not None:
+            params.append(help_option)
+    for param in params:
+        is_flag = getattr(param, "param_type_name", "") == "option" and getattr(param, "is_flag", False)
+        if is_flag and param.metavar is None:
+            param.metavar = ""
+
 
 app = typer.Typer(
     name="cftool",
+    cls=_CftoolGroup,
     help="Train, evaluate and compare reinforcement-learning agents that tune microwave cavity filters.",
     no_args_is_help=True,
     add_completion=False,
     pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
 )
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        from cftool import __version__
+
+        typer.echo(f"cftool {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _main_options(
+    version: bool = typer.Option(
+        False, "--version", is_eager=True, callback=_print_version, help="Print cftool's version and exit."
+    ),
+) -> None:
+    """Train, evaluate and compare reinforcement-learning agents that tune microwave cavity filters."""
 
 FilterOption = typer.Option(None, "--filter", "-f", help="Built-in filter: 6p2z or 8p4z.")
 SpecOption = typer.Option(None, "--spec", help="A filter spec YAML file (instead of --filter).", dir_okay=False)
@@ -27,6 +106,32 @@ def fail(message: str, code: int = 2) -> None:
     """Print one line to stderr and exit (2: usage error, 1: runtime failure)."""
     typer.echo(f"Error: {message}", err=True)
     raise typer.Exit(code)
+
+
+DatasetRootOption = typer.Option(
+    None, "--dataset-root", file_okay=False,
+    help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets).",
+)  # fmt: skip
+#: The option's older name, still taken (not shown in --help).
+DatasetRootAlias = typer.Option(None, "--root", file_okay=False, hidden=True)
+
+
+def _dataset_root(root: Optional[Path], alias: Optional[Path]) -> Optional[Path]:
+    """``--dataset-root``, or its old name ``--root``; both with different folders is an error."""
+    if root is not None and alias is not None and root != alias:
+        fail(f"--dataset-root {root} and --root {alias} name two folders: give --dataset-root alone "
+             "(--root is its old name)")  # fmt: skip
+    return root if root is not None else alias
+
+
+def check_tracking_store(tracking_uri: Optional[str]) -> str:
+    """:func:`cftool.tracking.check_store`, or exit with its one line (2 for a malformed URI, else 1)."""
+    from cftool.tracking import StoreError, check_store
+
+    try:
+        return check_store(tracking_uri)
+    except StoreError as exc:
+        fail(str(exc), code=2 if exc.usage else 1)
 
 
 #: Dreamer config fields that say how a run is evaluated or logged, not what is trained (``--set`` on
@@ -132,24 +237,38 @@ def collect(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
     policy: Optional[str] = typer.Option(
-        None, "--policy", "-p", help="random, zero, oracle, tuned-angles, extract (coupling-matrix extraction tuner), or a trained agent (checkpoint path or MLflow run id). With --resume: the stored one."
-    ),
+        None, "--policy", "-p",
+        help="random, zero, oracle, tuned-angles, extract (coupling-matrix extraction tuner), or a trained agent"
+        " (checkpoint path, or MLflow run id or name). With --resume: the stored one.",
+    ),  # fmt: skip
     episodes: int = typer.Option(..., "--episodes", "-n", min=1, help="Episodes the dataset should hold (with --resume: in total)."),
     dataset_id: str = typer.Option(..., "--dataset-id", help="Minari dataset id namespace/name-vN (namespace optional), e.g. cftool/6p2z-random-v0."),
-    root: Optional[Path] = typer.Option(
-        None, "--root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."
-    ),
+    root: Optional[Path] = DatasetRootOption,
+    root_alias: Optional[Path] = DatasetRootAlias,
     num_envs: int = typer.Option(256, "--num-envs", min=1, help="Filters simulated together in one batch."),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="Seed of the episode filters (episode j is played on training seed j of this seed); default 0."),
+    seed: Optional[int] = typer.Option(
+        None, "--seed", min=0, max=213,
+        help="Seed of the episode filters, 0–213 (default 0): episode j plays training filter j of this seed, as"
+        " training run --seed does. Each seed owns 10 million training filters below the evaluation filters,"
+        " which is where 213 comes from.",
+    ),  # fmt: skip
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted (or smaller) dataset up to --episodes."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri",
+        help="MLflow store of a --policy run (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working"
+        " directory).",
+    ),  # fmt: skip
 ) -> None:
     """Collect trajectories into an HDF5 (Minari layout) dataset."""
     from cftool.data import DatasetError, DatasetIdError, data_dir, parse_dataset_id
 
+    root = _dataset_root(root, root_alias)
     try:
         parse_dataset_id(dataset_id)
     except DatasetIdError as exc:
         fail(str(exc))
+    if policy is not None and _names_a_run(policy):
+        check_tracking_store(tracking_uri)
     spec = None
     if filter_name is not None or spec_file is not None or not resume:
         spec = load_filter_spec(filter_name, spec_file)
@@ -160,8 +279,9 @@ def collect(
     with _CollectProgress() as bar:
         try:
             result = run_collect(
-                spec, policy, episodes, dataset_id, root=root, num_envs=num_envs, seed=seed, resume=resume, spec_file=spec_file, progress=bar.update
-            )
+                spec, policy, episodes, dataset_id, root=root, num_envs=num_envs, seed=seed, resume=resume,
+                spec_file=spec_file, progress=bar.update, tracking_uri=tracking_uri,
+            )  # fmt: skip
         except CollectError as exc:
             bar.stop()
             fail(str(exc), code=2 if exc.usage else 1)
@@ -186,6 +306,13 @@ def collect(
             f"({result.steps_per_s:,.0f} steps/s)."
         )
     typer.echo(f"Dataset {result.dataset_id}: {_plural(result.total_episodes, 'episode')}, {result.total_steps} steps in {result.path}")
+
+
+def _names_a_run(policy: str) -> bool:
+    """Whether ``collect --policy`` names an MLflow run (not a baseline, not a checkpoint file)."""
+    from cftool.agents.base import POLICY_NAMES
+
+    return policy not in POLICY_NAMES and not Path(policy).exists()
 
 
 def _plural(n: int, word: str) -> str:
@@ -524,9 +651,8 @@ def evaluate(
     save_dataset: Optional[str] = typer.Option(
         None, "--save-dataset", metavar="ID", help="Keep the trajectories as a Minari-layout HDF5 dataset namespace/name-vN."
     ),
-    root: Optional[Path] = typer.Option(
-        None, "--root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."
-    ),
+    root: Optional[Path] = DatasetRootOption,
+    root_alias: Optional[Path] = DatasetRootAlias,
     figure: Optional[Path] = typer.Option(
         None, "--figure", dir_okay=False, help="Draw the first evaluation episodes step by step (the paper's Figure 3) into FILE.png."
     ),
@@ -539,13 +665,19 @@ def evaluate(
 
     from cftool import evaluate as ev
 
+    root = _dataset_root(root, root_alias)
+    notes: list[str] = []
     try:
         ev.check_options(n, seed, num_envs, figure, save_dataset)
-        target = ev.resolve_target(run, checkpoint, policy, filter_name, spec_file, step, seed, tracking_uri)
+        check_tracking_store(tracking_uri)
+        target = ev.resolve_target(run, checkpoint, policy, filter_name, spec_file, step, seed, tracking_uri,
+                                   notes=notes)  # fmt: skip
     except ev.EvaluateError as exc:
         fail(str(exc), code=2 if exc.usage else 1)
     except KeyboardInterrupt:
         fail("interrupted before the evaluation started; nothing was logged", code=130)
+    for note in notes:
+        typer.echo(f"Note: {note}", err=True)
     from cftool.data import DatasetError, data_dir
     from cftool.tracking import TrackingError
 
@@ -621,7 +753,7 @@ def compare(
 
     from cftool import tracking
 
-    uri = tracking.resolve_tracking_uri(tracking_uri)
+    uri = check_tracking_store(tracking_uri)
     try:
         data = cmp.load_store(filter_name, uri, spec_sha256=spec_sha256)
         comparison = cmp.compare(data, target_values)

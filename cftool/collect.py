@@ -152,12 +152,15 @@ def collect(
     spec_file: str | Path | None = None,
     progress: Callable[[CollectProgress], None] | None = None,
     compression_level: int | None = 1,
+    tracking_uri: str | None = None,
 ) -> CollectResult:
     """Collect ``episodes`` episodes of ``policy`` on ``spec`` into dataset ``dataset_id``.
 
     ``spec`` and ``policy`` may be ``None`` with ``resume=True`` (the stored ones are used); given,
-    they must match the stored ones, as must ``seed``. Raises :class:`CollectError` (``usage=True``
-    for argument errors), :class:`~cftool.data.DatasetError` for a dataset that exists (without
+    they must match the stored ones, as must ``seed``. A ``policy`` that names an MLflow run is
+    looked up in ``tracking_uri`` (default: :func:`cftool.tracking.resolve_tracking_uri`).
+    Raises :class:`CollectError` (``usage=True`` for argument errors),
+    :class:`~cftool.data.DatasetError` for a dataset that exists (without
     ``resume``), is foreign or is corrupt, and ``OSError`` when the disk refuses the data — in
     every case the episodes already listed stay intact.
     """
@@ -229,7 +232,7 @@ def collect(
             from cftool.evaluate import EvaluateError, load_agent
 
             try:
-                policy_obj = load_agent(policy, spec)
+                policy_obj = load_agent(policy, spec, tracking_uri)
             except EvaluateError as exc:
                 raise ValueError(f"unknown policy {policy!r}: not a baseline ({', '.join(POLICY_NAMES)}), nor a trained agent: {exc}") from None
     except (ValueError, KeyError, FileNotFoundError) as exc:

@@ -25,7 +25,8 @@ The evaluation run (:func:`log_evaluation`) goes to the filter's experiment, nam
 policy name and seed = the evaluation seed) plus ``run_kind=evaluation``, ``training_run_id``,
 ``eval_seed``, ``checkpoint_step`` and ``policy``; params ``n``, ``seed``, ``num_envs``, ``step``;
 metrics ``eval/success_rate``, ``eval/success_ci_low``, ``eval/success_ci_high``,
-``eval/mean_return``, ``eval/mean_steps``, ``eval/n`` and ``time/eval_seconds`` at step = the
+``eval/mean_return``, ``eval/mean_steps``, ``eval/n``, ``time/eval_seconds`` and the summary metrics
+(:func:`cftool.tracking.log_summary`: success in %, its interval, env steps, n) at step = the
 checkpoint's environment step (0 for a baseline); artifacts ``evaluation.json`` (the ``--json``
 object), ``episodes.csv`` (seed, success, steps, return per episode), the spec file, and the
 ``--figure`` plot under ``plots/``.
@@ -130,9 +131,11 @@ def resolve_target(
     step: int | None = None,
     seed: int = 0,
     tracking_uri: str | None = None,
+    notes: list[str] | None = None,
 ) -> Target:
     """The :class:`Target` of one ``cftool evaluate`` (see the module docstring); raises
-    :class:`EvaluateError` with one line for anything that cannot be evaluated."""
+    :class:`EvaluateError` with one line for anything that cannot be evaluated. ``--run NAME`` means
+    the newest run of that name with a checkpoint; what was passed over goes into ``notes``."""
     given = [name for name, value in (("--run", run), ("--checkpoint", checkpoint), ("--policy", policy)) if value is not None]
     if len(given) > 1:
         raise EvaluateError(f"give one of --run, --checkpoint and --policy, not {' and '.join(given)}")
@@ -151,7 +154,12 @@ def resolve_target(
     from cftool import tracking
 
     try:
-        tracked = tracking.find_run(run, filter_name, tracking_uri) if run is not None else _newest_training_run(filter_name, tracking_uri)
+        if run is not None:
+            tracked = tracking.find_run(run, filter_name, tracking_uri, require_checkpoint=True)
+            if tracked.lookup_note and notes is not None:
+                notes.append(tracked.lookup_note)
+        else:
+            tracked = _newest_training_run(filter_name, tracking_uri)
     except tracking.RunNotFound as exc:
         raise EvaluateError(str(exc)) from None
     except tracking.TrackingError as exc:
@@ -535,7 +543,7 @@ def evaluate(
     if log:  # an unreachable store fails now, not after the evaluation
         from cftool import tracking
 
-        tracking.get_or_create_experiment(target.spec.name, tracking_uri)
+        tracking.check_store(tracking_uri)  # creates nothing: no empty store is left if the evaluation fails
     writer = _open_dataset(target, dataset_id, root, n, seed) if dataset_id is not None else None
     shown = set(int(s) for s in evaluation_seeds(seed, min(n, FIGURE_EPISODES))) if figure is not None else set()
     records: dict[int, Any] = {}
@@ -690,6 +698,7 @@ def log_evaluation(outcome: EvaluateOutcome, tracking_uri: str | None = None):
     try:
         run.log_params({"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name})
         run.log_metrics({**r.metrics(), "eval/n": r.n, "time/eval_seconds": outcome.wall_seconds}, step=t.step)
+        tracking.log_summary(run, r, t.step)
         payload = {**outcome.payload, "evaluation_run_id": run.run_id}
         run.write_text("evaluation.json", json.dumps(payload, indent=2, allow_nan=False) + "\n")
         rows = ["seed,success,steps,return"] + [
@@ -740,7 +749,7 @@ def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = N
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from cftool.plotting import plot_response
+    from cftool.plotting import add_legend, mask_legend_label, plot_response
     from cftool.sim.masks import MaskEvaluator
 
     if not records:
@@ -768,8 +777,12 @@ def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = N
                 ax.set_ylabel(f"{label} ({outcome})\nS-parameter (dB)")
             else:
                 ax.set_ylabel("")
-            if ax.get_legend() is not None and (row, col) != (0, 0):
-                ax.get_legend().remove()
+    drawn_axes = [ax for row_axes in axes for ax in row_axes if ax.axison]
+    low, high = min(ax.get_ylim()[0] for ax in drawn_axes), max(ax.get_ylim()[1] for ax in drawn_axes)
+    for ax in drawn_axes:  # one scale for every panel, from all their data and the masks
+        ax.set_ylim(low, high)
+    entries = 2 + len({mask_legend_label(m) for m in spec.masks})  # S11, S21 and the masks, in one row
+    add_legend(fig, axes[0][0], loc="outside lower center", ncols=entries)
     if title:
         fig.suptitle(f"{title} on {spec.name}")
     return fig

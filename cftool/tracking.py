@@ -22,12 +22,30 @@ What a run holds
     of a multi-seed training, comparison), ``git_commit`` (when the package runs from a git
     checkout; ``git_dirty`` says whether it had uncommitted changes). Metrics are logged
     with ``step`` = environment steps. Artifacts: ``config.yaml``/``config.json``, the spec file the
-    run trained on, checkpoints, plots.
+    run trained on, checkpoints, plots. At its end a run logs the summary metrics
+    (:func:`log_summary`): the final success in % with its 95 % interval, the environment steps and
+    the number of evaluation filters, a handful of columns for the run list of ``mlflow ui``.
+
+What an experiment holds
+    Tags set when cftool creates the experiment, and added to older experiments when cftool next
+    writes a run into them (:func:`get_or_create_experiment`): ``mlflow.experimentKind`` =
+    ``custom_model_development`` (MLflow's "machine learning" kind, not GenAI traces), a description
+    (``mlflow.note.content``), and a run-table view ``mlflow.sharedViewState.cftool`` that
+    ``mlflow ui`` opens with ``?viewStateShareKey=cftool`` (:func:`ui_url`): the columns run_kind,
+    algorithm, variant, seed and the summary metrics.
+
+Before anything runs
+    :func:`check_store` finds an unusable tracking URI in well under a second (a folder that cannot
+    hold the SQLite file, nothing listening at a server's address, an unknown scheme) without
+    creating anything. Processes that open one new SQLite store at once take turns creating its
+    tables (a lock on its folder): MLflow's migrations fail when two run side by side.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
+import json
 import logging
 import os
 import re
@@ -63,6 +81,31 @@ RUN_KIND_COMPARISON = "comparison"  # a `cftool compare` run (tables and curves 
 RUN_KINDS = (RUN_KIND_TRAINING, RUN_KIND_EVALUATION, RUN_KIND_PARENT, RUN_KIND_COMPARISON)
 #: On an evaluation run: the id of the training run whose checkpoint it evaluated.
 TRAINING_RUN_TAG = "training_run_id"
+#: On a training run: the artifact folder of its newest checkpoint (``checkpoints/step-N``); a run
+#: that stopped before its first checkpoint has none (the value of cftool.training.checkpoints').
+CHECKPOINT_TAG = "cftool.checkpoint"
+
+#: MLflow's experiment tag for what an experiment holds; MLflow 3's value for model training
+#: (``ExperimentKind.CUSTOM_MODEL_DEVELOPMENT`` of its UI; the other is ``genai_development``).
+EXPERIMENT_KIND_TAG = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+#: Kind values MLflow writes by itself (inferred, or none): cftool replaces them, a kind a person chose stays.
+_MACHINE_KINDS = ("", "no_inferred_type", "genai_development_inferred", "custom_model_development_inferred")
+#: MLflow's tag for an experiment's (or run's) description, shown on its page.
+NOTE_TAG = "mlflow.note.content"
+#: The run-table view the UI loads with ``?viewStateShareKey=cftool`` (MLflow's shared-view tags).
+VIEW_KEY = "cftool"
+SHARED_VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"
+
+#: Summary metrics (:func:`log_summary`), logged once at the end of a training or evaluation run.
+SUMMARY_SUCCESS = "summary/success_pct"  # final success rate, % of the evaluation filters
+SUMMARY_CI_LOW = "summary/ci_low_pct"  # its 95 % Wilson interval, %
+SUMMARY_CI_HIGH = "summary/ci_high_pct"
+SUMMARY_ENV_STEPS = "summary/env_steps"  # environment steps the agent was trained for
+SUMMARY_EVAL_N = "summary/eval_n"  # filters of that evaluation
+SUMMARY_METRICS = (SUMMARY_SUCCESS, SUMMARY_CI_LOW, SUMMARY_CI_HIGH, SUMMARY_ENV_STEPS, SUMMARY_EVAL_N)
+#: The run-list columns of the cftool view: run tags, then the summary metrics.
+VIEW_TAG_COLUMNS = (RUN_KIND_TAG, "algorithm", "variant", "seed")
 
 
 #: The SHA-256 of the spec a run trained (or was evaluated) on: runs of different versions of one
@@ -115,6 +158,14 @@ class TrackingError(RuntimeError):
 
 class RunNotFound(TrackingError):
     """No run has the id or name that was asked for."""
+
+
+class StoreError(TrackingError):
+    """A tracking URI that cannot work (:func:`check_store`); ``usage`` marks a malformed URI (exit 2)."""
+
+    def __init__(self, message: str, usage: bool = False):
+        super().__init__(message)
+        self.usage = usage
 
 
 # --- configuration -------------------------------------------------------------------------------
@@ -222,7 +273,36 @@ def _client(uri: str) -> "MlflowClient":
         warnings.simplefilter("ignore")
         from mlflow import MlflowClient
     quiet_mlflow()
-    return MlflowClient(tracking_uri=uri)
+    with store_creation_lock(uri):  # the client creates a new store's tables
+        return MlflowClient(tracking_uri=uri)
+
+
+@contextlib.contextmanager
+def store_creation_lock(uri: str):
+    """Hold an exclusive lock on the folder of a SQLite store while MLflow opens it (and, for a new
+    file, creates its tables and runs its migrations): two processes migrating one new database at
+    once fail with alembic's "Online migration expected to match one row". A lock on the folder, not
+    on a file beside the database, leaves nothing behind. A no-op for other stores, for a folder that
+    does not exist (MLflow's own error follows) and where ``fcntl`` is missing (Windows)."""
+    path = sqlite_store_path(uri)
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        fcntl = None
+    fd = None
+    if path is not None and fcntl is not None:
+        try:
+            fd = os.open(path.absolute().parent, os.O_RDONLY)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        except OSError:
+            if fd is not None:
+                os.close(fd)
+            fd = None
+    try:
+        yield
+    finally:
+        if fd is not None:
+            os.close(fd)  # releases the lock
 
 
 def client(tracking_uri: str | None = None) -> "MlflowClient":
@@ -238,7 +318,8 @@ def describe_uri(uri: str) -> str:
 
 
 def get_or_create_experiment(filter_name: str, tracking_uri: str | None = None) -> str:
-    """The id of the filter's experiment, created (with MLflow's default artifact root) if missing."""
+    """The id of the filter's experiment, created (with MLflow's default artifact root) if missing,
+    with the :func:`experiment_tags`; an existing experiment gets those it lacks."""
     c = client(tracking_uri)
     name = experiment_name(filter_name)
     try:
@@ -246,18 +327,82 @@ def get_or_create_experiment(filter_name: str, tracking_uri: str | None = None) 
         if exp is not None:
             if exp.lifecycle_stage == "deleted":
                 _retry(lambda: c.restore_experiment(exp.experiment_id))
+            _update_experiment_tags(c, exp, filter_name)
             return exp.experiment_id
         try:
-            return _retry(lambda: c.create_experiment(name, tags={"filter": filter_name}))
+            return _retry(lambda: c.create_experiment(name, tags=experiment_tags(filter_name)))
         except Exception:  # noqa: BLE001 - created concurrently by another process
             exp = _retry(lambda: c.get_experiment_by_name(name))
             if exp is None:
                 raise
+            _update_experiment_tags(c, exp, filter_name)
             return exp.experiment_id
     except TrackingError:
         raise
     except Exception as exc:  # noqa: BLE001
         raise TrackingError(f"cannot open tracking store {describe_uri(resolve_tracking_uri(tracking_uri))}: {_one_line(exc)}") from exc
+
+
+def view_state() -> str:
+    """The JSON of the cftool run-table view (:data:`SHARED_VIEW_TAG`): the summary metrics, then
+    the tags run_kind, algorithm, variant and seed, as columns wide enough for their names (column
+    keys in MLflow's form, ``metrics.`summary/success_pct```; widths in pixels; checked on MLflow
+    3.18's UI in a headless browser)."""
+    metrics = [f"metrics.`{key}`" for key in SUMMARY_METRICS]
+    tags = [f"tags.`{tag}`" for tag in VIEW_TAG_COLUMNS]
+    widths = {**{key: 150 for key in metrics}, **{key: 110 for key in tags}}
+    state = {"selectedColumns": metrics + tags, "columnOrder": metrics + tags, "columnWidths": widths}
+    return json.dumps(state, separators=(",", ":"))
+
+
+def experiment_note(filter_name: str) -> str:
+    """The experiment's description in ``mlflow ui``: what its runs are and where to look."""
+    return (
+        f"cftool runs on the {filter_name} cavity filter. The tag run_kind says what a run is: training, "
+        "evaluation (cftool evaluate), parent (of a multi-seed training, its seeds nested under it) or comparison "
+        "(cftool compare). The summary/ metrics are a run's final evaluation: success in % with its 95 % Wilson "
+        "interval, the environment steps the agent trained for and the number of evaluation filters; "
+        "eval/success_rate over env steps is the "
+        "learning curve. The comparison of agents is in the newest comparison run's artifacts: summary.md (the "
+        "sample-complexity table) and curves.png (success against env steps). Open this experiment with "
+        f"?viewStateShareKey={VIEW_KEY}&workflowType=machine_learning after its URL for those columns."
+    )
+
+
+def experiment_tags(filter_name: str) -> dict[str, str]:
+    """The tags cftool gives a filter's experiment (see the module docstring)."""
+    return {
+        "filter": filter_name,
+        EXPERIMENT_KIND_TAG: EXPERIMENT_KIND,
+        NOTE_TAG: experiment_note(filter_name),
+        SHARED_VIEW_TAG: view_state(),
+    }
+
+
+def _update_experiment_tags(c: "MlflowClient", exp, filter_name: str) -> None:
+    """Give an experiment made by an older cftool the tags it lacks: the kind (unless a person chose
+    one), the description (unless it has one) and the current cftool view."""
+    tags = dict(exp.tags or {})
+    wanted = experiment_tags(filter_name)
+    missing = {}
+    if tags.get(EXPERIMENT_KIND_TAG, "") in _MACHINE_KINDS:
+        missing[EXPERIMENT_KIND_TAG] = wanted[EXPERIMENT_KIND_TAG]
+    if not tags.get(NOTE_TAG):
+        missing[NOTE_TAG] = wanted[NOTE_TAG]
+    if tags.get(SHARED_VIEW_TAG) != wanted[SHARED_VIEW_TAG]:
+        missing[SHARED_VIEW_TAG] = wanted[SHARED_VIEW_TAG]
+    if "filter" not in tags:
+        missing["filter"] = filter_name
+    for key, value in missing.items():
+        _retry(lambda key=key, value=value: c.set_experiment_tag(exp.experiment_id, key, value))
+
+
+def ui_url(experiment_id: str, server: str = "http://127.0.0.1:5000") -> str:
+    """The address of an experiment's run list in ``mlflow ui`` (at ``server``) with the cftool view:
+    the machine-learning side of the UI (MLflow 3.18 opens on the GenAI side unless told) and the
+    columns of :func:`view_state`."""
+    query = f"viewStateShareKey={VIEW_KEY}&workflowType=machine_learning"
+    return f"{server.rstrip('/')}/#/experiments/{experiment_id}/runs?{query}"
 
 
 def _one_line(exc: BaseException) -> str:
@@ -287,6 +432,8 @@ class TrackedRun:
     experiment_id: str = ""
     name: str = ""
     _artifact_uri: str = field(default="", repr=False)
+    #: What a name lookup passed over to find this run (:func:`find_run` with ``require_checkpoint``), else None.
+    lookup_note: str | None = field(default=None, repr=False, compare=False)
 
     @property
     def client(self) -> "MlflowClient":
@@ -439,6 +586,34 @@ class TrackedRun:
         _retry(lambda: self.client.set_terminated(self.run_id, status=status))
 
 
+def summary_metrics(evaluation: Any, env_steps: int) -> dict[str, float]:
+    """The :data:`SUMMARY_METRICS` of a run whose final evaluation is ``evaluation`` (anything with
+    ``success_rate``, ``ci_low``, ``ci_high`` as fractions and ``n``, such as
+    :class:`cftool.evaluation.EvaluationResult`), after ``env_steps`` environment steps of training.
+    Success and its interval are in %, rounded to 0.01 % (what a person reads on the run list; the
+    ``eval/`` metrics keep the exact fractions); without an evaluation (a run stopped before its
+    first) only the env steps."""
+    metrics = {SUMMARY_ENV_STEPS: float(env_steps)}
+    if evaluation is not None:
+        metrics.update({
+            SUMMARY_SUCCESS: round(100.0 * float(evaluation.success_rate), 2),
+            SUMMARY_CI_LOW: round(100.0 * float(evaluation.ci_low), 2),
+            SUMMARY_CI_HIGH: round(100.0 * float(evaluation.ci_high), 2),
+            SUMMARY_EVAL_N: float(evaluation.n),
+        })  # fmt: skip
+    return metrics
+
+
+def log_summary(run: TrackedRun, evaluation: Any, env_steps: int) -> dict[str, float]:
+    """Log the summary metrics (:func:`summary_metrics`) at ``step`` = ``env_steps``: called once at
+    the end of a training run with its last evaluation, and by ``cftool evaluate`` with its result
+    (``env_steps`` = the checkpoint's step, 0 for a baseline). They are the columns of the cftool
+    view of ``mlflow ui`` (:func:`view_state`). Returns what was logged."""
+    metrics = summary_metrics(evaluation, env_steps)
+    run.log_metrics(metrics, step=int(env_steps))
+    return metrics
+
+
 def _not_a_number(value: Any) -> bool:
     try:
         float(value)
@@ -495,9 +670,205 @@ def _require_existing_store(uri: str, what: str) -> None:
         raise RunNotFound(f"{what}: there is no tracking store at {describe_uri(uri)}")
 
 
-def find_run(ref: str, filter_name: str | None = None, tracking_uri: str | None = None) -> TrackedRun:
+# --- checking a store before anything runs --------------------------------------------------------
+
+#: Seconds :func:`check_store` waits for a tracking server (or a database server) to answer.
+STORE_CHECK_TIMEOUT_S = 5.0
+#: Database schemes MLflow's SQLAlchemy store takes (a driver may follow: ``postgresql+psycopg2``), with default ports.
+_DB_PORTS = {"postgresql": 5432, "mysql": 3306, "mssql": 1433}
+#: Other schemes MLflow resolves itself (Databricks workspaces, Unity Catalog).
+_OTHER_SCHEMES = ("databricks", "databricks-uc", "uc")
+_SQLITE_MAGIC = b"SQLite format 3\x00"
+
+
+def check_store(tracking_uri: str | None = None, timeout: float = STORE_CHECK_TIMEOUT_S) -> str:
+    """Check, before anything runs, that a tracking store can be used, and return its resolved URI.
+
+    Creates nothing (an evaluation against an empty folder leaves no empty database behind) and
+    takes milliseconds, or at most ``timeout`` seconds for a server that does not answer. Checked:
+    a ``sqlite:///`` file (its folder exists and takes new files; an existing file is a SQLite
+    database and, if it has tables, an MLflow store), a tracking server (something answers HTTP at
+    its address: MLflow itself retries for minutes), a database server (its port takes a
+    connection), a folder (file store), the scheme (one MLflow knows). Raises :class:`StoreError`
+    with one line that names the URI and what is wrong; ``usage`` is set for a malformed URI.
+    """
+    uri = resolve_tracking_uri(tracking_uri)
+    parsed = urlparse(uri)
+    scheme = parsed.scheme.lower()
+    base = scheme.split("+", 1)[0]
+
+    def fail(reason: str, usage: bool = False):
+        raise StoreError(f"tracking store {describe_uri(uri)}: {reason}", usage=usage)
+
+    if base == "sqlite":
+        _check_sqlite(uri, fail)
+    elif base in ("http", "https"):
+        _check_http(uri, parsed, timeout, fail)
+    elif base in _DB_PORTS:
+        if not parsed.hostname:
+            fail(f"no host in the URI (expected {base}://USER:PASSWORD@HOST:PORT/DATABASE)", usage=True)
+        _check_port(parsed.hostname, parsed.port or _DB_PORTS[base], timeout, fail)
+    elif scheme in ("", "file") or (len(scheme) == 1 and os.name == "nt"):
+        _check_folder(local_path_of(uri), fail)
+    elif scheme not in _OTHER_SCHEMES and scheme not in _plugin_schemes():
+        known = ("sqlite:///FILE.db, http(s)://HOST:PORT (a tracking server), postgresql://, mysql://, mssql://, "
+                 "databricks or a folder")
+        fail(f"unknown scheme {scheme!r}; MLflow takes {known}", usage=True)
+    return uri
+
+
+def _plugin_schemes() -> set[str]:
+    """Schemes that installed MLflow plugins add (entry points ``mlflow.tracking_store``)."""
+    from importlib.metadata import entry_points
+
+    try:
+        return {ep.name.lower() for ep in entry_points(group="mlflow.tracking_store")}
+    except Exception:  # noqa: BLE001 - broken package metadata: no plugins
+        return set()
+
+
+def _check_sqlite(uri: str, fail) -> None:
+    path = sqlite_store_path(uri)
+    if path is None:
+        if uri.split("?", 1)[0] in ("sqlite://", "sqlite:///:memory:"):
+            return  # in memory
+        fail("a SQLite URI names its file after three slashes: sqlite:///mlflow.db (relative) or "
+             "sqlite:////abs/mlflow.db", usage=True)
+    path = path.absolute()
+    if path.exists():
+        if path.is_dir():
+            fail(f"{path} is a folder, not a database file")
+        _check_sqlite_file(path, fail)
+    else:
+        _check_new_file_folder(path.parent, fail, "the database file")
+
+
+def _check_sqlite_file(path: Path, fail) -> None:
+    """An existing file: readable, a SQLite database (or empty), writable, and an MLflow store if it has tables."""
+    import sqlite3
+
+    try:
+        with open(path, "rb") as f:
+            head = f.read(len(_SQLITE_MAGIC))
+    except OSError as exc:
+        fail(f"cannot read {path}: {exc.strerror or exc}")
+    if not head:
+        return  # an empty file: MLflow creates the tables in it
+    if head != _SQLITE_MAGIC:
+        fail(f"{path} is not a SQLite database")
+    if not os.access(path, os.W_OK) or not os.access(path.parent, os.W_OK | os.X_OK):
+        fail(f"{path} is read-only (MLflow writes to it, and creates a journal file beside it)")
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=1.0)
+        try:
+            tables = {row[0] for row in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+        finally:
+            con.close()
+    except sqlite3.OperationalError as exc:
+        if "locked" in str(exc).lower():
+            return  # another process is writing it: a database, in use
+        fail(f"cannot read {path} as a database ({exc})")
+    except sqlite3.DatabaseError as exc:
+        fail(f"{path} is a damaged SQLite database ({exc})")
+    if tables and not {"experiments", "runs"} <= tables:
+        fail(f"{path} is a SQLite database but not an MLflow store (it has no experiments and runs tables)")
+
+
+def _check_new_file_folder(folder: Path, fail, what: str) -> None:
+    """The folder a new file goes into exists, is a folder, and takes a file (probed with a
+    temporary file that is removed at once)."""
+    import tempfile
+
+    if not folder.exists():
+        ancestor = folder
+        while not ancestor.exists() and ancestor != ancestor.parent:
+            ancestor = ancestor.parent
+        if ancestor.is_file():
+            fail(f"{ancestor} is a file, not a folder")
+        fail(f"the folder {folder} does not exist")
+    if not folder.is_dir():
+        fail(f"{folder} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".cftool-check-", dir=folder)
+    except OSError as exc:
+        fail(f"cannot create {what} in {folder} ({exc.strerror or exc})")
+    os.close(fd)
+    os.unlink(probe)
+
+
+def _check_folder(path: Path | None, fail) -> None:
+    """A file store (a folder of runs): an existing folder, or one that can be created."""
+    if path is None:
+        return
+    path = path.absolute()
+    if path.exists():
+        if not path.is_dir():
+            fail(f"{path} is a file, not a folder of runs")
+        return
+    ancestor = path.parent
+    while not ancestor.exists() and ancestor != ancestor.parent:
+        ancestor = ancestor.parent
+    _check_new_file_folder(ancestor, fail, "the store folder")
+
+
+def _check_http(uri: str, parsed, timeout: float, fail) -> None:
+    """Something answers HTTP at the server's address (any status: a proxy or a login page still
+    says a server is there); refused, unresolvable or silent addresses fail within ``timeout``."""
+    import socket
+    import urllib.error
+    import urllib.request
+
+    if not parsed.hostname:
+        fail("no host in the URI (expected http://HOST:PORT)", usage=True)
+    try:
+        _ = parsed.port
+    except ValueError:
+        fail("the port is not a number", usage=True)
+    url = uri.rstrip("/") + "/health"
+    start = f"is the tracking server running? start one with: mlflow server --port {parsed.port or 5000}"
+    try:
+        with urllib.request.urlopen(url, timeout=timeout):
+            pass
+    except urllib.error.HTTPError:
+        return  # something answered
+    except (urllib.error.URLError, OSError) as exc:
+        reason = exc.reason if isinstance(exc, urllib.error.URLError) else exc
+        if isinstance(reason, socket.gaierror):
+            fail(f"unknown host {parsed.hostname!r}")
+        if isinstance(reason, TimeoutError):
+            fail(f"no answer within {timeout:g} s ({start})")
+        text = getattr(reason, "strerror", None) or str(reason)
+        fail(f"nothing answers there ({text}; {start})")
+
+
+def _check_port(host: str, port: int, timeout: float, fail) -> None:
+    import socket
+
+    try:
+        socket.create_connection((host, port), timeout=timeout).close()
+    except socket.gaierror:
+        fail(f"unknown host {host!r}")
+    except TimeoutError:
+        fail(f"no answer from {host}:{port} within {timeout:g} s")
+    except OSError as exc:
+        fail(f"nothing answers at {host}:{port} ({exc.strerror or exc})")
+
+
+#: How many runs of one name :func:`find_run` looks through for one with a checkpoint.
+_NAME_LOOKUP_DEPTH = 200
+
+
+def find_run(
+    ref: str, filter_name: str | None = None, tracking_uri: str | None = None, require_checkpoint: bool = False
+) -> TrackedRun:
     """A run by id, or by name: the newest run of that name in the filter's experiment (in every
-    ``cftool-*`` experiment when ``filter_name`` is None). Raises :class:`TrackingError` if none."""
+    ``cftool-*`` experiment when ``filter_name`` is None). Raises :class:`TrackingError` if none.
+
+    With ``require_checkpoint`` a name means the newest run of that name that has a checkpoint
+    (:data:`CHECKPOINT_TAG`): newer runs without one (a start that failed on its inputs, a run
+    killed before its first checkpoint) are passed over, and ``lookup_note`` of the result says
+    which. When no run of the name has a checkpoint, the newest is returned (its caller says that
+    it has none). A run id always means that run."""
     uri = resolve_tracking_uri(tracking_uri)
     _require_existing_store(uri, f"no run with id or name {ref!r}")
     c = client(uri)
@@ -519,7 +890,7 @@ def find_run(ref: str, filter_name: str | None = None, tracking_uri: str | None 
                     experiment_ids,
                     filter_string=f"attributes.run_name = '{quoted}'",
                     order_by=["attributes.start_time DESC"],
-                    max_results=1,
+                    max_results=_NAME_LOOKUP_DEPTH if require_checkpoint else 1,
                 )
             )
     except TrackingError:
@@ -529,12 +900,26 @@ def find_run(ref: str, filter_name: str | None = None, tracking_uri: str | None 
     if not runs:
         where = f"experiment {experiment_name(filter_name)}" if filter_name else "any cftool experiment"
         raise RunNotFound(f"no run with id or name {ref!r} in {where} of {describe_uri(uri)}")
-    run = runs[0]
-    return TrackedRun(run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri)
+    run, note = runs[0], None
+    if require_checkpoint:
+        with_checkpoint = [i for i, r in enumerate(runs) if r.data.tags.get(CHECKPOINT_TAG)]
+        if with_checkpoint and with_checkpoint[0] > 0:
+            skipped, run = runs[: with_checkpoint[0]], runs[with_checkpoint[0]]
+            listed = ", ".join(f"{r.info.run_id} ({r.info.status})" for r in skipped[:3])
+            listed += ", ..." if len(skipped) > 3 else ""
+            newer = "a newer run" if len(skipped) == 1 else f"{len(skipped)} newer runs"
+            note = (f"skipped {newer} named {ref!r} without a checkpoint: {listed}; using run {run.info.run_id} "
+                    f"({run.info.status}, {run.data.tags[CHECKPOINT_TAG]})")  # fmt: skip
+    info = run.info
+    return TrackedRun(info.run_id, uri, info.experiment_id, info.run_name, info.artifact_uri, lookup_note=note)
 
 
 def list_runs(filter_name: str | None = None, tracking_uri: str | None = None, filter_string: str = "") -> list["Run"]:
-    """Every run of the filter's experiment (or of all ``cftool-*`` experiments), newest first."""
+    """Every run of the filter's experiment (or of all ``cftool-*`` experiments), newest first; none
+    for a SQLite store whose file does not exist (it is not created by looking)."""
+    path = sqlite_store_path(resolve_tracking_uri(tracking_uri))
+    if path is not None and not path.exists():
+        return []
     c = client(tracking_uri)
     experiment_ids = _cftool_experiments(c, filter_name)
     if not experiment_ids:

@@ -87,8 +87,13 @@ class Dataset:
         try:
             self._file = h5py.File(file_path, "r")
         except OSError as exc:
+            from cftool.data.writer import is_lock_error, truncation_message
+
             text = " ".join(str(exc).split())
-            if "lock" in text.lower():
+            truncated = truncation_message(file_path, exc)
+            if truncated is not None:
+                raise DatasetError(truncated) from None
+            if is_lock_error(exc):
                 raise DatasetError(f"{file_path}: locked by a writer (is a collection still running?)") from None
             if self.total_episodes == 0:  # a writer killed while creating the file: nothing listed
                 return

@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import collections
 import os
+import re
 import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -652,11 +653,38 @@ def _open_h5(path: Path, mode: str):
         raise DatasetExistsError(f"{path}: a dataset already exists here") from None
     except OSError as exc:
         text = str(exc)
-        if "lock" in text.lower():
+        truncated = truncation_message(path, exc)
+        if truncated is not None:
+            raise DatasetError(truncated) from None
+        if is_lock_error(exc):
             raise DatasetError(f"{path}: locked by another process (is a collection still writing it?)") from None
         if mode in ("a", "r") and path.exists():
             raise DatasetError(f"{path}: not a readable HDF5 file ({' '.join(text.split())}); the file is corrupt or foreign") from None
         raise
 
 
-__all__ = ["DatasetWriter", "DEFAULT_COMPRESSION_LEVEL", "FORMAT_VERSION"]
+#: HDF5's words for a file shorter than its superblock says (``eof`` and ``stored_eof`` in bytes).
+_TRUNCATED = re.compile(r"truncated file: eof = (\d+).*?stored_eof = (\d+)")
+#: HDF5's words for a file another process holds locked ("unable to lock file, errno = 11, ...");
+#: a word of its own, so "sblock->base_addr" of a truncated file's message is not one.
+_LOCKED = re.compile(r"\b(unable to lock|lock(ed|ing)?)\b")
+
+
+def truncation_message(path: Path, exc: BaseException) -> str | None:
+    """One line for h5py's error on a file cut short (a copy or download that stopped, a full disk),
+    or None when ``exc`` is not that."""
+    text = " ".join(str(exc).split())
+    if "truncated file" not in text.lower():
+        return None
+    match = _TRUNCATED.search(text)
+    sizes = f" (it has {int(match.group(1)):,d} of its {int(match.group(2)):,d} bytes)" if match else ""
+    advice = "the dataset is corrupt (a copy cut short, or a full disk); collect it again"
+    return f"{path}: the file is truncated{sizes}: {advice}"
+
+
+def is_lock_error(exc: BaseException) -> bool:
+    """Whether h5py's error says another process holds the file locked."""
+    return bool(_LOCKED.search(str(exc).lower()))
+
+
+__all__ = ["DatasetWriter", "DEFAULT_COMPRESSION_LEVEL", "FORMAT_VERSION", "is_lock_error", "truncation_message"]
