@@ -134,12 +134,6 @@ def check_tracking_store(tracking_uri: Optional[str]) -> str:
         fail(str(exc), code=2 if exc.usage else 1)
 
 
-#: Dreamer config fields that say how a run is evaluated or logged, not what is trained (``--set`` on
-#: them needs no variant name of its own).
-_RUN_ONLY_FIELDS = {"total_steps", "eval_every", "eval_n", "eval_seed", "eval_num_envs", "milestone_every", "milestone_n",
-                    "checkpoint_every", "log_every", "threads", "seed", "variant_suffix"}  # fmt: skip
-
-
 def load_filter_spec(filter_name: Optional[str], spec_file: Optional[Path]):
     """Resolve ``--filter``/``--spec`` to a validated spec, or exit 2 with one line."""
     from cftool.spec import SpecError, resolve_spec
@@ -369,9 +363,14 @@ class _CollectProgress:
         self.stop()
 
 
-def _check_seeds_options(seeds: Optional[str], seed: Optional[int], resume: Optional[str]) -> None:
-    """``--seeds`` starts new runs: not with ``--seed`` (one run) or ``--resume`` (an existing run)."""
+def _check_seeds_options(seeds: Optional[str], seed: Optional[int], resume: Optional[str], parallel: Optional[str] = None,
+                         ray_address: Optional[str] = None) -> None:  # fmt: skip
+    """``--seeds`` starts new runs: not with ``--seed`` (one run) or ``--resume`` (an existing run);
+    ``--parallel`` and ``--ray-address`` spread the seeds of ``--seeds``, so they need it."""
     if seeds is None:
+        for option, value in (("--parallel", parallel), ("--ray-address", ray_address)):
+            if value is not None:
+                fail(f"{option} runs the seeds of --seeds side by side: give --seeds too (e.g. --seeds 0-9 {option} {value})")
         return
     if seed is not None:
         fail("--seeds trains every seed it lists: drop --seed (or give --seeds alone, e.g. --seeds 0-9)")
@@ -379,23 +378,50 @@ def _check_seeds_options(seeds: Optional[str], seed: Optional[int], resume: Opti
         fail("--seeds starts new runs: resume an interrupted seed with --resume RUN alone")
 
 
-def _train_seeds(command: str, algorithm: str, variant: str, config, seeds_text: str, tracking_uri: Optional[str], train) -> None:
-    """Train ``config`` for every seed of ``--seeds`` under one parent run (:mod:`cftool.multiseed`),
-    print the seeds' final success as a table, and exit 130/143 when a seed was interrupted."""
+def _train_seeds(command: str, kind, config, seeds_text: str, tracking_uri: Optional[str], train, spec_path=None,
+                 parallel: Optional[str] = None, ray_address: Optional[str] = None) -> None:  # fmt: skip
+    """Train ``config`` for every seed of ``--seeds`` under one parent run (:mod:`cftool.multiseed`;
+    side by side on Ray with ``--parallel`` > 1 or ``--ray-address``: :mod:`cftool.parallel`),
+    print the seeds' final success as a table, and exit 130/143 when a seed was interrupted (1 when
+    one failed)."""
     import dataclasses
 
     from cftool.config import flatten_config
     from cftool.multiseed import format_seeds, parse_seeds, train_seeds
 
     seed_list = parse_seeds(seeds_text)  # ValueError: one line, exit 2
+    on_ray = parallel is not None or ray_address is not None
+    if on_ray:
+        from cftool import parallel as par
+
+        on_ray = par.uses_ray(parallel, ray_address)  # ValueError for a bad --parallel: one line, exit 2
+    if on_ray:
+        plan = par.plan(parallel, config.threads, ray_address, len(seed_list))
+        config.threads = plan.threads
     configs = {}
     for s in seed_list:
         configs[s] = dataclasses.replace(config, seed=s)
         configs[s].validate()
     params = {**flatten_config(config), "seed": format_seeds(seed_list)}
-    multi = train_seeds(algorithm, variant, config.filter, seed_list, lambda s, tags: train(configs[s], tags), tracking_uri, params=params)
+    if on_ray:
+        try:
+            multi = par.train_seeds_parallel(kind, configs, spec_path, plan, tracking_uri=tracking_uri, params=params)
+        except par.ClusterError as exc:
+            fail(str(exc), code=1)
+    else:
+        multi = train_seeds(kind.name, kind.variant_of(config), config.filter, seed_list, lambda s, tags: train(configs[s], tags),
+                            tracking_uri, params=params)  # fmt: skip
     _print_seeds_table(multi)
     uri = f" --tracking-uri {tracking_uri}" if tracking_uri else ""
+    if on_ray and (multi.interrupted or multi.failed):
+        for seed, message in sorted(multi.failed.items()):
+            typer.echo(f"Seed {seed} failed: {message}", err=True)
+        for seed, run_id in multi.resumable.items():
+            typer.echo(f"Interrupted seed {seed}: checkpoint saved; continue it with: cftool {command} --resume {run_id}{uri}", err=True)
+        if multi.remaining:
+            typer.echo(f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} "
+                       "and the same options.", err=True)  # fmt: skip
+        raise typer.Exit(1 if multi.failed and not multi.interrupted else 128 + (multi.signal or 2))
     if multi.interrupted:
         lines = []
         if multi.interrupted_run_id is not None:
@@ -407,6 +433,11 @@ def _train_seeds(command: str, algorithm: str, variant: str, config, seeds_text:
         for line in lines:
             typer.echo(line, err=True)
         raise typer.Exit(128 + (multi.signal or 2))
+
+
+def _clock(seconds: float) -> str:
+    minutes, secs = divmod(int(round(seconds)), 60)
+    return f"{minutes // 60}h {minutes % 60:02d}m {secs:02d}s" if minutes >= 60 else f"{minutes}m {secs:02d}s"
 
 
 def _print_seeds_table(multi) -> None:
@@ -428,8 +459,7 @@ def _print_seeds_table(multi) -> None:
         else:
             rates.append(rate)
             success, interval, n = f"{100 * rate:.1f} %", f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]", str(row["eval_n"])
-        minutes, secs = divmod(int(round(row["wall_seconds"])), 60)
-        table.add_row(str(row["seed"]), row["run_name"], steps, success, interval, n, f"{minutes // 60}h {minutes % 60:02d}m" if minutes >= 60 else f"{minutes}m {secs:02d}s")
+        table.add_row(str(row["seed"]), row["run_name"], steps, success, interval, n, _clock(row["wall_seconds"]))
     console = Console()
     console.print(table)
     if rates:
@@ -438,194 +468,215 @@ def _print_seeds_table(multi) -> None:
     console.print(f"Run ids: {ids}", highlight=False, soft_wrap=True)
 
 
+def _report_training(command: str, result, tracking_uri: Optional[str]) -> None:
+    """The end-of-run summary both training commands print; exits 130/143 after an interruption."""
+    uri = f" --tracking-uri {tracking_uri}" if tracking_uri else ""
+    if result.interrupted:
+        typer.echo(
+            f"Interrupted at step {result.steps:,d} of {result.total_steps:,d}: checkpoint saved; "
+            f"continue with: cftool {command} --resume {result.run_id}{uri}",
+            err=True,
+        )
+        raise typer.Exit(128 + (result.signal or 2))  # 130 after Ctrl-C, 143 after SIGTERM
+    ev = result.last_eval
+    score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
+    took = _clock(result.wall_seconds)
+    if result.run_wall_seconds > result.wall_seconds + 1:  # a resumed run
+        took += f" (the run: {_clock(result.run_wall_seconds)})"
+    updates = "" if result.updates is None else f", {result.updates:,d} updates"
+    typer.echo(f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps{updates} in {took}{score}")
+
+
+def _train_command(command: str, kind_name: str, default_config, *, filter_name, spec_file, steps, eval_every, seed, seeds,
+                   resume, tracking_uri, threads, settings, progress, options: dict, parallel=None, ray_address=None) -> None:  # fmt: skip
+    """What ``train-sac`` and ``train-dreamer`` share: a new run (``--seed`` or ``--seeds``) or
+    ``--resume``, the same option rules, errors and end-of-run summary.
+
+    ``options``: ``{"--option": (config attribute path, value or None)}`` of the command's own options;
+    ``default_config(filter, total_steps=, eval_every=)`` builds the kind's config."""
+    from cftool.agents import registry
+    from cftool.training.config import RUN_ONLY_FIELDS
+    from cftool.tracking import RunNotFound, TrackingError
+
+    kind = registry.get(kind_name)
+    _check_seeds_options(seeds, seed, resume, parallel, ray_address)
+    options = {**options, "--seed": ("seed", seed), "--eval-every": ("eval_every", eval_every)}
+    given = {name: pair for name, pair in options.items() if pair[1] is not None}
+    module = kind.training()
+    try:
+        if resume is not None:
+            if spec_file is not None:
+                fail("--resume trains on the spec snapshot stored with the run: drop --spec")
+            result = module.resume(resume, total_steps=steps, filter_name=filter_name, tracking_uri=tracking_uri, progress=progress,
+                                   options=given, settings=settings or [], threads=threads)  # fmt: skip
+        else:
+            spec = load_filter_spec(filter_name, spec_file)
+            from cftool.config import apply_overrides
+            from cftool.spec import SPEC_DIR
+
+            spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
+            config = default_config(spec.name, total_steps=steps, eval_every=eval_every)
+            config.spec_file = None if spec_file is None else str(spec_file)
+            config.threads = threads
+            for attribute, value in given.values():
+                *parents, leaf = attribute.split(".")
+                node = config
+                for part in parents:
+                    node = getattr(node, part)
+                setattr(node, leaf, value)
+            changed = apply_overrides(config, settings or [])
+            if config.variant_suffix is None and any(key not in RUN_ONLY_FIELDS for key in changed):
+                typer.echo(f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
+                           f"'cftool compare' will pool this run with the '{kind.variant_of(config)}' runs.", err=True)  # fmt: skip
+            config.validate()
+            if seeds is not None:
+                _train_seeds(command, kind, config, seeds, tracking_uri,
+                             lambda c, tags: module.train(c, spec_path, tracking_uri=tracking_uri, progress=progress, extra_tags=tags),
+                             spec_path=spec_path, parallel=parallel, ray_address=ray_address)  # fmt: skip
+                return
+            result = module.train(config, spec_path, tracking_uri=tracking_uri, progress=progress)
+    except (RunNotFound, ValueError) as exc:
+        fail(" ".join(str(exc).split()))
+    except TrackingError as exc:  # a store that cannot be used: a usage error when the URI itself is wrong
+        fail(str(exc), code=2 if getattr(exc, "usage", False) else 1)
+    except OSError as exc:  # e.g. an unreadable spec or dataset
+        fail(" ".join(str(exc).split()), code=1)
+    _report_training(command, result, tracking_uri)
+
+
+def _steps_help(defaults: dict[str, int]) -> str:
+    per_filter = ", ".join(f"{v} for {k}" for k, v in defaults.items())
+    return f"The run's total environment steps (default: {per_filter}); with --resume, its new total."
+
+
+def _eval_every_help(defaults: dict[str, int]) -> str:
+    per_filter = ", ".join(f"{v} for {k}" for k, v in defaults.items())
+    return f"Evaluate and checkpoint every E env steps (default: {per_filter})."
+
+
+SEED_HELP = ("Training seed, 0–213 (default 0): networks, exploration and the training filters. Each seed owns"
+             " 10 million training filters below the evaluation filters, which is where 213 comes from.")  # fmt: skip
+SeedsOption = typer.Option(
+    None, "--seeds", metavar="SEEDS", help="Train several seeds, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume)."
+)
+ParallelOption = typer.Option(
+    None, "--parallel", metavar="N",
+    help="Train N seeds of --seeds at once, as Ray tasks (auto: the cores, or the cluster's CPUs, over --threads; default 1: one"
+    " after another, without Ray). A local SQLite store is served by an mlflow server for the time.",
+)  # fmt: skip
+RayAddressOption = typer.Option(
+    None, "--ray-address", metavar="ADDR",
+    help="Run the seeds of --seeds on this Ray cluster (default: $RAY_ADDRESS when --parallel is given, else a local Ray);"
+    " needs --tracking-uri http://HOST:PORT of an mlflow server every node reaches.",
+)  # fmt: skip
+NumEnvsOption = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1).")
+TrackingUriOption = typer.Option(
+    None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+)
+ResumeOption = typer.Option(
+    None, "--resume", metavar="RUN",
+    help="Continue run RUN (id or name) from its newest checkpoint up to --steps, with its own settings (options given must equal them; --threads may change).",
+)  # fmt: skip
+ThreadsOption = typer.Option(None, "--threads", "--torch-threads", min=1, help="Torch threads (default: the cores other processes leave free).")
+SetOption = typer.Option(
+    None, "--set", metavar="KEY=VALUE",
+    help="Set any config field, repeatable: the run's params in MLflow (e.g. --set eval_seed=1); add --set variant_suffix=NAME"
+    " to keep an ablation apart in 'cftool compare'.",
+)  # fmt: skip
+ProgressOption = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (else a line per log interval; evaluations are printed either way).")
+MilestoneEveryOption = typer.Option(
+    None, "--milestone-every", min=1, help="Evaluate on --milestone-n filters at these multiples and at the end (Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off)."
+)
+MilestoneNOption = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000).")
+
+
 @app.command("train-dreamer")
 def train_dreamer(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    steps: Optional[int] = typer.Option(
-        None, "--steps", min=1, help="The run's total environment steps (default: 32000 for 6p2z, 100000 for 8p4z); with --resume, its new total."
-    ),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help=_steps_help({"6p2z": 32_000, "8p4z": 100_000})),
     decoder_std: Optional[str] = typer.Option(
         None, "--decoder-std", help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) or a fixed value (1.0: original Dreamer; 0.01)."
     ),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help="Training seed: networks, exploration and training filters (default 0)."),
-    seeds: Optional[str] = typer.Option(
-        None, "--seeds", metavar="SEEDS", help="Train several seeds one after another, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume)."
-    ),
-    num_envs: Optional[int] = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP),
+    seeds: Optional[str] = SeedsOption,
+    parallel: Optional[str] = ParallelOption,
+    ray_address: Optional[str] = RayAddressOption,
+    num_envs: Optional[int] = NumEnvsOption,
     prefill: Optional[int] = typer.Option(None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."),
-    train_every: Optional[int] = typer.Option(None, "--train-every", min=1, help="Env steps per update (default 5)."),
-    eval_every: Optional[int] = typer.Option(
-        None, "--eval-every", min=1, help="Evaluate and checkpoint every E env steps (default 4000 for 6p2z, 10000 for 8p4z)."
+    train_every: Optional[int] = typer.Option(None, "--train-every", min=1, help="Env steps per update, when no --train-ratio is given (default 5)."),
+    train_ratio: Optional[float] = typer.Option(
+        None, "--train-ratio", min=0.001, help="Replayed env steps per env step (DreamerV3's train ratio): updates of batch-size × batch-length steps; overrides --train-every."
     ),
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 4_000, "8p4z": 10_000})),
     eval_n: Optional[int] = typer.Option(None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 250)."),
-    milestone_every: Optional[int] = typer.Option(
-        None, "--milestone-every", min=1, help="Evaluate on --milestone-n filters at these multiples and at the end (default 16000 for 6p2z, 50000 for 8p4z)."
-    ),
-    milestone_n: Optional[int] = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000)."),
-    tracking_uri: Optional[str] = typer.Option(
-        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
-    ),
-    resume: Optional[str] = typer.Option(None, "--resume", metavar="RUN", help="Continue run RUN (id or name) from its last checkpoint up to --steps."),
+    milestone_every: Optional[int] = MilestoneEveryOption,
+    milestone_n: Optional[int] = MilestoneNOption,
+    tracking_uri: Optional[str] = TrackingUriOption,
+    resume: Optional[str] = ResumeOption,
     dataset: Optional[str] = typer.Option(None, "--dataset", metavar="ID", help="Warm-start the replay from an HDF5 dataset written by 'cftool collect'."),
     dataset_root: Optional[Path] = typer.Option(None, "--dataset-root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Torch threads (default: every core this process may use)."),
-    settings: Optional[list[str]] = typer.Option(
-        None, "--set", metavar="KEY=VALUE",
-        help="Set any config field, repeatable: --set model.discount=0.9 --set batch_size=32 (fields: the run's params in MLflow;"
-        " add --set variant_suffix=NAME to keep an ablation apart in 'cftool compare').",
-    ),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (else a line per log interval; evaluations are printed either way)."),
+    threads: Optional[int] = ThreadsOption,
+    settings: Optional[list[str]] = SetOption,
+    progress: bool = ProgressOption,
 ) -> None:
     """Train the Dreamer agent (learned-variance decoder), tracked in MLflow."""
     from cftool.agents.dreamer import config as dcfg
-    from cftool.tracking import RunNotFound, TrackingError
 
-    options = {"--decoder-std": decoder_std, "--seed": seed, "--num-envs": num_envs, "--prefill": prefill, "--train-every": train_every,
-               "--eval-every": eval_every, "--eval-n": eval_n, "--milestone-every": milestone_every, "--milestone-n": milestone_n,
-               "--dataset": dataset, "--threads": threads, "--set": settings or None}  # fmt: skip
-    _check_seeds_options(seeds, seed, resume)
     try:
-        from cftool.agents.dreamer import train as dtrain
-
-        if resume is not None:
-            if spec_file is not None:
-                fail("--resume trains on the spec snapshot stored with the run: drop --spec")
-            given = [name for name, value in options.items() if value is not None]
-            if given:
-                fail(f"--resume continues the run with its own settings; only --steps may change: drop {', '.join(given)}")
-            result = dtrain.resume_dreamer(resume, total_steps=steps, filter_name=filter_name, tracking_uri=tracking_uri, progress=progress)
-        else:
-            spec = load_filter_spec(filter_name, spec_file)
-            from cftool.spec import SPEC_DIR
-
-            spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
-            overrides = {k: v for k, v in {"seed": seed, "num_envs": num_envs, "prefill": prefill, "train_every": train_every,
-                         "eval_n": eval_n, "milestone_n": milestone_n, "dataset": dataset, "threads": threads}.items() if v is not None}  # fmt: skip
-            if milestone_every is not None:
-                overrides["milestone_every"] = milestone_every
-            if dataset_root is not None:
-                overrides["dataset_root"] = str(dataset_root)
-            config = dcfg.default_config(spec.name, total_steps=steps, eval_every=eval_every,
-                                         spec_file=None if spec_file is None else str(spec_file), **overrides)  # fmt: skip
-            if decoder_std is not None:
-                config.model.decoder_std = dcfg.parse_decoder_std(decoder_std)
-            if settings:
-                from cftool.config import apply_overrides
-
-                changed = apply_overrides(config, settings)
-                if config.variant_suffix is None and any(key not in _RUN_ONLY_FIELDS for key in changed):
-                    typer.echo(f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
-                               f"'cftool compare' will pool this run with the '{config.variant}' runs.", err=True)  # fmt: skip
-            config.validate()
-            if seeds is not None:
-                _train_seeds("train-dreamer", "dreamer", config.variant, config, seeds, tracking_uri,
-                             lambda c, tags: dtrain.train_dreamer(c, spec_path, tracking_uri=tracking_uri, progress=progress, extra_tags=tags))  # fmt: skip
-                return
-            result = dtrain.train_dreamer(config, spec_path, tracking_uri=tracking_uri, progress=progress)
-    except (RunNotFound, ValueError) as exc:
+        std = None if decoder_std is None else dcfg.parse_decoder_std(decoder_std)
+    except ValueError as exc:
         fail(str(exc))
-    except TrackingError as exc:
-        fail(str(exc), code=1)
-    except OSError as exc:  # e.g. an unreadable dataset
-        fail(" ".join(str(exc).split()), code=1)
-    if result.interrupted:
-        typer.echo(
-            f"Interrupted at step {result.steps:,d} of {result.total_steps:,d}: checkpoint saved; "
-            f"continue with: cftool train-dreamer --resume {result.run_id}",
-            err=True,
-        )
-        raise typer.Exit(130)
-    ev = result.last_eval
-    score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
-    minutes, seconds = divmod(int(round(result.wall_seconds)), 60)
-    typer.echo(
-        f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps, {result.updates:,d} updates "
-        f"in {minutes}m {seconds:02d}s{score}"
-    )
+    options = {"--decoder-std": ("model.decoder_std", std), "--num-envs": ("num_envs", num_envs), "--prefill": ("prefill", prefill),
+               "--train-every": ("train_every", train_every), "--train-ratio": ("train_ratio", train_ratio),
+               "--eval-n": ("eval_n", eval_n), "--milestone-every": ("milestone_every", milestone_every),
+               "--milestone-n": ("milestone_n", milestone_n), "--dataset": ("dataset", dataset),
+               "--dataset-root": ("dataset_root", None if dataset_root is None else str(dataset_root))}  # fmt: skip
+    _train_command("train-dreamer", "dreamer", dcfg.default_config, filter_name=filter_name, spec_file=spec_file, steps=steps,
+                   eval_every=eval_every, seed=seed, seeds=seeds, resume=resume, tracking_uri=tracking_uri, threads=threads,
+                   settings=settings, progress=progress, options=options, parallel=parallel, ray_address=ray_address)  # fmt: skip
 
 
 @app.command("train-sac")
 def train_sac(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    steps: Optional[int] = typer.Option(
-        None, "--steps", min=1, help="The run's total environment steps (default: 100000 for 6p2z, 1000000 for 8p4z); with --resume, its new total."
-    ),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help="Training seed: network, exploration and training filters (default 0)."),
-    seeds: Optional[str] = typer.Option(
-        None, "--seeds", metavar="SEEDS", help="Train several seeds one after another, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume)."
-    ),
-    num_envs: Optional[int] = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."),
-    eval_every: Optional[int] = typer.Option(
-        None, "--eval-every", min=1, help="Evaluate and checkpoint every E env steps (default 5000 for 6p2z, 25000 for 8p4z)."
-    ),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help=_steps_help({"6p2z": 100_000, "8p4z": 1_000_000})),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP),
+    seeds: Optional[str] = SeedsOption,
+    parallel: Optional[str] = ParallelOption,
+    ray_address: Optional[str] = RayAddressOption,
+    num_envs: Optional[int] = NumEnvsOption,
+    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 5_000, "8p4z": 25_000})),
     eval_n: Optional[int] = typer.Option(None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 500)."),
-    tracking_uri: Optional[str] = typer.Option(
-        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
-    ),
-    resume: Optional[str] = typer.Option(None, "--resume", metavar="RUN", help="Continue run RUN (id or name) from its last checkpoint up to --steps."),
+    milestone_every: Optional[int] = MilestoneEveryOption,
+    milestone_n: Optional[int] = MilestoneNOption,
+    tracking_uri: Optional[str] = TrackingUriOption,
+    resume: Optional[str] = ResumeOption,
     net_arch: Optional[str] = typer.Option(None, "--net-arch", help="Hidden layers of actor and critics, e.g. 64,64 (default: SB3's 256,256)."),
     learning_starts: Optional[int] = typer.Option(None, "--learning-starts", min=0, help="Random steps before learning starts (default: SB3's 100)."),
     buffer_size: Optional[int] = typer.Option(None, "--buffer-size", min=1, help="Replay buffer size (default: SB3's 1000000)."),
-    progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (evaluations are printed either way)."),
-    torch_threads: Optional[int] = typer.Option(None, "--torch-threads", min=1, help="CPU threads for torch (default: every core)."),
+    threads: Optional[int] = ThreadsOption,
+    settings: Optional[list[str]] = typer.Option(
+        None, "--set", metavar="KEY=VALUE",
+        help="Set any config field, repeatable, SB3's hyperparameters included: --set sac.learning_rate=1e-3 --set sac.batch_size=512"
+        " (the run's params in MLflow); add --set variant_suffix=NAME to keep an ablation apart in 'cftool compare'.",
+    ),  # fmt: skip
+    progress: bool = ProgressOption,
 ) -> None:
     """Train the stable-baselines3 SAC baseline (SB3's defaults), tracked in MLflow."""
     from cftool.agents import sac
-    from cftool.tracking import RunNotFound, TrackingError
 
-    options = {"--seed": seed, "--num-envs": num_envs, "--eval-every": eval_every, "--eval-n": eval_n, "--net-arch": net_arch,
-               "--learning-starts": learning_starts, "--buffer-size": buffer_size}  # fmt: skip
-    _check_seeds_options(seeds, seed, resume)
     try:
-        if resume is not None:
-            if spec_file is not None:
-                fail("--resume trains on the spec snapshot stored with the run: drop --spec")
-            attributes = {"--seed": "seed", "--num-envs": "num_envs", "--eval-every": "eval_every", "--eval-n": "eval_n",
-                          "--net-arch": "sac.net_arch", "--learning-starts": "sac.learning_starts", "--buffer-size": "sac.buffer_size"}  # fmt: skip
-            options["--net-arch"] = sac.parse_net_arch(net_arch)
-            expect = {name: (attributes[name], value) for name, value in options.items() if value is not None}
-            result = sac.resume_sac(
-                resume, total_steps=steps, filter_name=filter_name, tracking_uri=tracking_uri, progress=progress, expect=expect,
-                torch_threads=torch_threads,
-            )  # fmt: skip
-        else:
-            spec = load_filter_spec(filter_name, spec_file)
-            from cftool.spec import SPEC_DIR
-
-            spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
-            config = sac.config_from_options(
-                spec.name, steps=steps, spec_file=None if spec_file is None else str(spec_file), seed=seed, num_envs=num_envs,
-                eval_every=eval_every, eval_n=eval_n, net_arch=net_arch, learning_starts=learning_starts, buffer_size=buffer_size,
-            )  # fmt: skip
-            if seeds is not None:
-                _train_seeds("train-sac", "sac", sac.VARIANT, config, seeds, tracking_uri,
-                             lambda c, tags: sac.train_sac(c, spec_path, tracking_uri=tracking_uri, progress=progress,
-                                                           torch_threads=torch_threads, extra_tags=tags))  # fmt: skip
-                return
-            result = sac.train_sac(config, spec_path, tracking_uri=tracking_uri, progress=progress, torch_threads=torch_threads)
-    except (RunNotFound, ValueError) as exc:
+        arch = sac.parse_net_arch(net_arch)
+    except ValueError as exc:
         fail(str(exc))
-    except TrackingError as exc:
-        fail(str(exc), code=1)
-    if result.interrupted:
-        typer.echo(
-            f"Interrupted at step {result.steps:,d} of {result.total_steps:,d}: checkpoint saved; "
-            f"continue with: cftool train-sac --resume {result.run_id}" + (f" --tracking-uri {tracking_uri}" if tracking_uri else ""),
-            err=True,
-        )
-        raise typer.Exit(128 + (result.signal or 2))  # 130 after Ctrl-C, 143 after SIGTERM
-    ev = result.last_eval
-    score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
-    def clock(seconds: float) -> str:
-        minutes, secs = divmod(int(round(seconds)), 60)
-        return f"{minutes // 60}h {minutes % 60:02d}m {secs:02d}s" if minutes >= 60 else f"{minutes}m {secs:02d}s"
-
-    took = clock(result.wall_seconds)
-    if result.run_wall_seconds > result.wall_seconds + 1:  # a resumed run
-        took += f" (the run: {clock(result.run_wall_seconds)})"
-    typer.echo(f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps in {took}{score}")
+    options = {"--num-envs": ("num_envs", num_envs), "--eval-n": ("eval_n", eval_n), "--milestone-every": ("milestone_every", milestone_every),
+               "--milestone-n": ("milestone_n", milestone_n), "--net-arch": ("sac.net_arch", arch),
+               "--learning-starts": ("sac.learning_starts", learning_starts), "--buffer-size": ("sac.buffer_size", buffer_size)}  # fmt: skip
+    _train_command("train-sac", "sac", sac.default_config, filter_name=filter_name, spec_file=spec_file, steps=steps,
+                   eval_every=eval_every, seed=seed, seeds=seeds, resume=resume, tracking_uri=tracking_uri, threads=threads,
+                   settings=settings, progress=progress, options=options, parallel=parallel, ray_address=ray_address)  # fmt: skip
 
 
 @app.command()

@@ -15,8 +15,6 @@ episodes already listed), so resumed episodes do not repeat the action sequences
 
 from __future__ import annotations
 
-import getpass
-import os
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -33,6 +31,7 @@ from cftool.data import (
     parse_dataset_id,
     read_metadata,
 )
+from cftool.data.metadata import author, env_spec_json
 from cftool.data.minari_format import MAIN_DATA_FILE, METADATA_FILE
 from cftool.spec import FilterSpec
 
@@ -101,36 +100,6 @@ def _tuples(value):
     if isinstance(value, list):
         return tuple(_tuples(v) for v in value)
     return value
-
-
-def _env_spec_json(spec: FilterSpec, spec_file: Path | None) -> str | None:
-    """The gymnasium EnvSpec Minari's ``recover_environment`` uses (``None`` when not reproducible)."""
-    import gymnasium as gym
-    from gymnasium.envs.registration import EnvSpec
-
-    from cftool.envs import ENV_IDS
-
-    if spec_file is not None:
-        env_spec = EnvSpec(
-            id=f"cftool/CavityFilter-{spec.name}-v0",
-            entry_point="cftool.envs.single:CavityFilterEnv",
-            kwargs={"spec_file": str(Path(spec_file).resolve())},
-        )
-    elif spec.name in ENV_IDS:
-        env_spec = gym.spec(ENV_IDS[spec.name])
-    else:
-        return None
-    try:
-        return env_spec.to_json()
-    except (TypeError, ValueError):
-        return None
-
-
-def _author() -> str:
-    try:
-        return os.environ.get("CFTOOL_AUTHOR") or getpass.getuser()
-    except Exception:  # noqa: BLE001 - no user name in some containers
-        return "cftool"
 
 
 def _session_seed(seed: int, already: int) -> int:
@@ -229,11 +198,11 @@ def collect(
         if policy in POLICY_NAMES:
             policy_obj = make_policy(policy, spec, seed=_session_seed(seed, already))
         else:  # a trained agent: a checkpoint file or folder, or an MLflow run id or name
-            from cftool.evaluate import EvaluateError, load_agent
+            from cftool.agents.loading import TargetError, load_agent
 
             try:
                 policy_obj = load_agent(policy, spec, tracking_uri)
-            except EvaluateError as exc:
+            except TargetError as exc:
                 raise ValueError(f"unknown policy {policy!r}: not a baseline ({', '.join(POLICY_NAMES)}), nor a trained agent: {exc}") from None
     except (ValueError, KeyError, FileNotFoundError) as exc:
         if writer:
@@ -274,9 +243,9 @@ def collect(
             observation_space=obs_space,
             action_space=act_space,
             algorithm_name=policy,
-            author=_author(),
+            author=author(),
             description=f"cftool collect: {policy} policy on the {spec.name} cavity filter ({spec.description})".strip(),
-            env_spec=_env_spec_json(spec, Path(spec_file) if spec_file is not None else None),
+            env_spec=env_spec_json(spec, Path(spec_file) if spec_file is not None else None),
             extra={"cftool": block},
             compression_level=compression_level,
         )

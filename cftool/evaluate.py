@@ -35,15 +35,14 @@ object), ``episodes.csv`` (seed, success, steps, return per episode), the spec f
 from __future__ import annotations
 
 import json
-import re
 import time
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from cftool.agents.loading import Target, TargetError, from_checkpoint, from_run, newest_training_run, resolve_spec_file
 from cftool.spec import FilterSpec
 
 #: Episodes drawn by ``--figure`` (the first ones by evaluation seed) and panels per episode.
@@ -51,53 +50,8 @@ FIGURE_EPISODES = 3
 FIGURE_STEPS = (0, 1, 2, 3)  # as the paper's Figure 3 (initial, after 1, 2 and 3 steps); the last step is added
 #: Image formats ``--figure`` writes.
 FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
-#: Trained agents the store knows: the ``algorithm`` tag of a training run.
-ALGORITHMS = ("sac", "dreamer")
-_STEP_DIR = re.compile(r"^step-(\d+)$")
-
-
-class EvaluateError(Exception):
-    """An evaluation that cannot start or finish; one line. ``usage`` marks argument errors (exit 2)."""
-
-    def __init__(self, message: str, usage: bool = True):
-        super().__init__(message)
-        self.usage = usage
-
-
-@dataclass
-class Target:
-    """What one evaluation plays, on which filter, and where it came from."""
-
-    policy: Any  # a cftool.agents.base.Policy
-    spec: FilterSpec
-    policy_name: str  # the baseline's name, or the algorithm of a trained agent ("sac", "dreamer")
-    algorithm: str
-    variant: str
-    step: int = 0  # environment steps of the checkpoint (0 for a baseline)
-    training_seed: int | None = None
-    training_run_id: str | None = None
-    training_run_name: str | None = None
-    checkpoint: str | None = None  # the checkpoint (artifact folder of a run, or the path given)
-    spec_text: str | None = None  # the spec file the filter came from (an artifact of the evaluation)
-    spec_file_name: str | None = None
-
-    @property
-    def label(self) -> str:
-        """``sac-seed0 at step 300``, ``random``, ``sac checkpoint …/step-000000300 at step 300``."""
-        if self.training_run_name:
-            return f"{self.training_run_name} at step {self.step:,d}"
-        if self.checkpoint:
-            return f"{self.algorithm} checkpoint {self.checkpoint} at step {self.step:,d}"
-        return self.policy_name
-
-    @property
-    def run_name(self) -> str:
-        """The evaluation run's name: ``eval-<training run name>`` or ``eval-<policy>``."""
-        if self.training_run_name:
-            return f"eval-{self.training_run_name}"
-        if self.checkpoint:
-            return f"eval-{self.algorithm}-{Path(self.checkpoint).name}"
-        return f"eval-{self.policy_name}"
+# The error every part of an evaluation raises, and what it plays: shared with `collect` (cftool.agents.loading).
+EvaluateError = TargetError
 
 
 @dataclass
@@ -148,7 +102,7 @@ def resolve_target(
     if policy is not None:
         return _policy_target(policy, filter_name, spec_file, seed)
     if checkpoint is not None:
-        return _checkpoint_target(Path(checkpoint), filter_name, spec_file, tracking_uri)
+        return from_checkpoint(Path(checkpoint), filter_name, spec_file, tracking_uri)
     if spec_file is not None:
         raise EvaluateError("a training run is evaluated on the spec snapshot stored with it: drop --spec (or give --checkpoint or --policy)")
     from cftool import tracking
@@ -159,27 +113,12 @@ def resolve_target(
             if tracked.lookup_note and notes is not None:
                 notes.append(tracked.lookup_note)
         else:
-            tracked = _newest_training_run(filter_name, tracking_uri)
+            tracked = newest_training_run(filter_name, tracking_uri)
     except tracking.RunNotFound as exc:
         raise EvaluateError(str(exc)) from None
     except tracking.TrackingError as exc:
         raise EvaluateError(str(exc), usage=False) from None
-    return _run_target(tracked, step, filter_name)
-
-
-def _resolve_spec(filter_name: str | None, spec_file: str | Path | None) -> tuple[FilterSpec, str | None, str | None]:
-    """(spec, its file's text, its file name) for ``--filter``/``--spec``."""
-    from cftool.spec import SPEC_DIR, SpecError, resolve_spec
-
-    try:
-        spec = resolve_spec(filter_name, spec_file)
-    except SpecError as exc:
-        raise EvaluateError(str(exc)) from None
-    path = Path(spec_file) if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
-    try:
-        return spec, path.read_text(), path.name
-    except OSError:
-        return spec, None, None
+    return from_run(tracked, step, filter_name)
 
 
 def _policy_target(name: str, filter_name: str | None, spec_file: str | Path | None, seed: int) -> Target:
@@ -187,294 +126,12 @@ def _policy_target(name: str, filter_name: str | None, spec_file: str | Path | N
 
     if filter_name is None and spec_file is None:
         raise EvaluateError(f"--policy {name} needs the filter to evaluate on: add --filter or --spec")
-    spec, text, file_name = _resolve_spec(filter_name, spec_file)
+    spec, text, file_name = resolve_spec_file(filter_name, spec_file)
     try:
         policy = make_policy(name, spec, seed=seed)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         raise EvaluateError(" ".join(str(exc).strip("'\"").split())) from None
     return Target(policy, spec, policy_name=name, algorithm=name, variant="default", spec_text=text, spec_file_name=file_name)
-
-
-def _newest_training_run(filter_name: str | None, tracking_uri: str | None):
-    """The newest FINISHED training run with a checkpoint, of ``filter_name`` if given."""
-    from cftool import tracking
-    from cftool.agents.sac import CHECKPOINT_TAG
-
-    uri = tracking.resolve_tracking_uri(tracking_uri)
-    try:
-        runs = tracking.list_runs(filter_name, uri, filter_string="attributes.status = 'FINISHED'")
-    except Exception as exc:  # noqa: BLE001 - an unreachable or broken store
-        raise tracking.TrackingError(f"cannot search tracking store {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}") from None
-    for run in runs:
-        tags = run.data.tags
-        if tracking.run_kind(tags) == tracking.RUN_KIND_TRAINING and tags.get("algorithm") in ALGORITHMS and tags.get(CHECKPOINT_TAG):
-            return tracking.TrackedRun(run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri)
-    where = f"of filter {filter_name} " if filter_name else ""
-    raise tracking.RunNotFound(
-        f"no finished training run {where}with a checkpoint in {tracking.describe_uri(uri)}; give --run, --checkpoint or --policy"
-    )
-
-
-def _run_target(run, step: int | None, filter_name: str | None) -> Target:
-    from cftool import tracking
-    from cftool.agents.sac import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG
-    from cftool.spec import SpecError, load_spec
-
-    tags = run.tags
-    kind = tracking.run_kind(tags)
-    who = f"run {run.name} ({run.run_id})"
-    if kind == tracking.RUN_KIND_PARENT:
-        raise EvaluateError(f"{who} is the parent of a multi-seed training: evaluate one of its seeds (its child runs) instead")
-    if kind != tracking.RUN_KIND_TRAINING:
-        raise EvaluateError(f"{who} is {'an' if kind[0] in 'aeiou' else 'a'} {kind} run, not a training run")
-    algorithm = tags.get("algorithm")
-    if algorithm not in ALGORITHMS:
-        raise EvaluateError(f"{who} has algorithm {algorithm!r}; cftool evaluate loads {' and '.join(ALGORITHMS)} runs")
-    if filter_name is not None and tags.get("filter") != filter_name:
-        raise EvaluateError(f"{who} trained on filter {tags.get('filter')!r}, not {filter_name!r}")
-    newest = tags.get(CHECKPOINT_TAG)
-    if not newest:
-        raise EvaluateError(f"{who} has no checkpoint (it stopped before its first one)")
-    folder = f"checkpoints/step-{step:09d}" if step is not None else newest
-    model_file = "model.zip" if algorithm == "sac" else "agent.pt"
-    try:
-        run.fetch(f"{folder}/{model_file}")
-    except tracking.TrackingError:
-        if step is None:
-            raise EvaluateError(f"{who}: its checkpoint {folder}/{model_file} is missing from the run's artifacts", usage=False) from None
-        raise EvaluateError(f"{who} has no checkpoint at step {step:,d} (its newest is at step {int(tags.get(CHECKPOINT_STEP_TAG, 0)):,d})") from None
-    match = _STEP_DIR.match(Path(folder).name)
-    ckpt_step = step if step is not None else int(tags.get(CHECKPOINT_STEP_TAG) or (match.group(1) if match else 0))
-    spec_artifact = tags.get("spec_artifact") or f"spec/{tags.get('filter')}.yaml"
-    try:
-        spec_path = run.fetch(spec_artifact)
-        spec = load_spec(spec_path)
-    except (tracking.TrackingError, SpecError) as exc:
-        raise EvaluateError(f"{who}: cannot read the spec stored with the run ({exc})", usage=False) from None
-    threads = _setup_torch()
-    try:
-        if algorithm == "sac":
-            from cftool.agents.sac import load_sac_policy
-
-            policy = load_sac_policy(run.fetch(f"{folder}/{model_file}"))
-        else:
-            from cftool.agents.dreamer.train import load_dreamer_policy
-
-            policy = load_dreamer_policy(run.run_id, step=step, tracking_uri=run.tracking_uri)
-            policy.threads = threads
-    except tracking.TrackingError as exc:
-        raise EvaluateError(str(exc), usage=False) from None
-    except Exception as exc:  # noqa: BLE001 - a corrupt checkpoint
-        raise EvaluateError(f"{who}: cannot load the checkpoint {folder} ({type(exc).__name__}: {_one_line(exc)})", usage=False) from None
-    target = Target(
-        policy,
-        spec,
-        policy_name=algorithm,
-        algorithm=algorithm,
-        variant=tags.get("variant", "default"),
-        step=int(ckpt_step),
-        training_seed=_int_or_none(tags.get("seed")),
-        training_run_id=run.run_id,
-        training_run_name=run.name,
-        checkpoint=folder,
-        spec_text=Path(spec_path).read_text(),
-        spec_file_name=Path(spec_artifact).name,
-    )
-    _check_dims(target)
-    return target
-
-
-def load_agent(ref: str, spec: FilterSpec, tracking_uri: str | None = None):
-    """A trained agent as a :class:`cftool.agents.base.Policy`, for playing it on ``spec`` (``cftool
-    collect --policy``): ``ref`` is a checkpoint file or folder, else a run id or name. Raises
-    :class:`EvaluateError` (one line) when it cannot be loaded or does not fit ``spec``'s spaces."""
-    if Path(ref).exists():
-        # the spec stored with the checkpoint's run (to check the spaces), else the built-in filter's
-        snapshot = _has_spec_snapshot(Path(ref))
-        target = _checkpoint_target(Path(ref), None if snapshot else spec.name, None, tracking_uri)
-    else:
-        from cftool import tracking
-
-        uri = tracking.resolve_tracking_uri(tracking_uri)
-        if uri.startswith("sqlite:///") and not Path(uri[len("sqlite:///"):]).is_file():  # do not create a store to look in it
-            raise EvaluateError(f"no file {ref!r} and no tracking store {uri} to find a run {ref!r} in")
-        try:
-            tracked = tracking.find_run(ref, spec.name, uri)
-        except tracking.RunNotFound as exc:
-            raise EvaluateError(f"{exc} (and no file {ref!r})") from None
-        except tracking.TrackingError as exc:
-            raise EvaluateError(str(exc), usage=False) from None
-        target = _run_target(tracked, None, None)
-    if (target.spec.obs_dim, target.spec.n_screws) != (spec.obs_dim, spec.n_screws):
-        raise EvaluateError(
-            f"{ref}: the agent was trained on filter {target.spec.name} (observation {target.spec.obs_dim}, {target.spec.n_screws} screws), "
-            f"which does not fit {spec.name} (observation {spec.obs_dim}, {spec.n_screws} screws)"
-        )
-    target.spec = spec
-    _check_dims(target)
-    return target.policy
-
-
-def _has_spec_snapshot(path: Path) -> bool:
-    """Whether a checkpoint sits in a run's artifact folder with one spec snapshot."""
-    folder = path if path.is_dir() else path.parent
-    if folder.parent.name != "checkpoints":
-        return False
-    spec_dir = folder.parent.parent / "spec"
-    return spec_dir.is_dir() and len(list(spec_dir.glob("*.yaml"))) == 1
-
-
-def detect_checkpoint(path: Path) -> tuple[str, Path]:
-    """(``"sac"`` or ``"dreamer"``, the model file) of a checkpoint file or folder; raises
-    :class:`EvaluateError` when ``path`` is neither."""
-    if not path.exists():
-        raise EvaluateError(f"--checkpoint {path}: no such file or folder")
-    if path.is_dir():
-        for name, algorithm in (("model.zip", "sac"), ("agent.pt", "dreamer")):
-            if (path / name).is_file():
-                return algorithm, path / name
-        raise EvaluateError(f"--checkpoint {path}: not a checkpoint folder (it holds neither a SAC model.zip nor a Dreamer agent.pt)")
-    members: list[str] = []
-    if zipfile.is_zipfile(path):
-        try:
-            with zipfile.ZipFile(path) as archive:
-                members = archive.namelist()
-        except (OSError, zipfile.BadZipFile):
-            members = []
-    if "data" in members and "policy.pth" in members:  # stable-baselines3's model.zip
-        return "sac", path
-    if any(m.endswith("/data.pkl") or m == "data.pkl" for m in members):  # torch.save's zip format
-        return "dreamer", path
-    if path.suffix == ".pt":  # an older torch.save format: torch.load decides
-        return "dreamer", path
-    raise EvaluateError(f"--checkpoint {path}: not a SAC model.zip or a Dreamer agent.pt checkpoint")
-
-
-def _checkpoint_target(path: Path, filter_name: str | None, spec_file: str | Path | None, tracking_uri: str | None) -> Target:
-    from cftool.spec import SpecError, load_spec
-
-    algorithm, model_file = detect_checkpoint(path)
-    folder = model_file.parent
-    root = folder.parent.parent if folder.parent.name == "checkpoints" else None  # the run's artifact folder
-    config: dict[str, Any] = {}
-    if root is not None and (root / "config.json").is_file():
-        try:
-            config = json.loads((root / "config.json").read_text())
-        except (OSError, json.JSONDecodeError):
-            config = {}
-    # The filter: --filter/--spec, else the spec snapshot stored with the checkpoint's run.
-    if filter_name is not None or spec_file is not None:
-        spec, text, file_name = _resolve_spec(filter_name, spec_file)
-    else:
-        snapshots = sorted((root / "spec").glob("*.yaml")) if root is not None and (root / "spec").is_dir() else []
-        if len(snapshots) != 1:
-            raise EvaluateError(f"--checkpoint {path}: no spec is stored with it; give the filter with --filter or --spec")
-        try:
-            spec = load_spec(snapshots[0])
-        except SpecError as exc:
-            raise EvaluateError(str(exc)) from None
-        text, file_name = snapshots[0].read_text(), snapshots[0].name
-    threads = _setup_torch()
-    try:
-        if algorithm == "sac":
-            from cftool.agents.sac import load_sac_policy
-
-            policy = load_sac_policy(model_file)
-        else:
-            from cftool.agents.dreamer.train import load_dreamer_policy
-
-            policy = load_dreamer_policy(model_file)
-            policy.threads = threads
-    except Exception as exc:  # noqa: BLE001 - not loadable: a broken or foreign file
-        raise EvaluateError(f"--checkpoint {path}: cannot load it as a {algorithm} checkpoint ({type(exc).__name__}: {_one_line(exc)})") from None
-    step = _checkpoint_step(folder, policy)
-    variant = "default"
-    if algorithm == "sac":
-        from cftool.agents.sac import VARIANT
-
-        variant = VARIANT
-    elif getattr(policy, "config", None) is not None:
-        variant = policy.config.variant
-    target = Target(
-        policy,
-        spec,
-        policy_name=algorithm,
-        algorithm=algorithm,
-        variant=variant,
-        step=step,
-        training_seed=_int_or_none(config.get("seed")),
-        checkpoint=str((folder if model_file.name in ("model.zip", "agent.pt") else model_file).resolve()),
-        spec_text=text,
-        spec_file_name=file_name,
-    )
-    run = _run_of_artifacts(root, tracking_uri)
-    if run is not None:
-        tags = run.tags
-        if tags.get("algorithm") == algorithm:
-            target.training_run_id, target.training_run_name = run.run_id, run.name
-            target.variant = tags.get("variant", target.variant)
-            target.training_seed = _int_or_none(tags.get("seed"))
-    _check_dims(target)
-    return target
-
-
-def _checkpoint_step(folder: Path, policy) -> int:
-    """The checkpoint's environment step: its ``state.json``, else its folder name, else SB3's counter."""
-    try:
-        return int(json.loads((folder / "state.json").read_text())["step"])
-    except (OSError, ValueError, KeyError, TypeError):
-        pass
-    match = _STEP_DIR.match(folder.name)
-    if match:
-        return int(match.group(1))
-    return int(getattr(policy, "num_timesteps", 0) or 0)
-
-
-def _run_of_artifacts(root: Path | None, tracking_uri: str | None):
-    """The training run whose artifact folder ``root`` is (``…/<run id>/artifacts``), if the store has it."""
-    from cftool import tracking
-
-    if root is None or root.name != "artifacts" or not tracking.is_run_id(root.parent.name):
-        return None
-
-    try:
-        run = tracking.find_run(root.parent.name, tracking_uri=tracking_uri)
-        if tracking.run_kind(run.tags) != tracking.RUN_KIND_TRAINING or run.local_artifact_dir is None:
-            return None
-        if run.local_artifact_dir.resolve() != root.resolve():
-            return None
-    except Exception:  # noqa: BLE001 - another store's run: evaluate the file without the link
-        return None
-    return run
-
-
-def _check_dims(target: Target) -> None:
-    """A policy trained on another filter fails here, not with a shape error mid-evaluation."""
-    policy, spec = target.policy, target.spec
-    obs_dim = getattr(policy, "obs_dim", None)
-    act_dim = getattr(policy, "action_dim", None)
-    if obs_dim is None and getattr(policy, "observation_space", None) is not None:
-        obs_dim = int(np.prod(policy.observation_space.shape))
-        act_dim = int(np.prod(policy.action_space.shape))
-    if obs_dim is not None and (obs_dim, act_dim) != (spec.obs_dim, spec.n_screws):
-        raise EvaluateError(
-            f"{target.label} acts on {obs_dim}-dim observations with {act_dim} screws; filter {spec.name} has "
-            f"{spec.obs_dim} and {spec.n_screws}: give the filter it was trained on"
-        )
-
-
-def _setup_torch() -> int:
-    """Torch threads for acting (the cores other processes leave free) and flushed denormals."""
-    from cftool.agents.dreamer.train import setup_torch
-
-    return setup_torch(None)
-
-
-def _int_or_none(value: Any) -> int | None:
-    try:
-        return int(value)
-    except (TypeError, ValueError):
-        return None
 
 
 def _one_line(exc: BaseException) -> str:
@@ -603,7 +260,7 @@ def evaluate(
 def _open_dataset(target: Target, dataset_id: str, root, n: int, seed: int):
     """A new dataset for the trajectories (fails before any episode is played if it exists)."""
     from cftool import __version__
-    from cftool.collect import _author, _env_spec_json
+    from cftool.data.metadata import author, env_spec_json
     from cftool.data import DatasetExistsError, DatasetWriter, data_dir
     from cftool.envs.single import make_spaces
 
@@ -637,9 +294,9 @@ def _open_dataset(target: Target, dataset_id: str, root, n: int, seed: int):
         observation_space=obs_space,
         action_space=act_space,
         algorithm_name=target.policy_name,
-        author=_author(),
+        author=author(),
         description=f"cftool evaluate: {target.label} on the {spec.name} cavity filter, evaluation seed {seed}",
-        env_spec=_env_spec_json(spec, None),
+        env_spec=env_spec_json(spec, None),
         extra={"cftool": block},
     )
 

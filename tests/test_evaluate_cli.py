@@ -340,7 +340,7 @@ def unfinished_run(uri):
         (["--policy", "random"], "needs the filter"),
         (["--policy", "random", "--filter", "6p2z", "--n", "0"], "--n must be at least 1"),
         (["--policy", "random", "--filter", "6p2z", "--seed", "-1"], "--seed must be >= 0"),
-        (["--checkpoint", "mlflow.db"], "not a SAC model.zip or a Dreamer agent.pt checkpoint"),
+        (["--checkpoint", "mlflow.db"], "not a checkpoint (neither a SAC model.zip nor a Dreamer agent.pt)"),
         (["--checkpoint", "no/such/path"], "no such file or folder"),
         (["--policy", "random", "--filter", "6p2z", "--step", "100"], "--step picks a checkpoint of a training run"),
         (["--policy", "random", "--filter", "6p2z", "--figure", "x.gif"], "unsupported image format"),

@@ -385,3 +385,50 @@ def test_the_import_graph_of_cftool_has_no_cycle():
     for m in sorted(graph):
         if m not in state:
             visit(m)
+
+
+# --- bad inputs of the training commands: one line, nothing left behind ---------------------------
+
+
+def _one_error_line(out, code: int = 2) -> str:
+    assert out.exit_code == code, out.output
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), out.stderr
+    return lines[0]
+
+
+def test_warm_start_datasets_that_cannot_be_used_leave_no_run(tmp_path, monkeypatch):
+    from cftool.cli import app
+    from cftool.collect import collect
+    from cftool.spec import resolve_spec
+
+    monkeypatch.chdir(tmp_path)
+    root = tmp_path / "data"
+    collect(resolve_spec("8p4z"), "random", 2, "cftool/other-filter-v0", root=root, num_envs=2, seed=0)
+    corrupt = root / "cftool" / "corrupt-v0" / "data"
+    corrupt.mkdir(parents=True)
+    (corrupt.parent / "metadata.json").write_text("{not json")
+    (corrupt / "main_data.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)
+    uri = f"sqlite:///{tmp_path / 'train.db'}"
+    cases = {"cftool/other-filter-v0": "observations of 968", "cftool/corrupt-v0": "--dataset cftool/corrupt-v0",
+             "cftool/missing-v0": "--dataset cftool/missing-v0"}  # fmt: skip
+    for dataset, message in cases.items():
+        out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--dataset", dataset, "--dataset-root", str(root),
+                                  "--tracking-uri", uri])  # fmt: skip
+        assert message in _one_error_line(out), dataset
+    assert not (tmp_path / "train.db").exists() and not (tmp_path / "mlruns").exists()
+
+
+def test_resume_errors(store):
+    from cftool import tracking
+    from cftool.cli import app
+
+    run = tracking.start_run("6p2z", "dreamer-learned-seed0", tags=tracking.standard_tags("dreamer", "6p2z", 0, "learned"),
+                             tracking_uri=store)  # fmt: skip
+    run.finish("KILLED")  # stopped before its first checkpoint
+    line = _one_error_line(runner.invoke(app, ["train-dreamer", "--resume", run.run_id, "--tracking-uri", store]), code=1)
+    assert "no checkpoint" in line
+    line = _one_error_line(runner.invoke(app, ["train-sac", "--resume", "no-such-run", "--tracking-uri", store]))
+    assert "no run with id or name 'no-such-run'" in line
+    line = _one_error_line(runner.invoke(app, ["train-sac", "--filter", "6p2z", "--seeds", "0-2", "--seed", "1"]))
+    assert "drop --seed" in line

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import re
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -321,11 +322,13 @@ def load_agent(ref: str, spec: FilterSpec, tracking_uri: str | None = None):
         if store is not None and not store.is_file():  # do not create a store to look in it
             raise TargetError(f"no file {ref!r} and no tracking store {uri} to find a run {ref!r} in")
         try:
-            tracked = tracking.find_run(ref, spec.name, uri)
+            tracked = tracking.find_run(ref, spec.name, uri, require_checkpoint=True)
         except tracking.RunNotFound as exc:
             raise TargetError(f"{exc} (and no file {ref!r})") from None
         except tracking.TrackingError as exc:
             raise TargetError(str(exc), usage=False) from None
+        if tracked.lookup_note:
+            print(f"Note: {tracked.lookup_note}", file=sys.stderr)
         target = from_run(tracked, None, None)
     if (target.spec.obs_dim, target.spec.n_screws) != (spec.obs_dim, spec.n_screws):
         raise TargetError(

@@ -197,7 +197,7 @@ def resume_run(
     console = make_console(console)
     run = tracking.find_run(run_ref, filter_name, tracking_uri, require_checkpoint=True)
     if run.lookup_note:
-        console.print(f"[yellow]{run.lookup_note}[/yellow]")
+        console.print(f"[yellow]Note: {run.lookup_note}[/yellow]")
     tags = run.tags
     who = f"run {run.name} ({run.run_id})"
     if tags.get("algorithm") != kind.name:
