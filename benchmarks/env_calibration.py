@@ -32,7 +32,7 @@ from rich.console import Console
 from rich.table import Table
 
 from cftool.agents.base import make_policy
-from cftool.sim import _kernels
+from cftool.sim import eigensolver, measurement, threads
 from cftool.envs import CavityFilterEnv
 from cftool.envs.core import TuningCore
 from cftool.evaluation import evaluate_policy, evaluation_seeds
@@ -76,12 +76,12 @@ def speed(spec, rounds: int = 3, seconds: float = 3.0, batched: int = 256, ceili
         runs["single"].append(steps_per_second(spec, 0, seconds))
         runs["batched"].append(steps_per_second(spec, batched, seconds))
         if ceiling:
-            real = _kernels.measure_batch
-            _kernels.measure_batch = _eig_free_measure_batch()
+            real = measurement.measure_batch
+            measurement.measure_batch = _eig_free_measure_batch()
             try:
                 runs["eig_free"].append(steps_per_second(spec, batched, seconds))
             finally:
-                _kernels.measure_batch = real
+                measurement.measure_batch = real
     out = {}
     for key, values in runs.items():
         if values:
@@ -102,28 +102,30 @@ def _eig_free_measure_batch():
 
         @njit(nogil=True)
         def chunk(lo, hi, w0, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
-            w = _kernels._lanes_work(w0[0].shape[0], lam.shape[0])
+            w = eigensolver._lanes_work(w0[0].shape[0], lam.shape[0])
             w[8][:] = w0[8]  # poles
             w[9][:] = w0[9]
             w[13][:] = w0[13]  # residues
             w[14][:] = w0[14]  # conditions
             for b in range(lo, hi):
-                condition[b] = _kernels._forms_lane((b - lo) % _kernels.LANES, lam, w)
-                _kernels._measure_row(b, w[17], w[16], w[18], keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
+                condition[b] = eigensolver._forms_lane((b - lo) % eigensolver.LANES, lam, w)
+                measurement._measure_row(b, w[17], w[16], w[18], keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
 
         @njit
         def first_group(B, m_s, m_l, lam):
-            w = _kernels._lanes_work(B.shape[1], lam.shape[0])
-            _kernels._eig_lanes(B, 0, w)
-            _kernels._residues_lanes(m_s, m_l, 0, w)
+            w = eigensolver._lanes_work(B.shape[1], lam.shape[0])
+            eigensolver._eig_lanes(B, 0, w)
+            eigensolver._residues_lanes(m_s, m_l, 0, w)
             return w
 
+        real = measurement.measure_batch  # (not yet patched: this runs before the first patch)
+
         def measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition):
-            if B.shape[0] < _kernels.LANES:
-                _kernels.measure_batch(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+            if B.shape[0] < eigensolver.LANES:
+                real(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
                 return
             args = (first_group(B, m_s, m_l, lam), lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
-            _kernels.run_split(chunk, B.shape[0], args)
+            threads.run_split(chunk, B.shape[0], args)
 
         _EIG_FREE = measure_batch
     return _EIG_FREE

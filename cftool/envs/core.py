@@ -2,11 +2,11 @@
 
 :class:`TuningCore` holds K filter instances and steps them all with one call into a compiled kernel
 (simulation, measurement noise, observation and mask evaluation fused per instance,
-:func:`cftool.sim._kernels.measure_batch`). Each sub-environment owns its random generator: at reset
+:func:`cftool.sim.measurement.measure_batch`). Each sub-environment owns its random generator: at reset
 it draws the detuned instance and then a 64-bit episode key. Every later random number of the
 episode is a function of (key, step count, stream) only — the non-tunables' jitter of step t is
 stream 1 at counter t, the measurement noise after reset (t = 0) and after step t is stream 0 at
-counter t (:mod:`cftool.sim._kernels`: SplitMix64 from a hash of the three, ziggurat normals). So K
+counter t (:mod:`cftool.sim.random_normals`: SplitMix64 from a hash of the three, ziggurat normals). So K
 single environments seeded ``s, s+1, …`` and one batched environment seeded ``s`` draw exactly the
 same instances, jitter and noise and produce the same transitions (the simulated responses agree to
 ~1e-13: a batch is simulated eight instances at a time in SIMD lanes, a single filter alone), and
@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cftool.sim import _kernels
+from cftool.sim import measurement, random_normals
 from cftool.sim.circuit import EIG_CONDITION_LIMIT, direct_from_prepared, lowpass_frequency
 from cftool.sim.filter import FilterModel, NonTunables
 from cftool.sim.masks import MaskEvaluator, MaskReport
@@ -141,11 +141,11 @@ class TuningCore:
         condition = np.empty(k)
         sigma = float(self.spec.noise.measurement)
         tables = self.masks.tables
-        _kernels.measure_batch(B, m_s, m_l, self._lam, keys, counters, sigma, tables, obs, measured, worst, violation, condition)
+        measurement.measure_batch(B, m_s, m_l, self._lam, keys, counters, sigma, tables, obs, measured, worst, violation, condition)
         bad = np.flatnonzero(~(condition <= EIG_CONDITION_LIMIT))
         if bad.size:  # near-defective instances: the direct solve, then the same noise and masks
             clean = direct_from_prepared(B[bad], m_s[bad], m_l[bad], self._lam)
-            _kernels.measure_rows(clean, bad, keys, counters, sigma, tables, obs, measured, worst, violation)
+            measurement.measure_rows(clean, bad, keys, counters, sigma, tables, obs, measured, worst, violation)
         sparams = None
         if keep_measured:
             s = measured.view(complex).reshape(k, self.n_freq, 4)
@@ -167,7 +167,7 @@ class TuningCore:
         self.offsets = self.model.clip_offsets(self.offsets + actions)
         self.steps += 1
         normals = np.empty((self.num_envs, self.model.n_jitter_normals))
-        _kernels.normals_batch(self.keys, self.steps, _kernels.JITTER_STREAM, normals)
+        random_normals.normals_batch(self.keys, self.steps, random_normals.JITTER_STREAM, normals)
         self.non_tunables = self.model.jitter(self.non_tunables, normals)
         obs, report, measured = self._measure(None)
         tuned = report.tuned

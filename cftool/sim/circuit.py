@@ -14,7 +14,7 @@ Three solvers with the same signature:
 
 * :func:`s_parameters` (fast path): one eigendecomposition ``B = V·diag(μ)·V⁻¹`` per instance turns
   every S-parameter into a pole–residue sum ``c + Σ_k r_k/(λ + μ_k)``: O(N³) per instance plus O(N)
-  per frequency point, in a compiled kernel (:mod:`cftool.sim._kernels`; eight instances at a time
+  per frequency point, in a compiled kernel (:mod:`cftool.sim.eigensolver`; eight instances at a time
   in SIMD lanes, smaller remainders one by one). Instances whose eigenvalues are ill-conditioned
   (near-defective B) fall back to the direct solve.
 * :func:`s_parameters_numpy`: the same method on numpy's batched LAPACK ``eig`` (the kernel's baseline).
@@ -165,7 +165,7 @@ def s_parameters(M, m_s, m_l, qu, f0_hz: float, bw_hz: float, freq_hz) -> SParam
     Returns:
         :class:`SParameters` with ``[batch, freq]`` complex arrays.
     """
-    from cftool.sim._kernels import pole_residue_batch
+    from cftool.sim.eigensolver import pole_residue_batch
 
     B, m_s, m_l = prepare(M, m_s, m_l, qu, f0_hz, bw_hz)
     lam = lowpass_frequency(freq_hz, f0_hz, bw_hz)

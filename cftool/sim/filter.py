@@ -184,7 +184,7 @@ class FilterModel:
         """(B ``[B,N,N]`` complex, m_S, m_L ``[B,N]``) of :func:`cftool.sim.circuit.prepare` on
         :meth:`assemble` — the same bits, compiled (the environment's step: 0.07 ms against 0.59 ms
         for the numpy pair on 256 8p4z instances)."""
-        from cftool.sim._kernels import prepared_batch
+        from cftool.sim.assembly import prepared_batch
 
         params = np.ascontiguousarray(np.atleast_2d(params), dtype=float)
         batch, n, spec = params.shape[0], self.n_resonators, self.spec

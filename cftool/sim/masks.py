@@ -2,7 +2,9 @@
 
 For every mask the violation of a grid point is its distance in dB to the wrong side of the level
 (0 where the point meets it). The environment's reward, the ``simulate`` table and the evaluation's
-failures per mask all come from :class:`MaskEvaluator`.
+failures per mask all come from one computation: the compiled :func:`cftool.sim.measurement._mask_row`,
+which the environment's measurement runs fused with the noise and :meth:`MaskEvaluator.evaluate` runs
+on any response (so the two agree bit for bit).
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ class MaskEvaluator:
         self.sign = np.array([1.0 if m.bound == "<=" else -1.0 for m in self.masks])
         self.levels = np.array([m.level_db for m in self.masks], dtype=float)
         points = [np.flatnonzero(pm) for pm in self.point_masks]
-        #: The masks as flat arrays for the compiled measurement (:func:`cftool.sim._kernels.measure_batch`):
+        #: The masks as flat arrays for the compiled evaluation (:mod:`cftool.sim.measurement`):
         #: (S-parameter index in :data:`PARAMETERS` order, is an upper bound, level dB, offsets of each
         #: mask's points in the last array, the grid indices of the points).
         self.tables = (
@@ -65,18 +67,15 @@ class MaskEvaluator:
         return MaskReport(worst_db, margin, violation_db, margin >= 0.0)
 
     def evaluate(self, s: SParameters) -> MaskReport:
-        n_masks = len(self.masks)
-        batch = s.batch_size
-        worst = np.empty((batch, n_masks))
-        violation = np.empty((batch, n_masks))
-        db = {name: s.db(name) for name in {m.parameter for m in self.masks}}
-        for k, (mask, points) in enumerate(zip(self.masks, self.point_masks)):
-            values = db[mask.parameter][:, points]
-            if mask.bound == "<=":
-                worst[:, k] = values.max(axis=1)
-                excess = values - mask.level_db
-            else:
-                worst[:, k] = values.min(axis=1)
-                excess = mask.level_db - values
-            violation[:, k] = np.maximum(excess, 0.0).sum(axis=1)
+        """The :class:`MaskReport` of responses ``s`` (``[batch, F]`` on the spec's grid): the same
+        compiled evaluation as the environment's reward (:func:`cftool.sim.measurement.mask_batch`)."""
+        from cftool.sim.measurement import mask_batch
+
+        stacked = np.ascontiguousarray(s.stacked(), dtype=np.complex128)  # [batch, F, 4]
+        if stacked.shape[1] != self.point_masks.shape[1]:
+            raise ValueError(f"responses have {stacked.shape[1]} grid points, the spec {self.point_masks.shape[1]}")
+        responses = stacked.view(np.float64).reshape(stacked.shape[0], -1)  # point-major, the observation's order
+        worst = np.empty((s.batch_size, self.n_masks))
+        violation = np.empty((s.batch_size, self.n_masks))
+        mask_batch(responses, self.tables, worst, violation)
         return self.report(worst, violation)

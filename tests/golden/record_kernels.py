@@ -102,8 +102,8 @@ def _rollout(name: str, num_envs: int, steps: int) -> dict[str, np.ndarray]:
         actions = rng.uniform(-1.0, 1.0, (num_envs, core.n_screws))
         actions[steer] = np.clip(-core.offsets[steer], -1.0, 1.0)
         result = core.step(actions)
-        values = dict(obs=result.obs, worst=result.report.worst_db, violation=result.report.violation_db,
-                      reward=result.reward, terminated=result.terminated, truncated=result.truncated)
+        values = {"obs": result.obs, "worst": result.report.worst_db, "violation": result.report.violation_db,
+                  "reward": result.reward, "terminated": result.terminated, "truncated": result.truncated}
         for key, value in values.items():
             rec[key].append(value)
         measured = result.measured
@@ -124,7 +124,7 @@ def _single_env(name: str, steps: int) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(11)
     observations, rewards = [obs], []
     for _ in range(steps):
-        obs, reward, terminated, truncated, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
+        obs, reward, _, _, _ = env.step(rng.uniform(-1, 1, env.action_space.shape).astype(np.float32))
         observations.append(obs)
         rewards.append(reward)
     return {f"single_{name}_obs": np.stack(observations), f"single_{name}_reward": np.array(rewards)}
@@ -214,11 +214,9 @@ def compare(states: dict, record: dict) -> list[str]:
     for state, cases in states.items():
         for name, got in cases.items():
             want = record["states"][state].get(name) if same_cpu else record["states"]["fresh"].get(name)
-            if want is None or any(got[k] != want[k] for k in ("shape", "dtype", "nonfinite")):
-                bad.append(f"{state}:{name}")
-            elif same_cpu and got["sha256"] != want["sha256"]:
-                bad.append(f"{state}:{name}")
-            elif not within_rounding(got, want):
+            layout_differs = want is None or any(got[k] != want[k] for k in ("shape", "dtype", "nonfinite"))
+            bits_differ = not layout_differs and same_cpu and got["sha256"] != want["sha256"]
+            if layout_differs or bits_differ or not within_rounding(got, want):
                 bad.append(f"{state}:{name}")
         if set(cases) != set(record["states"][state]):
             bad.append(f"{state}: cases {sorted(set(cases) ^ set(record['states'][state]))}")
