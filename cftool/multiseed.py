@@ -11,6 +11,9 @@ summary) when it ends; it is FINISHED when every seed finished, KILLED when one 
 A Ctrl-C stops the seed in progress the way a single training stops (at the next step, after saving
 a checkpoint); the seeds after it are not started. The result says which seed to ``--resume`` and
 which seeds are left.
+
+With ``--parallel`` > 1 or ``--ray-address`` the same parent and child runs are trained side by side
+as Ray tasks (:mod:`cftool.parallel`, which shares :func:`open_parent` and :func:`close_parent`).
 """
 
 from __future__ import annotations
@@ -91,11 +94,27 @@ class MultiSeedResult:
     interrupted_seed: int | None = None  # the seed whose run was stopped with a checkpoint (resume it), if any
     interrupted_run_id: str | None = None
     signal: int | None = None  # the signal that stopped it (SIGINT for Ctrl-C)
+    # Seeds side by side (cftool.parallel): every interrupted seed with a checkpoint (seed → run id), the
+    # seeds that failed (seed → one line; their runs are FAILED) and the retries after a worker died.
+    interrupted_runs: dict[int, str] = field(default_factory=dict)
+    failed: dict[int, str] = field(default_factory=dict)
+    retries: dict[int, int] = field(default_factory=dict)
+
+    @property
+    def resumable(self) -> dict[int, str]:
+        """Interrupted seeds to continue with ``--resume`` (seed → run id)."""
+        if self.interrupted_runs:
+            return dict(sorted(self.interrupted_runs.items()))
+        if self.interrupted_seed is not None and self.interrupted_run_id is not None:
+            return {self.interrupted_seed: self.interrupted_run_id}
+        return {}
 
     @property
     def remaining(self) -> list[int]:
-        """Seeds not started (the interrupted seed is resumed with --resume, not listed here)."""
+        """Seeds not started (an interrupted seed is resumed with --resume, a failed one is not
+        listed either)."""
         started = {o.seed for o in self.outcomes} | ({self.interrupted_seed} if self.interrupted_seed is not None else set())
+        started |= set(self.interrupted_runs) | set(self.failed)
         return [s for s in self.seeds if s not in started]
 
     def summary(self) -> list[dict[str, Any]]:
@@ -130,6 +149,37 @@ def train_seeds(
     parent FAILED and propagates; a KeyboardInterrupt outside a seed's own handler (while a run
     starts, between seeds) stops the protocol like a Ctrl-C inside one.
     """
+    seeds = list(seeds)
+    parent, out = open_parent(algorithm, variant, filter_name, seeds, tracking_uri, extra_tags)
+    text = format_seeds(seeds)
+    status = "FAILED"
+    try:
+        if params:
+            parent.log_params(params)
+        for seed in seeds:
+            try:
+                result = train_one(seed, {PARENT_RUN_TAG: parent.run_id, "parent_seeds": text})
+            except KeyboardInterrupt:  # while the seed's run started (no handler yet): no checkpoint unless it has one
+                out.interrupted, out.signal = True, int(signal.SIGINT)
+                out.interrupted_run_id = _resumable_child(parent, seed, out.tracking_uri)
+                out.interrupted_seed = seed if out.interrupted_run_id else None
+                break
+            parent.set_tags({f"child.{seed}": result.run_id})
+            out.outcomes.append(SeedOutcome(seed, result))
+            if result.interrupted:
+                out.interrupted, out.interrupted_seed, out.interrupted_run_id = True, seed, result.run_id
+                out.signal = getattr(result, "signal", None) or int(signal.SIGINT)
+                break
+        status = "KILLED" if out.interrupted else "FINISHED"
+    finally:
+        close_parent(parent, out, status)
+    return out
+
+
+def open_parent(algorithm: str, variant: str, filter_name: str, seeds: Sequence[int],
+                tracking_uri: str | None = None, extra_tags: Mapping[str, Any] | None = None):
+    """Create the parent run of ``seeds`` (see the module docstring); returns it with an empty
+    :class:`MultiSeedResult`. Shared by the sequential protocol and :mod:`cftool.parallel`."""
     from cftool import tracking
     from cftool.agents import registry
 
@@ -144,36 +194,21 @@ def train_seeds(
     in_name = variant and (kind is None or kind.variant_in_run_name)
     name = "-".join([algorithm] + ([variant] if in_name else []) + [f"seeds{text}"])
     parent = tracking.start_run(filter_name, name, tags=tags, tracking_uri=uri)
-    out = MultiSeedResult(parent.run_id, parent.name, uri, seeds)
-    status = "FAILED"
+    return parent, MultiSeedResult(parent.run_id, parent.name, uri, seeds)
+
+
+def close_parent(parent, out: MultiSeedResult, status: str) -> None:
+    """Write ``seeds.json`` (the summary) and end the parent run with ``status``, quietly: the runs
+    themselves are what matters, and an error that led here matters more."""
     try:
-        if params:
-            parent.log_params(params)
-        for seed in seeds:
-            try:
-                result = train_one(seed, {PARENT_RUN_TAG: parent.run_id, "parent_seeds": text})
-            except KeyboardInterrupt:  # while the seed's run started (no handler yet): no checkpoint unless it has one
-                out.interrupted, out.signal = True, int(signal.SIGINT)
-                out.interrupted_run_id = _resumable_child(parent, seed, uri)
-                out.interrupted_seed = seed if out.interrupted_run_id else None
-                break
-            parent.set_tags({f"child.{seed}": result.run_id})
-            out.outcomes.append(SeedOutcome(seed, result))
-            if result.interrupted:
-                out.interrupted, out.interrupted_seed, out.interrupted_run_id = True, seed, result.run_id
-                out.signal = getattr(result, "signal", None) or int(signal.SIGINT)
-                break
-        status = "KILLED" if out.interrupted else "FINISHED"
-    finally:
-        try:
-            parent.write_text("seeds.json", json.dumps({"seeds": seeds, "runs": out.summary(), "remaining": out.remaining}, indent=1) + "\n")
-        except Exception:  # noqa: BLE001 - the runs themselves are what matters
-            pass
-        try:
-            parent.finish(status)
-        except Exception:  # noqa: BLE001 - e.g. a store that went away; the original error matters more
-            pass
-    return out
+        summary = {"seeds": out.seeds, "runs": out.summary(), "remaining": out.remaining}
+        parent.write_text("seeds.json", json.dumps(summary, indent=1) + "\n")
+    except Exception:  # noqa: BLE001 - the runs themselves are what matters
+        pass
+    try:
+        parent.finish(status)
+    except Exception:  # noqa: BLE001 - e.g. a store that went away; the original error matters more
+        pass
 
 
 def _resumable_child(parent, seed: int, uri: str) -> str | None:
