@@ -4,8 +4,8 @@ cftool.tracking_server).
 The Ray tests run a real local Ray (``ray.init(num_cpus=2)``: ``--parallel 2 --threads 1``) and a
 real ``mlflow server`` on 127.0.0.1 that cftool starts over the test's SQLite store, with tiny SAC
 seeds (a 16-unit network, evaluations on 4 filters). Ray and the server take tens of seconds to start
-on the busy 2-core machine, so only one Ray test is in the default run; the fault and Ctrl-C tests
-are marked slow.
+on the busy 2-core machine, so only one Ray test is in the default run (about 40-70 s there); the
+fault, Ctrl-C and cluster tests are marked slow (1-2.5 min each).
 """
 
 from __future__ import annotations
@@ -118,8 +118,8 @@ def test_the_default_path_neither_imports_nor_starts_ray(folder, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # any `import ray` raises ImportError
     store = ["--tracking-uri", f"sqlite:///{folder}/mlflow.db"]
     for extra in ([], ["--parallel", "1"]):
-        result = runner.invoke(app, ["train-sac", *TINY_SAC, "--steps", "50", "--eval-every", "50", "--seeds", "0", *store,
-                                     *extra])  # fmt: skip
+        args = ["train-sac", *TINY_SAC, "--steps", "50", "--eval-every", "50", "--seeds", "0", *store, *extra]
+        result = runner.invoke(app, args)
         assert result.exit_code == 0, result.output
     result = runner.invoke(app, ["train-sac", *TINY_SAC, "--steps", "50", "--seeds", "0-1", "--parallel", "2"])
     assert result.exit_code == 1 and "need Ray, which is not installed" in result.stderr, result.output
@@ -301,3 +301,139 @@ def test_ctrl_c_stops_every_seed_with_a_checkpoint_and_prints_the_resume_command
     assert "Seeds not trained yet" not in stderr  # both had started
     ids = sorted(r.info.run_id for r in children_of(parent.run_id, uri))
     assert all(run_id in stdout for run_id in ids)  # the seeds table and its "Run ids:" line
+
+
+def test_a_seed_whose_worker_died_after_its_last_checkpoint_is_read_back_from_its_run(tmp_path):
+    """The worker died between the run's final checkpoint and its report: the retry does not train (the
+    run has all its steps) but reads the result back, ends the run FINISHED with its summary metrics."""
+    from cftool import parallel, tracking
+
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    tags = tracking.standard_tags("sac", "6p2z", 1, "sb3-default")
+    run = tracking.start_run("6p2z", "sac-seed1", tags=tags, tracking_uri=uri)
+    run.log_metrics({"eval/success_rate": 0.25, "eval/success_ci_low": 0.05, "eval/success_ci_high": 0.7, "eval/n": 4},
+                    100)  # fmt: skip
+    run.log_metrics({"eval/success_rate": 0.5, "eval/success_ci_low": 0.15, "eval/success_ci_high": 0.85, "eval/n": 4,
+                     "eval/mean_return": -300.0, "time/wall_seconds": 42.0}, 200)  # fmt: skip
+    run.set_tags({"cftool.checkpoint": "checkpoints/step-000000200", "cftool.checkpoint_step": "200"})
+    result = parallel._finished_result(run.run_id, uri, 200)
+    assert (result.run_id, result.steps, result.total_steps, result.interrupted) == (run.run_id, 200, 200, False)
+    assert result.evaluations == [(100, 0.25), (200, 0.5)] and result.run_wall_seconds == 42.0
+    ev = result.last_eval
+    assert (ev.success_rate, ev.ci_low, ev.ci_high, ev.n, ev.mean_return) == (0.5, 0.15, 0.85, 4, -300.0)
+    info = run.get()
+    assert info.info.status == "FINISHED"
+    assert info.data.metrics[tracking.SUMMARY_SUCCESS] == 50.0 and info.data.metrics[tracking.SUMMARY_EVAL_N] == 4
+
+
+@pytest.mark.slow
+def test_a_worker_killed_before_its_first_checkpoint_starts_the_seed_over_in_one_active_run(folder):
+    """SIGKILL to seed 1's worker once its run exists but before any checkpoint: nothing to resume, so
+    the retry marks that run FAILED, deletes it and trains the seed afresh; the parent points at the new run."""
+    killed: dict[str, int] = {}
+
+    def started(seed: int) -> bool:
+        configs = folder.glob("mlruns/*/*/artifacts/config.json")
+        return any(json.loads(c.read_text()).get("seed") == seed for c in configs)
+
+    def kill_seed1_once_its_run_exists():
+        deadline = time.monotonic() + 400
+        while time.monotonic() < deadline and not killed:
+            pids = _workers("seed1")
+            if pids and started(1) and not _checkpoints(folder, 1):
+                os.kill(pids[0], signal.SIGKILL)
+                killed["pid"] = pids[0]
+            time.sleep(0.05)
+
+    killer = threading.Thread(target=kill_seed1_once_its_run_exists, daemon=True)
+    killer.start()
+    result = runner.invoke(app, ["train-sac", *TINY_SAC, "--steps", "300", "--eval-every", "300", "--seeds", "0-1",
+                                 "--parallel", "2"])  # fmt: skip
+    killer.join(5)
+    assert result.exit_code == 0, result.output
+    assert killed, "seed 1 checkpointed before it could be killed"
+    uri = f"sqlite:///{folder}/mlflow.db"
+    parent = parent_of("sac-seeds0,1", uri)
+    active = {r.data.tags["seed"]: r for r in children_of(parent.run_id, uri)}
+    everything = children_of(parent.run_id, uri, deleted_too=True)
+    assert sorted(active) == ["0", "1"] and len(everything) == 3
+    dead = next(r for r in everything if r.info.run_id not in {a.info.run_id for a in active.values()})
+    assert dead.data.tags["seed"] == "1" and dead.info.status == "FAILED" and dead.info.lifecycle_stage == "deleted"
+    assert "cftool.checkpoint" not in dead.data.tags
+    assert active["1"].info.status == "FINISHED" and parent.tags["child.1"] == active["1"].info.run_id
+
+
+@pytest.mark.slow
+def test_on_a_ray_cluster_through_a_team_server_with_proxied_artifacts(folder):
+    """The cluster set-up of the README on one machine: ``ray start --head`` (2 CPUs), ``mlflow server
+    --artifacts-destination`` (artifacts uploaded over HTTP, as from other nodes), then ``--ray-address``
+    ``--tracking-uri http://…`` ``--parallel auto``. Seed 1's worker is killed after its first checkpoint:
+    its retry downloads the checkpoint and resumes the same run."""
+    from cftool import tracking
+    from cftool.tracking_server import free_port
+
+    bin_dir = Path(sys.executable).parent
+    ray_port, server_port = free_port(), free_port()
+    env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
+    head = subprocess.Popen([str(bin_dir / "ray"), "start", "--head", "--port", str(ray_port), "--num-cpus", "2",
+                             "--include-dashboard", "false", "--block"], cwd=folder, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    server = subprocess.Popen([sys.executable, "-m", "mlflow", "server", "--backend-store-uri",
+                               f"sqlite:///{folder}/team.db", "--artifacts-destination", str(folder / "mlartifacts"),
+                               "--host", "127.0.0.1",
+                               "--port", str(server_port), "--workers", "1"], cwd=folder, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    uri = f"http://127.0.0.1:{server_port}"
+    killed: dict[str, int] = {}
+
+    def kill_seed1_after_its_first_checkpoint():
+        deadline = time.monotonic() + 600
+        while time.monotonic() < deadline and not killed:
+            try:
+                runs = tracking.list_runs("6p2z", uri, filter_string="tags.seed = '1'")
+            except Exception:  # noqa: BLE001 - the server is still starting
+                runs = []
+            pids = _workers("seed1")
+            if pids and any(r.data.tags.get("cftool.checkpoint") for r in runs):
+                os.kill(pids[0], signal.SIGKILL)
+                killed["pid"] = pids[0]
+            time.sleep(0.3)
+
+    try:
+        deadline = time.monotonic() + 300
+        while _refused(server_port) or _refused(ray_port):
+            assert time.monotonic() < deadline and head.poll() is None and server.poll() is None
+            time.sleep(0.5)
+        time.sleep(2)  # the server's port opens before it serves
+        killer = threading.Thread(target=kill_seed1_after_its_first_checkpoint, daemon=True)
+        killer.start()
+        result = runner.invoke(app, ["train-sac", *TINY_SAC, "--steps", "1500", "--eval-every", "100", "--seeds", "0-1",
+                                     "--parallel", "auto", "--ray-address", f"127.0.0.1:{ray_port}",
+                                     "--tracking-uri", uri])  # fmt: skip
+        killer.join(5)
+        assert result.exit_code == 0, result.output
+        assert f"on the Ray cluster at 127.0.0.1:{ray_port}, 2 at once, 1 torch thread each" in result.stderr
+        assert killed and "Seed 1 finished (resumed after its worker died)" in result.stderr, result.stderr
+        parent = tracking.find_run("sac-seeds0,1", "6p2z", uri)
+        children = children_of(parent.run_id, uri, deleted_too=True)
+        assert sorted(r.data.tags["seed"] for r in children) == ["0", "1"]
+        for child in children:
+            assert child.info.status == "FINISHED" and child.info.artifact_uri.startswith("mlflow-artifacts:")
+            run = tracking.find_run(child.info.run_id, tracking_uri=uri)
+            assert run.tags["cftool.checkpoint_step"] == "1500"
+            # The checkpoint went to the server's artifact destination, over HTTP.
+            stored = folder / "mlartifacts" / child.info.experiment_id / child.info.run_id / "artifacts"
+            assert (stored / "checkpoints" / "step-000001500" / "model.zip").is_file()
+        seed1 = tracking.find_run(next(r.info.run_id for r in children if r.data.tags["seed"] == "1"), tracking_uri=uri)
+        assert "env_seed.1" in seed1.tags  # resumed: a second segment
+    finally:
+        for process in (head, server):
+            try:
+                os.killpg(process.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        for process in (head, server):
+            try:
+                process.wait(60)
+            except subprocess.TimeoutExpired:
+                os.killpg(process.pid, signal.SIGKILL)
