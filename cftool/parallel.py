@@ -244,8 +244,8 @@ def _children(parent_run_id: str, seed: int, filter_name: str, uri: str) -> list
 
 def _finished_result(run_id: str, uri: str, total_steps: int):
     """The TrainResult of a child run that trained all its steps (checkpoint at ``total_steps``) but whose
-    worker died before reporting it: its last evaluation from the metrics, FINISHED and its summary
-    metrics if the worker died before the run ended."""
+    worker died before reporting it: its last evaluation from the metrics; if the worker died before the
+    run ended, its learning curve, summary metrics and FINISHED."""
     from cftool import tracking
     from cftool.training import TrainResult
 
@@ -259,7 +259,13 @@ def _finished_result(run_id: str, uri: str, total_steps: int):
                                      ci_high=metrics.get("eval/success_ci_high", float("nan")),
                                      mean_return=metrics.get("eval/mean_return", float("nan")),
                                      mean_steps=metrics.get("eval/mean_steps", float("nan")))  # fmt: skip
-    if info.info.status != "FINISHED":
+    if info.info.status != "FINISHED":  # what execute() does after training
+        from cftool.training.plots import write_learning_curve
+
+        try:
+            write_learning_curve(run)
+        except Exception:  # noqa: BLE001 - a missing plot must not fail a finished training
+            pass
         if last_eval is not None:
             tracking.log_summary(run, last_eval, total_steps)
         run.finish("FINISHED")

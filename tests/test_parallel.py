@@ -305,7 +305,8 @@ def test_ctrl_c_stops_every_seed_with_a_checkpoint_and_prints_the_resume_command
 
 def test_a_seed_whose_worker_died_after_its_last_checkpoint_is_read_back_from_its_run(tmp_path):
     """The worker died between the run's final checkpoint and its report: the retry does not train (the
-    run has all its steps) but reads the result back, ends the run FINISHED with its summary metrics."""
+    run has all its steps) but reads the result back and ends the run as execute() would have: learning
+    curve, summary metrics, FINISHED."""
     from cftool import parallel, tracking
 
     uri = f"sqlite:///{tmp_path}/mlflow.db"
@@ -324,6 +325,7 @@ def test_a_seed_whose_worker_died_after_its_last_checkpoint_is_read_back_from_it
     info = run.get()
     assert info.info.status == "FINISHED"
     assert info.data.metrics[tracking.SUMMARY_SUCCESS] == 50.0 and info.data.metrics[tracking.SUMMARY_EVAL_N] == 4
+    assert (run.local_artifact_dir / "plots" / "learning_curve.png").is_file()
 
 
 @pytest.mark.slow
