@@ -156,14 +156,15 @@ def test_first_update_has_sb3s_gradients(spec):
     "kwargs",
     [
         {},  # SB3's defaults (buffer aside)
-        {"num_envs": 2, "ent_coef": 0.1, "policy_kwargs": {"net_arch": [64, 32], "n_critics": 3}},
+        {"num_envs": 2, "ent_coef": 0.1, "policy_kwargs": {"net_arch": [64, 32], "n_critics": 3},
+         "train_freq": 2, "gradient_steps": 3, "target_update_interval": 2},
     ],
-    ids=["defaults", "2envs-fixed-alpha-3critics"],
+    ids=["defaults", "2envs-fixed-alpha-3critics-3steps-every-2"],
 )
 def test_seeded_run_gives_sb3s_weights_after_20_updates(spec, kwargs):
-    """A seeded run: after 20 updates weights, target, Adam moments and entropy coefficient equal
-    plain SB3's within float tolerance (a tenth of one Adam step for the weights, where rounding
-    differences in near-zero gradients are amplified by Adam), while they moved far more than that."""
+    """A seeded run: after 20 or more updates, weights, target, Adam moments and entropy coefficient
+    equal plain SB3's within float tolerance (a tenth of one Adam step for the weights, where Adam
+    amplifies rounding differences in near-zero gradients), while they moved far more than that."""
     n = 20
     kwargs = dict(kwargs)
     num_envs = kwargs.pop("num_envs", 1)
@@ -175,7 +176,8 @@ def test_seeded_run_gives_sb3s_weights_after_20_updates(spec, kwargs):
         models.append(model)
     plain, fast = models
     assert fast.fast_path == "fast"
-    assert plain._n_updates == fast._n_updates == n
+    n = plain._n_updates
+    assert fast._n_updates == n >= 20
 
     moved = 0.0
     for a, b, s in zip(plain.policy.parameters(), fast.policy.parameters(), start):
