@@ -1,4 +1,4 @@
-"""SAC training step on 8p4z: cftool's :class:`~cftool.agents.sac_fast.FastSAC` against plain SB3.
+"""SAC training step on 8p4z: cftool's :class:`~cftool.agents.sac.fast.FastSAC` against plain SB3.
 
 Both train on cftool's 8p4z environment built as ``cftool train-sac`` builds it
 (:func:`cftool.agents.sac.make_env`: SB3's ``VecMonitor`` over the batched core, one filter):
@@ -209,7 +209,7 @@ def main() -> None:
     import torch
     from stable_baselines3 import SAC
 
-    from cftool.agents.sac_fast import FastSAC
+    from cftool.agents.sac.fast import FastSAC
     from cftool.spec import resolve_spec
 
     spec = resolve_spec("8p4z")

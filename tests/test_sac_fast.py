@@ -1,4 +1,4 @@
-"""FastSAC (:mod:`cftool.agents.sac_fast`): SB3's SAC, its defaults and its updates, only cheaper.
+"""FastSAC (:mod:`cftool.agents.sac.fast`): SB3's SAC, its defaults and its updates, only cheaper.
 
 Every comparison is against plain ``stable_baselines3.SAC`` built the same way in the same process:
 SB3's own signature defaults, the gradients of the first update (same weights, same batch, same
@@ -19,7 +19,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 
 from cftool.agents.sac import SACHyperparams, make_env
-from cftool.agents.sac_fast import FastSAC
+from cftool.agents.sac.fast import FastSAC
 from cftool.spec import resolve_spec
 
 LR = inspect.signature(SAC.__init__).parameters["learning_rate"].default

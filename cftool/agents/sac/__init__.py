@@ -41,9 +41,10 @@ def _is_model_file(path: Path) -> bool:
 
 
 def _load(model_file: Path, config: dict | None = None):
-    from stable_baselines3 import SAC
+    """A SAC checkpoint as FastSAC: plain SB3's actions, about half the ``predict`` cost."""
+    from cftool.agents.sac.fast import FastSAC
 
-    return SAC.load(model_file, device="cpu")
+    return FastSAC.load(model_file, device="cpu")
 
 
 def _variant(config) -> str:

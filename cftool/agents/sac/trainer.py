@@ -1,6 +1,8 @@
 """SAC training: SB3's ``learn()`` with the shared training layer as one SB3 callback.
 
-SAC runs with SB3's own defaults (``MlpPolicy``; :class:`~.config.SACHyperparams` mirrors them) on the
+SAC runs with SB3's own defaults (``MlpPolicy``; :class:`~.config.SACHyperparams` mirrors them) as
+:class:`cftool.agents.sac.fast.FastSAC` (SB3's SAC with a cheaper CPU step: the same updates up to
+float rounding, about 1.6× the steps/s on 8p4z, plain SB3 ``model.zip`` checkpoints) on the
 SB3 ``VecEnv`` over the batched core (:func:`cftool.envs.vector.make_sb3_vec_env`, in SB3's
 ``VecMonitor`` for episode statistics). :class:`SACTrainer` is a :class:`cftool.training.Trainer`:
 its loop is ``model.learn()``, whose callback calls the shared periodic work at the start of every
@@ -221,11 +223,11 @@ class SACTrainer(Trainer):
 
 def _new_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
     def build(session: RunSession) -> SACTrainer:
-        from stable_baselines3 import SAC
+        from cftool.agents.sac.fast import FastSAC
 
         config = session.config
         env = make_env(session.spec, config.num_envs, session.env_seed)
-        model = SAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.sb3_kwargs())
+        model = FastSAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.sb3_kwargs())
         env.seed(session.env_seed)  # SAC(seed=...) re-seeds the env with the model seed; training seeds win
         return SACTrainer(session, model, Checkpointer(session.run), progress)
 
@@ -234,11 +236,11 @@ def _new_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
 
 def _resumed_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
     def build(session: RunSession) -> SACTrainer:
-        from stable_baselines3 import SAC
+        from cftool.agents.sac.fast import FastSAC
 
         store, folder = session.store, session.folder
         env = make_env(session.spec, session.config.num_envs, session.env_seed)
-        model = SAC.load(store.fetch(f"{folder}/{MODEL_FILE}"), env=env, device="cpu")
+        model = FastSAC.load(store.fetch(f"{folder}/{MODEL_FILE}"), env=env, device="cpu")
         env.seed(session.env_seed)
         checkpointer = Checkpointer.restore_buffer(session.run, model, session.state)
         with open(store.fetch(f"{folder}/rng.pkl"), "rb") as fh:
