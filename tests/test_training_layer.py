@@ -432,3 +432,26 @@ def test_resume_errors(store):
     assert "no run with id or name 'no-such-run'" in line
     line = _one_error_line(runner.invoke(app, ["train-sac", "--filter", "6p2z", "--seeds", "0-2", "--seed", "1"]))
     assert "drop --seed" in line
+
+
+def test_milestones_evaluate_on_more_filters_and_at_the_end(store):
+    from cftool import tracking
+    from cftool.agents.dreamer.train import train_dreamer
+
+    cfg = tiny_config("6p2z", total_steps=70, eval_every=20, milestone_every=40, milestone_n=6, eval_n=3)
+    result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
+    run = tracking.find_run(result.run_id, tracking_uri=store)
+    # eval_n at 20 and 60, milestone_n at the multiple of 40 and at the end (70, off the grid)
+    assert run.metric_history("eval/n") == [(20, 3.0), (40, 6.0), (60, 3.0), (70, 6.0)]
+    assert result.last_eval.n == 6
+
+
+def test_train_dreamer_refuses_to_resume_a_sac_run(store):
+    from cftool.agents import sac
+    from cftool.cli import app
+
+    config = sac.config_from_options("6p2z", steps=60, eval_every=60, eval_n=2, net_arch="8", buffer_size=200, threads=1)
+    result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
+    line = _one_error_line(runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--steps", "90", "--tracking-uri", store]),
+                           code=1)  # fmt: skip
+    assert "is not a Dreamer run" in line
