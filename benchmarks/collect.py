@@ -55,8 +55,13 @@ def single_env_loop(spec, episodes: int, root: Path | None, threaded: bool = Tru
     writer = None
     if root is not None:
         obs_space, act_space = make_spaces(spec)
-        writer = DatasetWriter.create(root / "single" / "data", dataset_id="bench/single-v0", observation_space=obs_space,
-                                      action_space=act_space, threaded=threaded)  # fmt: skip
+        writer = DatasetWriter.create(
+            root / "single" / "data",
+            dataset_id="bench/single-v0",
+            observation_space=obs_space,
+            action_space=act_space,
+            threaded=threaded,
+        )
     steps = 0
     start = time.perf_counter()
     for seed in training_seeds(1, episodes):
@@ -97,8 +102,12 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=1000, help="episodes of the batched collection")
     parser.add_argument("--num-envs", type=int, default=256)
     parser.add_argument("--single-episodes", type=int, default=40, help="episodes of the single-env loop (scaled)")
-    parser.add_argument("--repeats", type=int, default=3, help="rounds (the best is reported: least disturbed by other jobs)")
-    parser.add_argument("--root", type=Path, default=None, help="where the temporary datasets go (default: a temp folder)")
+    parser.add_argument(
+        "--repeats", type=int, default=3, help="rounds (the best is reported: least disturbed by other jobs)"
+    )
+    parser.add_argument(
+        "--root", type=Path, default=None, help="where the temporary datasets go (default: a temp folder)"
+    )
     parser.add_argument("--skip-env-only", action="store_true", help="leave out the rows without dataset writing")
     args = parser.parse_args()
 
@@ -108,10 +117,16 @@ def main() -> None:
         f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}; "
         f"{args.filter}, random policy, horizon {spec.episode.horizon}; best of {args.repeats}"
     )
-    names = ["single-env loop + dataset", f"cftool collect, {args.num_envs} envs", "single-env loop + dataset, sync writer"]
+    names = [
+        "single-env loop + dataset",
+        f"cftool collect, {args.num_envs} envs",
+        "single-env loop + dataset, sync writer",
+    ]
     if not args.skip_env_only:
         names += ["single-env loop, env only", f"run_episodes, {args.num_envs} envs, env only"]
-    runs: dict[str, list[tuple[int, int, float, float]]] = {name: [] for name in names}  # (episodes, steps, seconds, CPU seconds)
+    runs: dict[str, list[tuple[int, int, float, float]]] = {
+        name: [] for name in names
+    }  # (episodes, steps, seconds, CPU seconds)
     size_mb = 0.0
     try:
         single_env_loop(spec, 1, None)  # warm-up (imports, compiled kernels)
@@ -129,8 +144,12 @@ def main() -> None:
             shutil.rmtree(root / f"sync{rep}", ignore_errors=True)
 
             start, cpu = time.perf_counter(), time.process_time()
-            result = collect(spec, "random", args.episodes, f"bench/batched{rep}-v0", root=root, num_envs=args.num_envs, seed=0)
-            runs[names[1]].append((result.new_episodes, result.new_steps, time.perf_counter() - start, time.process_time() - cpu))
+            result = collect(
+                spec, "random", args.episodes, f"bench/batched{rep}-v0", root=root, num_envs=args.num_envs, seed=0
+            )
+            runs[names[1]].append(
+                (result.new_episodes, result.new_steps, time.perf_counter() - start, time.process_time() - cpu)
+            )
             folder = root / "bench" / f"batched{rep}-v0"
             size_mb = sum(p.stat().st_size for p in (folder / "data").iterdir()) / 1e6
             shutil.rmtree(folder, ignore_errors=True)
@@ -140,8 +159,17 @@ def main() -> None:
                 steps, seconds = single_env_loop(spec, args.single_episodes, None)
                 runs[names[3]].append((args.single_episodes, steps, seconds, time.process_time() - cpu))
                 start, cpu = time.perf_counter(), time.process_time()
-                summaries = run_episodes(RandomPolicy(spec), spec, training_seeds(2, args.episodes), num_envs=args.num_envs)
-                runs[names[4]].append((args.episodes, sum(s.length for s in summaries), time.perf_counter() - start, time.process_time() - cpu))
+                summaries = run_episodes(
+                    RandomPolicy(spec), spec, training_seeds(2, args.episodes), num_envs=args.num_envs
+                )
+                runs[names[4]].append(
+                    (
+                        args.episodes,
+                        sum(s.length for s in summaries),
+                        time.perf_counter() - start,
+                        time.process_time() - cpu,
+                    )
+                )
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
@@ -149,10 +177,14 @@ def main() -> None:
     rate = {name: b[1] / b[2] for name, b in best.items()}
     median = {name: float(np.median([x[1] / x[2] for x in r])) for name, r in runs.items()}
     per_episode = best[names[1]][1] / best[names[1]][0]
-    print(f"{'':38s} {'episodes':>8s} {'steps':>8s} {'time s':>7s} {'CPU s':>6s} {'steps/s':>9s} {'median':>9s} {'1000 episodes':>14s}")
+    print(
+        f"{'':38s} {'episodes':>8s} {'steps':>8s} {'time s':>7s} {'CPU s':>6s} {'steps/s':>9s} {'median':>9s} {'1000 episodes':>14s}"
+    )
     for name in names:
         episodes, steps, seconds, cpu = best[name]
-        print(f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {cpu:6.1f} {rate[name]:9,.0f} {median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s")
+        print(
+            f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {cpu:6.1f} {rate[name]:9,.0f} {median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s"
+        )
     single = max(rate[names[0]], rate[names[2]])  # the faster baseline
     ratio = rate[names[1]] / single
     # The collection's CPU time (every thread, user + system) spread over every core bounds its time
@@ -160,12 +192,16 @@ def main() -> None:
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
     episodes, steps, _, cpu = best[names[1]]
     ceiling = single and (steps / (cpu / cores)) / single
-    print(f"cftool collect used {cpu:.1f} CPU s: on {cores} cores at least {cpu / cores:.1f} s, so at most {ceiling:.1f}x the single-env loop")
+    print(
+        f"cftool collect used {cpu:.1f} CPU s: on {cores} cores at least {cpu / cores:.1f} s, so at most {ceiling:.1f}x the single-env loop"
+    )
     line = f"batched / faster single-env loop, both storing: {ratio:.1f}x"
     if not args.skip_env_only:
         line += f"; env only: {rate[names[4]] / rate[names[3]]:.1f}x"
     print(f"{line}; dataset {size_mb:.0f} MB for {args.episodes} episodes")
-    print(f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} ratio={ratio:.2f} cpu_bound_ratio={ceiling:.2f}")
+    print(
+        f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} ratio={ratio:.2f} cpu_bound_ratio={ceiling:.2f}"
+    )
 
 
 if __name__ == "__main__":

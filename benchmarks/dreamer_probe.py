@@ -66,8 +66,13 @@ def main() -> None:
     a_oracle, _ = oracle.predict(obs0)
     wm, rssm = agent.wm, agent.wm.rssm
     with torch.no_grad():
-        post, _ = rssm.obs_step(rssm.initial(n), torch.zeros(n, agent.action_dim), wm.encoder(torch.as_tensor(obs0)),
-                                torch.ones(n, dtype=torch.bool), sample=False)  # fmt: skip
+        post, _ = rssm.obs_step(
+            rssm.initial(n),
+            torch.zeros(n, agent.action_dim),
+            wm.encoder(torch.as_tensor(obs0)),
+            torch.ones(n, dtype=torch.bool),
+            sample=False,
+        )
     rng = np.random.default_rng(0)
     candidates = {
         "oracle": a_oracle,
@@ -99,7 +104,9 @@ def main() -> None:
         for _ in range(8):
             state = rssm.img_step(state, torch.zeros(n, agent.action_dim), sample=False)
             drift.append(float(wm.reward(rssm.feat(state)).mean()))
-    print(f"zero actions, imagined: {drift[0]:.2f} after 1 step, {drift[-1]:.2f} after 8 (true {true_arr[2].mean():.2f})")
+    print(
+        f"zero actions, imagined: {drift[0]:.2f} after 1 step, {drift[-1]:.2f} after 8 (true {true_arr[2].mean():.2f})"
+    )
 
     env, obs, info = fresh()
     state, start, done = None, np.ones(n, bool), np.zeros(n, bool)
@@ -142,7 +149,9 @@ def main() -> None:
             predicted = wm.reward(rssm.feat(prior)).numpy()
         live = ~done
         print(f"  {name:34s} {np.clip(true_reward[live], -30, None).mean():12.3f} {predicted[live].mean():10.3f}")
-    print(f"probe rank_corr={rank_corr:.3f} success={done.mean():.3f} reward={reward.mean():.3f} pinned_screws={len(pinned)}")
+    print(
+        f"probe rank_corr={rank_corr:.3f} success={done.mean():.3f} reward={reward.mean():.3f} pinned_screws={len(pinned)}"
+    )
 
 
 if __name__ == "__main__":

@@ -109,7 +109,9 @@ def _eig_free_measure_batch():
             w[14][:] = w0[14]  # conditions
             for b in range(lo, hi):
                 condition[b] = eigensolver._forms_lane((b - lo) % eigensolver.LANES, lam, w)
-                measurement._measure_row(b, w[17], w[16], w[18], keys[b], counters[b], sigma, masks, obs, measured, worst, violation)
+                measurement._measure_row(
+                    b, w[17], w[16], w[18], keys[b], counters[b], sigma, masks, obs, measured, worst, violation
+                )
 
         @njit
         def first_group(B, m_s, m_l, lam):
@@ -124,7 +126,19 @@ def _eig_free_measure_batch():
             if B.shape[0] < eigensolver.LANES:
                 real(B, m_s, m_l, lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
                 return
-            args = (first_group(B, m_s, m_l, lam), lam, keys, counters, sigma, masks, obs, measured, worst, violation, condition)
+            args = (
+                first_group(B, m_s, m_l, lam),
+                lam,
+                keys,
+                counters,
+                sigma,
+                masks,
+                obs,
+                measured,
+                worst,
+                violation,
+                condition,
+            )
             threads.run_split(chunk, B.shape[0], args)
 
         _EIG_FREE = measure_batch
@@ -145,16 +159,30 @@ def main() -> None:
     parser.add_argument("--n", type=int, default=1000, help="episodes for the zero, random and θ* policies")
     parser.add_argument("--n-oracle", type=int, default=200, help="instances for the oracle")
     parser.add_argument("--seconds", type=float, default=3.0, help="timing window per speed measurement")
-    parser.add_argument("--speed-rounds", type=int, default=3, help="alternating single/batched speed rounds (best counts)")
+    parser.add_argument(
+        "--speed-rounds", type=int, default=3, help="alternating single/batched speed rounds (best counts)"
+    )
     parser.add_argument("--speed-only", action="store_true", help="only the steps/s comparison (no policies)")
-    parser.add_argument("--ceiling", action="store_true", help="with --speed-only: also batched with the eigendecomposition free")
+    parser.add_argument(
+        "--ceiling", action="store_true", help="with --speed-only: also batched with the eigendecomposition free"
+    )
     args = parser.parse_args()
     console = Console() if sys.stdout.isatty() else Console(width=160)  # piped: room for every column
     lines = []
     if args.speed_only:
         load = os.getloadavg()[0]
-        table = Table(title=f"env steps/s, random actions (best of {args.speed_rounds} alternating rounds of {args.seconds:g} s; load {load:.1f})")
-        columns = ["filter", "single env", "batched (256)", "speedup", "median single", "median batched", "median speedup"]
+        table = Table(
+            title=f"env steps/s, random actions (best of {args.speed_rounds} alternating rounds of {args.seconds:g} s; load {load:.1f})"
+        )
+        columns = [
+            "filter",
+            "single env",
+            "batched (256)",
+            "speedup",
+            "median single",
+            "median batched",
+            "median speedup",
+        ]
         if args.ceiling:
             columns += ["batched, eig. free", "speedup, eig. free"]
         for col in columns:
@@ -200,7 +228,9 @@ def main() -> None:
                 f"{time.perf_counter() - start:.1f}",
             )
             if policy == "oracle":
-                table.caption = "oracle failures per mask: " + ", ".join(f"{k}: {v}" for k, v in res.failures_per_mask.items())
+                table.caption = "oracle failures per mask: " + ", ".join(
+                    f"{k}: {v}" for k, v in res.failures_per_mask.items()
+                )
         console.print(table)
         sp = speed(spec, args.speed_rounds, args.seconds)
         single, batched = sp["single"], sp["batched"]

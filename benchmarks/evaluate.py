@@ -45,9 +45,26 @@ VARYING = ("wall_seconds", "evaluation_run_id")
 
 def run_command(filter_name: str, n: int, seed: int, num_envs: int, folder: Path) -> tuple[dict, float]:
     """(the ``--json`` object, wall seconds) of one ``cftool evaluate`` subprocess in ``folder``."""
-    command = [sys.executable, "-m", "cftool", "evaluate", "--policy", "random", "--filter", filter_name, "--n", str(n),
-               "--seed", str(seed), "--num-envs", str(num_envs), "--json", "--no-progress",
-               "--tracking-uri", f"sqlite:///{folder / 'mlflow.db'}"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "cftool",
+        "evaluate",
+        "--policy",
+        "random",
+        "--filter",
+        filter_name,
+        "--n",
+        str(n),
+        "--seed",
+        str(seed),
+        "--num-envs",
+        str(num_envs),
+        "--json",
+        "--no-progress",
+        "--tracking-uri",
+        f"sqlite:///{folder / 'mlflow.db'}",
+    ]
     env = {k: v for k, v in os.environ.items() if k != "MLFLOW_TRACKING_URI"}
     start = time.perf_counter()
     done = subprocess.run(command, cwd=folder, capture_output=True, text=True, env=env)
@@ -82,7 +99,9 @@ def main() -> None:
     parser.add_argument("--filter", default="8p4z")
     parser.add_argument("--n", type=int, default=10_000, help="evaluation filters of the command")
     parser.add_argument("--num-envs", type=int, default=256)
-    parser.add_argument("--single-episodes", type=int, default=100, help="episodes of the single-env loop (extrapolated to --n)")
+    parser.add_argument(
+        "--single-episodes", type=int, default=100, help="episodes of the single-env loop (extrapolated to --n)"
+    )
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
 
@@ -112,11 +131,17 @@ def main() -> None:
     ]
     print(f"{'':46s} {'episodes':>8s} {'seconds':>8s} {'episodes/s':>10s} {'env steps/s':>11s} {'vs single':>9s}")
     for name, episodes, seconds, n_steps in rows:
-        print(f"{name:46s} {episodes:8,d} {seconds:8.1f} {episodes / seconds:10,.0f} {n_steps / seconds:11,.0f} {single_total / seconds:8.1f}x")
-    print(f"the two command runs took {first_s:.1f} s and {second_s:.1f} s; load average {os.getloadavg()[0]:.1f} at the end")
+        print(
+            f"{name:46s} {episodes:8,d} {seconds:8.1f} {episodes / seconds:10,.0f} {n_steps / seconds:11,.0f} {single_total / seconds:8.1f}x"
+        )
+    print(
+        f"the two command runs took {first_s:.1f} s and {second_s:.1f} s; load average {os.getloadavg()[0]:.1f} at the end"
+    )
     print(f"target ≤ 60 s for {args.n:,d} filters: {'met' if command_s <= 60 else 'NOT met'} ({command_s:.1f} s)")
-    print(f"same seed, same numbers: {'yes' if same else 'NO'} (success {100 * first['success_rate']:.2f} %, "
-          f"mean return {first['mean_return']:.3f}, {first['successes']} of {first['n']} tuned)")  # fmt: skip
+    print(
+        f"same seed, same numbers: {'yes' if same else 'NO'} (success {100 * first['success_rate']:.2f} %, "
+        f"mean return {first['mean_return']:.3f}, {first['successes']} of {first['n']} tuned)"
+    )
     print(
         f"{args.filter} evaluate_seconds={command_s:.1f} engine_seconds={engine_s:.1f} single_seconds={single_total:.1f} "
         f"ratio={single_total / command_s:.2f} reproducible={'true' if same else 'false'}"

@@ -58,8 +58,20 @@ def main() -> None:
     parser.add_argument("--per-resonator-qu", action="store_true")
     args = parser.parse_args()
 
-    table = Table(title=f"extract (target={args.target}, {'per-resonator' if args.per_resonator_qu else 'common'} Qu), n={args.n}, seed={args.seed}")
-    for col in ("filter", "success", "95 % CI", "mean steps", "failures per mask", "eval s", "eval ms / step", "policy ms / filter: first step", "warm step"):
+    table = Table(
+        title=f"extract (target={args.target}, {'per-resonator' if args.per_resonator_qu else 'common'} Qu), n={args.n}, seed={args.seed}"
+    )
+    for col in (
+        "filter",
+        "success",
+        "95 % CI",
+        "mean steps",
+        "failures per mask",
+        "eval s",
+        "eval ms / step",
+        "policy ms / filter: first step",
+        "warm step",
+    ):
         table.add_column(col)
     lines = []
     for name in args.filters.split(","):
@@ -70,11 +82,20 @@ def main() -> None:
         seconds = time.perf_counter() - start
         steps = int(result.lengths.sum())  # every episode's steps: the policy ran once per filter-step
         ms = 1e3 * seconds / steps
-        cold_ms, warm_ms = policy_step_ms(ExtractionPolicy(spec, target=args.target, per_resonator_qu=args.per_resonator_qu), spec, args.num_envs)
+        cold_ms, warm_ms = policy_step_ms(
+            ExtractionPolicy(spec, target=args.target, per_resonator_qu=args.per_resonator_qu), spec, args.num_envs
+        )
         failures = ", ".join(f"{k}: {v}" for k, v in result.failures_per_mask.items() if v)
         table.add_row(
-            name, f"{result.success_rate:.1%} ({result.successes}/{result.n})", f"[{result.ci_low:.1%}, {result.ci_high:.1%}]",
-            f"{result.mean_steps:.2f}", failures or "-", f"{seconds:.0f}", f"{ms:.1f}", f"{cold_ms:.1f}", f"{warm_ms:.2f}",
+            name,
+            f"{result.success_rate:.1%} ({result.successes}/{result.n})",
+            f"[{result.ci_low:.1%}, {result.ci_high:.1%}]",
+            f"{result.mean_steps:.2f}",
+            failures or "-",
+            f"{seconds:.0f}",
+            f"{ms:.1f}",
+            f"{cold_ms:.1f}",
+            f"{warm_ms:.2f}",
         )
         lines.append(
             f"{name} success={result.success_rate:.4f} ci=[{result.ci_low:.4f},{result.ci_high:.4f}] mean_steps={result.mean_steps:.2f} "

@@ -37,9 +37,29 @@ from cftool.multiseed import parse_seeds
 
 def train(folder: Path, seeds: str, steps: int, parallel: int | None) -> tuple[float, dict[int, tuple[float, float]]]:
     """(wall seconds, seed → (final success rate, final mean return)) of one ``train-sac --seeds`` subprocess."""
-    command = [sys.executable, "-m", "cftool", "train-sac", "--filter", "6p2z", "--seeds", seeds, "--steps", str(steps),
-               "--eval-every", str(max(1, steps // 2)), "--eval-n", "4", "--net-arch", "16",
-               "--buffer-size", str(steps), "--threads", "1", "--no-progress"]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "cftool",
+        "train-sac",
+        "--filter",
+        "6p2z",
+        "--seeds",
+        seeds,
+        "--steps",
+        str(steps),
+        "--eval-every",
+        str(max(1, steps // 2)),
+        "--eval-n",
+        "4",
+        "--net-arch",
+        "16",
+        "--buffer-size",
+        str(steps),
+        "--threads",
+        "1",
+        "--no-progress",
+    ]
     if parallel is not None:
         command += ["--parallel", str(parallel)]
     env = {k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")}
@@ -54,9 +74,11 @@ def train(folder: Path, seeds: str, steps: int, parallel: int | None) -> tuple[f
 
 def final_numbers(folder: Path) -> dict[int, tuple[float, float]]:
     """Each child run's last ``eval/success_rate`` and ``eval/mean_return`` (read from the store)."""
-    code = ("import json; from cftool import tracking; runs = tracking.list_runs('6p2z', 'sqlite:///mlflow.db');"
-            "print(json.dumps({r.data.tags['seed']: [r.data.metrics['eval/success_rate'],"
-            " r.data.metrics['eval/mean_return']] for r in runs if 'mlflow.parentRunId' in r.data.tags}))")  # fmt: skip
+    code = (
+        "import json; from cftool import tracking; runs = tracking.list_runs('6p2z', 'sqlite:///mlflow.db');"
+        "print(json.dumps({r.data.tags['seed']: [r.data.metrics['eval/success_rate'],"
+        " r.data.metrics['eval/mean_return']] for r in runs if 'mlflow.parentRunId' in r.data.tags}))"
+    )
     out = subprocess.run([sys.executable, "-c", code], cwd=folder, capture_output=True, text=True, check=True).stdout
     return {int(seed): tuple(values) for seed, values in json.loads(out).items()}
 
@@ -81,12 +103,16 @@ def main() -> None:
         shutil.rmtree(root, ignore_errors=True)
     same = seq == par and len(seq) == n
     for seed in sorted(seq):
-        print(f"  seed {seed}: success {seq[seed][0]:.3f} / {par.get(seed, (float('nan'),))[0]:.3f}, "
-              f"mean return {seq[seed][1]:.2f} / {par.get(seed, (0, float('nan')))[1]:.2f} (sequential / parallel)")
+        print(
+            f"  seed {seed}: success {seq[seed][0]:.3f} / {par.get(seed, (float('nan'),))[0]:.3f}, "
+            f"mean return {seq[seed][1]:.2f} / {par.get(seed, (0, float('nan')))[1]:.2f} (sequential / parallel)"
+        )
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
-    print(f"parallel_seeds seeds={n} steps={args.steps} sequential_seconds={seq_seconds:.1f}"
-          f" parallel_seconds={par_seconds:.1f} speedup={seq_seconds / par_seconds:.2f}"
-          f" same_results={'true' if same else 'false'}")  # fmt: skip
+    print(
+        f"parallel_seeds seeds={n} steps={args.steps} sequential_seconds={seq_seconds:.1f}"
+        f" parallel_seconds={par_seconds:.1f} speedup={seq_seconds / par_seconds:.2f}"
+        f" same_results={'true' if same else 'false'}"
+    )
 
 
 if __name__ == "__main__":

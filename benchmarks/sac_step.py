@@ -155,8 +155,9 @@ def _profile(model, env, steps: int, fast: bool, chunk: int = 10) -> dict[str, f
                 if step is None:
                     raise SystemExit(f"FastSAC does not run its fast step here: {model.fast_path}")
                 model._update_learning_rate([model.actor.optimizer, model.critic.optimizer, model.ent_coef_optimizer])
-                losses = step.step(model.batch_size, model.gamma, model.tau, float(model.target_entropy), True, None,
-                                   mark=timer)
+                losses = step.step(
+                    model.batch_size, model.gamma, model.tau, float(model.target_entropy), True, None, mark=timer
+                )
                 for value in losses:
                     value.item()
                 timer("losses to the logger")
@@ -220,8 +221,9 @@ def main() -> None:
     )
     hyper = SACHyperparams()
     models = {
-        "cftool": FastSAC("MlpPolicy", _make_env(spec, args.seed), seed=args.seed, device="cpu", verbose=0,
-                          **hyper.sb3_kwargs()),
+        "cftool": FastSAC(
+            "MlpPolicy", _make_env(spec, args.seed), seed=args.seed, device="cpu", verbose=0, **hyper.sb3_kwargs()
+        ),
         "sb3": SAC("MlpPolicy", _make_env(spec, args.seed), seed=args.seed),
     }
     for model in models.values():

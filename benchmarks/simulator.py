@@ -113,7 +113,14 @@ def main() -> None:
     )
     with_numpy = all("numpy_per_s" in r for r in results.values())
     columns = ["filter", "N × points", "fast path"] + (["numpy eig path"] if with_numpy else [])
-    for col in (*columns, "batched direct", "per-frequency loop", "fast / direct", "fast / loop", "max |fast − direct|"):
+    for col in (
+        *columns,
+        "batched direct",
+        "per-frequency loop",
+        "fast / direct",
+        "fast / loop",
+        "max |fast − direct|",
+    ):
         table.add_column(col, justify="left" if col == "filter" else "right")
     for name, r in results.items():
         table.add_row(

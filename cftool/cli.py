@@ -98,6 +98,7 @@ def _main_options(
 ) -> None:
     """Train, evaluate and compare reinforcement-learning agents that tune microwave cavity filters."""
 
+
 FilterOption = typer.Option(None, "--filter", "-f", help="Built-in filter: 6p2z or 8p4z.")
 SpecOption = typer.Option(None, "--spec", help="A filter spec YAML file (instead of --filter).", dir_okay=False)
 
@@ -109,9 +110,11 @@ def fail(message: str, code: int = 2) -> None:
 
 
 DatasetRootOption = typer.Option(
-    None, "--dataset-root", file_okay=False,
+    None,
+    "--dataset-root",
+    file_okay=False,
     help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets).",
-)  # fmt: skip
+)
 #: The option's older name, still taken (not shown in --help).
 DatasetRootAlias = typer.Option(None, "--root", file_okay=False, hidden=True)
 
@@ -119,8 +122,10 @@ DatasetRootAlias = typer.Option(None, "--root", file_okay=False, hidden=True)
 def _dataset_root(root: Optional[Path], alias: Optional[Path]) -> Optional[Path]:
     """``--dataset-root``, or its old name ``--root``; both with different folders is an error."""
     if root is not None and alias is not None and root != alias:
-        fail(f"--dataset-root {root} and --root {alias} name two folders: give --dataset-root alone "
-             "(--root is its old name)")  # fmt: skip
+        fail(
+            f"--dataset-root {root} and --root {alias} name two folders: give --dataset-root alone "
+            "(--root is its old name)"
+        )
     return root if root is not None else alias
 
 
@@ -148,12 +153,21 @@ def load_filter_spec(filter_name: Optional[str], spec_file: Optional[Path]):
 def simulate(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    detuned: bool = typer.Option(False, "--detuned", help="Simulate an i.i.d. detuned instance, as the environment draws it."),
-    seed: Optional[int] = typer.Option(
-        None, "--seed", min=0, help="Seed of the detuned instance (same seed, same instance as env.reset(seed=...)); default 0. Needs --detuned."
+    detuned: bool = typer.Option(
+        False, "--detuned", help="Simulate an i.i.d. detuned instance, as the environment draws it."
     ),
-    plot: Optional[Path] = typer.Option(None, "--plot", help="Write a network-analyser style plot (PNG).", dir_okay=False),
-    touchstone: Optional[Path] = typer.Option(None, "--touchstone", help="Write the response as a Touchstone .s2p file.", dir_okay=False),
+    seed: Optional[int] = typer.Option(
+        None,
+        "--seed",
+        min=0,
+        help="Seed of the detuned instance (same seed, same instance as env.reset(seed=...)); default 0. Needs --detuned.",
+    ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="Write a network-analyser style plot (PNG).", dir_okay=False
+    ),
+    touchstone: Optional[Path] = typer.Option(
+        None, "--touchstone", help="Write the response as a Touchstone .s2p file.", dir_okay=False
+    ),
     json_output: bool = typer.Option(False, "--json", help="Print the results as JSON instead of a table."),
 ) -> None:
     """Simulate a filter's response and check it against its masks."""
@@ -231,27 +245,41 @@ def collect(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
     policy: Optional[str] = typer.Option(
-        None, "--policy", "-p",
+        None,
+        "--policy",
+        "-p",
         help="random, zero, oracle, tuned-angles, extract (coupling-matrix extraction tuner), or a trained agent"
         " (checkpoint path, or MLflow run id or name). With --resume: the stored one.",
-    ),  # fmt: skip
-    episodes: int = typer.Option(..., "--episodes", "-n", min=1, help="Episodes the dataset should hold (with --resume: in total)."),
-    dataset_id: str = typer.Option(..., "--dataset-id", help="Minari dataset id namespace/name-vN (namespace optional), e.g. cftool/6p2z-random-v0."),
+    ),
+    episodes: int = typer.Option(
+        ..., "--episodes", "-n", min=1, help="Episodes the dataset should hold (with --resume: in total)."
+    ),
+    dataset_id: str = typer.Option(
+        ...,
+        "--dataset-id",
+        help="Minari dataset id namespace/name-vN (namespace optional), e.g. cftool/6p2z-random-v0.",
+    ),
     root: Optional[Path] = DatasetRootOption,
     root_alias: Optional[Path] = DatasetRootAlias,
     num_envs: int = typer.Option(256, "--num-envs", min=1, help="Filters simulated together in one batch."),
     seed: Optional[int] = typer.Option(
-        None, "--seed", min=0, max=213,
+        None,
+        "--seed",
+        min=0,
+        max=213,
         help="Seed of the episode filters, 0–213 (default 0): episode j plays training filter j of this seed, as"
         " training run --seed does. Each seed owns 10 million training filters below the evaluation filters,"
         " which is where 213 comes from.",
-    ),  # fmt: skip
-    resume: bool = typer.Option(False, "--resume", help="Continue an interrupted (or smaller) dataset up to --episodes."),
+    ),
+    resume: bool = typer.Option(
+        False, "--resume", help="Continue an interrupted (or smaller) dataset up to --episodes."
+    ),
     tracking_uri: Optional[str] = typer.Option(
-        None, "--tracking-uri",
+        None,
+        "--tracking-uri",
         help="MLflow store of a --policy run (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working"
         " directory).",
-    ),  # fmt: skip
+    ),
 ) -> None:
     """Collect trajectories into an HDF5 (Minari layout) dataset."""
     from cftool.data import DatasetError, DatasetIdError, data_dir, parse_dataset_id
@@ -273,9 +301,18 @@ def collect(
     with _CollectProgress() as bar:
         try:
             result = run_collect(
-                spec, policy, episodes, dataset_id, root=root, num_envs=num_envs, seed=seed, resume=resume,
-                spec_file=spec_file, progress=bar.update, tracking_uri=tracking_uri,
-            )  # fmt: skip
+                spec,
+                policy,
+                episodes,
+                dataset_id,
+                root=root,
+                num_envs=num_envs,
+                seed=seed,
+                resume=resume,
+                spec_file=spec_file,
+                progress=bar.update,
+                tracking_uri=tracking_uri,
+            )
         except CollectError as exc:
             bar.stop()
             fail(str(exc), code=2 if exc.usage else 1)
@@ -299,7 +336,9 @@ def collect(
             f"Wrote {_plural(result.new_episodes, 'episode')} ({result.new_steps} steps, success {rate:.1%}) in {result.elapsed_s:.1f} s "
             f"({result.steps_per_s:,.0f} steps/s)."
         )
-    typer.echo(f"Dataset {result.dataset_id}: {_plural(result.total_episodes, 'episode')}, {result.total_steps} steps in {result.path}")
+    typer.echo(
+        f"Dataset {result.dataset_id}: {_plural(result.total_episodes, 'episode')}, {result.total_steps} steps in {result.path}"
+    )
 
 
 def _names_a_run(policy: str) -> bool:
@@ -337,7 +376,14 @@ class _CollectProgress:
     def update(self, state) -> None:
         if self._progress is None:
             from rich.console import Console
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
 
             self._progress = Progress(
                 TextColumn("collect"),
@@ -363,14 +409,21 @@ class _CollectProgress:
         self.stop()
 
 
-def _check_seeds_options(seeds: Optional[str], seed: Optional[int], resume: Optional[str], parallel: Optional[str] = None,
-                         ray_address: Optional[str] = None) -> None:  # fmt: skip
+def _check_seeds_options(
+    seeds: Optional[str],
+    seed: Optional[int],
+    resume: Optional[str],
+    parallel: Optional[str] = None,
+    ray_address: Optional[str] = None,
+) -> None:
     """``--seeds`` starts new runs: not with ``--seed`` (one run) or ``--resume`` (an existing run);
     ``--parallel`` and ``--ray-address`` spread the seeds of ``--seeds``, so they need it."""
     if seeds is None:
         for option, value in (("--parallel", parallel), ("--ray-address", ray_address)):
             if value is not None:
-                fail(f"{option} runs the seeds of --seeds side by side: give --seeds too (e.g. --seeds 0-9 {option} {value})")
+                fail(
+                    f"{option} runs the seeds of --seeds side by side: give --seeds too (e.g. --seeds 0-9 {option} {value})"
+                )
         return
     if seed is not None:
         fail("--seeds trains every seed it lists: drop --seed (or give --seeds alone, e.g. --seeds 0-9)")
@@ -378,8 +431,17 @@ def _check_seeds_options(seeds: Optional[str], seed: Optional[int], resume: Opti
         fail("--seeds starts new runs: resume an interrupted seed with --resume RUN alone")
 
 
-def _train_seeds(command: str, kind, config, seeds_text: str, tracking_uri: Optional[str], train, spec_path=None,
-                 parallel: Optional[str] = None, ray_address: Optional[str] = None) -> None:  # fmt: skip
+def _train_seeds(
+    command: str,
+    kind,
+    config,
+    seeds_text: str,
+    tracking_uri: Optional[str],
+    train,
+    spec_path=None,
+    parallel: Optional[str] = None,
+    ray_address: Optional[str] = None,
+) -> None:
     """Train ``config`` for every seed of ``--seeds`` under one parent run (:mod:`cftool.multiseed`;
     side by side on Ray with ``--parallel`` > 1 or ``--ray-address``: :mod:`cftool.parallel`),
     print the seeds' final success as a table, and exit 130/143 when a seed was interrupted (1 when
@@ -409,27 +471,44 @@ def _train_seeds(command: str, kind, config, seeds_text: str, tracking_uri: Opti
         except par.ClusterError as exc:
             fail(str(exc), code=1)
     else:
-        multi = train_seeds(kind.name, kind.variant_of(config), config.filter, seed_list, lambda s, tags: train(configs[s], tags),
-                            tracking_uri, params=params)  # fmt: skip
+        multi = train_seeds(
+            kind.name,
+            kind.variant_of(config),
+            config.filter,
+            seed_list,
+            lambda s, tags: train(configs[s], tags),
+            tracking_uri,
+            params=params,
+        )
     _print_seeds_table(multi)
     uri = f" --tracking-uri {tracking_uri}" if tracking_uri else ""
     if on_ray and (multi.interrupted or multi.failed):
         for seed, message in sorted(multi.failed.items()):
             typer.echo(f"Seed {seed} failed: {message}", err=True)
         for seed, run_id in multi.resumable.items():
-            typer.echo(f"Interrupted seed {seed}: checkpoint saved; continue it with: cftool {command} --resume {run_id}{uri}", err=True)
+            typer.echo(
+                f"Interrupted seed {seed}: checkpoint saved; continue it with: cftool {command} --resume {run_id}{uri}",
+                err=True,
+            )
         if multi.remaining:
-            typer.echo(f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} "
-                       "and the same options.", err=True)  # fmt: skip
+            typer.echo(
+                f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} "
+                "and the same options.",
+                err=True,
+            )
         raise typer.Exit(1 if multi.failed and not multi.interrupted else 128 + (multi.signal or 2))
     if multi.interrupted:
         lines = []
         if multi.interrupted_run_id is not None:
-            lines.append(f"Interrupted seed {multi.interrupted_seed}: checkpoint saved; continue it with: cftool {command} --resume {multi.interrupted_run_id}{uri}")
+            lines.append(
+                f"Interrupted seed {multi.interrupted_seed}: checkpoint saved; continue it with: cftool {command} --resume {multi.interrupted_run_id}{uri}"
+            )
         else:
             lines.append("Interrupted before the seed in progress saved a checkpoint.")
         if multi.remaining:
-            lines.append(f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} and the same options.")
+            lines.append(
+                f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} and the same options."
+            )
         for line in lines:
             typer.echo(line, err=True)
         raise typer.Exit(128 + (multi.signal or 2))
@@ -447,8 +526,15 @@ def _print_seeds_table(multi) -> None:
 
     rows = multi.summary()
     table = Table(title=f"{multi.parent_name} (parent run {multi.parent_run_id})", title_justify="left")
-    for name, justify in (("seed", "right"), ("run", "left"), ("steps", "right"), ("final success", "right"), ("95 % interval", "right"),
-                          ("n", "right"), ("time", "right")):  # fmt: skip
+    for name, justify in (
+        ("seed", "right"),
+        ("run", "left"),
+        ("steps", "right"),
+        ("final success", "right"),
+        ("95 % interval", "right"),
+        ("n", "right"),
+        ("time", "right"),
+    ):
         table.add_column(name, justify=justify, no_wrap=True)
     rates = []
     for row in rows:
@@ -458,12 +544,18 @@ def _print_seeds_table(multi) -> None:
             success, interval, n = "–", "–", "–"
         else:
             rates.append(rate)
-            success, interval, n = f"{100 * rate:.1f} %", f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]", str(row["eval_n"])
+            success, interval, n = (
+                f"{100 * rate:.1f} %",
+                f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]",
+                str(row["eval_n"]),
+            )
         table.add_row(str(row["seed"]), row["run_name"], steps, success, interval, n, _clock(row["wall_seconds"]))
     console = Console()
     console.print(table)
     if rates:
-        console.print(f"Mean final success over {len(rates)} seed(s): {100 * sum(rates) / len(rates):.1f} %", highlight=False)
+        console.print(
+            f"Mean final success over {len(rates)} seed(s): {100 * sum(rates) / len(rates):.1f} %", highlight=False
+        )
     ids = ", ".join(f"seed {row['seed']}: {row['run_id']}" for row in rows)
     console.print(f"Run ids: {ids}", highlight=False, soft_wrap=True)
 
@@ -479,16 +571,40 @@ def _report_training(command: str, result, tracking_uri: Optional[str]) -> None:
         )
         raise typer.Exit(128 + (result.signal or 2))  # 130 after Ctrl-C, 143 after SIGTERM
     ev = result.last_eval
-    score = "" if ev is None else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
+    score = (
+        ""
+        if ev is None
+        else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
+    )
     took = _clock(result.wall_seconds)
     if result.run_wall_seconds > result.wall_seconds + 1:  # a resumed run
         took += f" (the run: {_clock(result.run_wall_seconds)})"
     updates = "" if result.updates is None else f", {result.updates:,d} updates"
-    typer.echo(f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps{updates} in {took}{score}")
+    typer.echo(
+        f"Finished run {result.run_name} (id {result.run_id}): {result.steps:,d} steps{updates} in {took}{score}"
+    )
 
 
-def _train_command(command: str, kind_name: str, default_config, *, filter_name, spec_file, steps, eval_every, seed, seeds,
-                   resume, tracking_uri, threads, settings, progress, options: dict, parallel=None, ray_address=None) -> None:  # fmt: skip
+def _train_command(
+    command: str,
+    kind_name: str,
+    default_config,
+    *,
+    filter_name,
+    spec_file,
+    steps,
+    eval_every,
+    seed,
+    seeds,
+    resume,
+    tracking_uri,
+    threads,
+    settings,
+    progress,
+    options: dict,
+    parallel=None,
+    ray_address=None,
+) -> None:
     """What ``train-sac`` and ``train-dreamer`` share: a new run (``--seed`` or ``--seeds``) or
     ``--resume``, the same option rules, errors and end-of-run summary.
 
@@ -507,8 +623,16 @@ def _train_command(command: str, kind_name: str, default_config, *, filter_name,
         if resume is not None:
             if spec_file is not None:
                 fail("--resume trains on the spec snapshot stored with the run: drop --spec")
-            result = module.resume(resume, total_steps=steps, filter_name=filter_name, tracking_uri=tracking_uri, progress=progress,
-                                   options=given, settings=settings or [], threads=threads)  # fmt: skip
+            result = module.resume(
+                resume,
+                total_steps=steps,
+                filter_name=filter_name,
+                tracking_uri=tracking_uri,
+                progress=progress,
+                options=given,
+                settings=settings or [],
+                threads=threads,
+            )
         else:
             spec = load_filter_spec(filter_name, spec_file)
             from cftool.config import apply_overrides
@@ -526,13 +650,26 @@ def _train_command(command: str, kind_name: str, default_config, *, filter_name,
                 setattr(node, leaf, value)
             changed = apply_overrides(config, settings or [])
             if config.variant_suffix is None and any(key not in RUN_ONLY_FIELDS for key in changed):
-                typer.echo(f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
-                           f"'cftool compare' will pool this run with the '{kind.variant_of(config)}' runs.", err=True)  # fmt: skip
+                typer.echo(
+                    f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
+                    f"'cftool compare' will pool this run with the '{kind.variant_of(config)}' runs.",
+                    err=True,
+                )
             config.validate()
             if seeds is not None:
-                _train_seeds(command, kind, config, seeds, tracking_uri,
-                             lambda c, tags: module.train(c, spec_path, tracking_uri=tracking_uri, progress=progress, extra_tags=tags),
-                             spec_path=spec_path, parallel=parallel, ray_address=ray_address)  # fmt: skip
+                _train_seeds(
+                    command,
+                    kind,
+                    config,
+                    seeds,
+                    tracking_uri,
+                    lambda c, tags: module.train(
+                        c, spec_path, tracking_uri=tracking_uri, progress=progress, extra_tags=tags
+                    ),
+                    spec_path=spec_path,
+                    parallel=parallel,
+                    ray_address=ray_address,
+                )
                 return
             result = module.train(config, spec_path, tracking_uri=tracking_uri, progress=progress)
     except (RunNotFound, ValueError) as exc:
@@ -554,38 +691,64 @@ def _eval_every_help(defaults: dict[str, int]) -> str:
     return f"Evaluate and checkpoint every E env steps (default: {per_filter})."
 
 
-SEED_HELP = ("Training seed, 0–213 (default 0): networks, exploration and the training filters. Each seed owns"
-             " 10 million training filters below the evaluation filters, which is where 213 comes from.")  # fmt: skip
+SEED_HELP = (
+    "Training seed, 0–213 (default 0): networks, exploration and the training filters. Each seed owns"
+    " 10 million training filters below the evaluation filters, which is where 213 comes from."
+)
 SeedsOption = typer.Option(
-    None, "--seeds", metavar="SEEDS", help="Train several seeds, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume)."
+    None,
+    "--seeds",
+    metavar="SEEDS",
+    help="Train several seeds, each its own run under one parent run: 0-9, 0,3,5 or 4 (not with --seed or --resume).",
 )
 ParallelOption = typer.Option(
-    None, "--parallel", metavar="N",
+    None,
+    "--parallel",
+    metavar="N",
     help="Train N seeds of --seeds at once, as Ray tasks (auto: the cores, or the cluster's CPUs, over --threads; default 1: one"
     " after another, without Ray). A local SQLite store is served by an mlflow server for the time.",
-)  # fmt: skip
+)
 RayAddressOption = typer.Option(
-    None, "--ray-address", metavar="ADDR",
+    None,
+    "--ray-address",
+    metavar="ADDR",
     help="Run the seeds of --seeds on this Ray cluster (default: $RAY_ADDRESS when --parallel is given, else a local Ray);"
     " needs --tracking-uri http://HOST:PORT of an mlflow server every node reaches.",
-)  # fmt: skip
-NumEnvsOption = typer.Option(None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1).")
+)
+NumEnvsOption = typer.Option(
+    None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."
+)
 TrackingUriOption = typer.Option(
-    None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+    None,
+    "--tracking-uri",
+    help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory).",
 )
 ResumeOption = typer.Option(
-    None, "--resume", metavar="RUN",
+    None,
+    "--resume",
+    metavar="RUN",
     help="Continue run RUN (id or name) from its newest checkpoint up to --steps, with its own settings (options given must equal them; --threads may change).",
-)  # fmt: skip
-ThreadsOption = typer.Option(None, "--threads", "--torch-threads", min=1, help="Torch threads (default: the cores other processes leave free).")
+)
+ThreadsOption = typer.Option(
+    None, "--threads", "--torch-threads", min=1, help="Torch threads (default: the cores other processes leave free)."
+)
 SetOption = typer.Option(
-    None, "--set", metavar="KEY=VALUE",
+    None,
+    "--set",
+    metavar="KEY=VALUE",
     help="Set any config field, repeatable: the run's params in MLflow (e.g. --set eval_seed=1); add --set variant_suffix=NAME"
     " to keep an ablation apart in 'cftool compare'.",
-)  # fmt: skip
-ProgressOption = typer.Option(True, "--progress/--no-progress", help="Show the progress bar (else a line per log interval; evaluations are printed either way).")
+)
+ProgressOption = typer.Option(
+    True,
+    "--progress/--no-progress",
+    help="Show the progress bar (else a line per log interval; evaluations are printed either way).",
+)
 MilestoneEveryOption = typer.Option(
-    None, "--milestone-every", min=1, help="Evaluate on --milestone-n filters at these multiples and at the end (Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off)."
+    None,
+    "--milestone-every",
+    min=1,
+    help="Evaluate on --milestone-n filters at these multiples and at the end (Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off).",
 )
 MilestoneNOption = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000).")
 
@@ -596,26 +759,46 @@ def train_dreamer(
     spec_file: Optional[Path] = SpecOption,
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help=_steps_help({"6p2z": 32_000, "8p4z": 100_000})),
     decoder_std: Optional[str] = typer.Option(
-        None, "--decoder-std", help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) or a fixed value (1.0: original Dreamer; 0.01)."
+        None,
+        "--decoder-std",
+        help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) or a fixed value (1.0: original Dreamer; 0.01).",
     ),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP),
     seeds: Optional[str] = SeedsOption,
     parallel: Optional[str] = ParallelOption,
     ray_address: Optional[str] = RayAddressOption,
     num_envs: Optional[int] = NumEnvsOption,
-    prefill: Optional[int] = typer.Option(None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."),
-    train_every: Optional[int] = typer.Option(None, "--train-every", min=1, help="Env steps per update, when no --train-ratio is given (default 5)."),
-    train_ratio: Optional[float] = typer.Option(
-        None, "--train-ratio", min=0.001, help="Replayed env steps per env step (DreamerV3's train ratio): updates of batch-size × batch-length steps; overrides --train-every."
+    prefill: Optional[int] = typer.Option(
+        None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."
     ),
-    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 4_000, "8p4z": 10_000})),
-    eval_n: Optional[int] = typer.Option(None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 250)."),
+    train_every: Optional[int] = typer.Option(
+        None, "--train-every", min=1, help="Env steps per update, when no --train-ratio is given (default 5)."
+    ),
+    train_ratio: Optional[float] = typer.Option(
+        None,
+        "--train-ratio",
+        min=0.001,
+        help="Replayed env steps per env step (DreamerV3's train ratio): updates of batch-size × batch-length steps; overrides --train-every.",
+    ),
+    eval_every: Optional[int] = typer.Option(
+        None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 4_000, "8p4z": 10_000})
+    ),
+    eval_n: Optional[int] = typer.Option(
+        None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 250)."
+    ),
     milestone_every: Optional[int] = MilestoneEveryOption,
     milestone_n: Optional[int] = MilestoneNOption,
     tracking_uri: Optional[str] = TrackingUriOption,
     resume: Optional[str] = ResumeOption,
-    dataset: Optional[str] = typer.Option(None, "--dataset", metavar="ID", help="Warm-start the replay from an HDF5 dataset written by 'cftool collect'."),
-    dataset_root: Optional[Path] = typer.Option(None, "--dataset-root", file_okay=False, help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets)."),
+    dataset: Optional[str] = typer.Option(
+        None, "--dataset", metavar="ID", help="Warm-start the replay from an HDF5 dataset written by 'cftool collect'."
+    ),
+    dataset_root: Optional[Path] = typer.Option(
+        None,
+        "--dataset-root",
+        file_okay=False,
+        help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets).",
+    ),
     threads: Optional[int] = ThreadsOption,
     settings: Optional[list[str]] = SetOption,
     progress: bool = ProgressOption,
@@ -627,14 +810,37 @@ def train_dreamer(
         std = None if decoder_std is None else dcfg.parse_decoder_std(decoder_std)
     except ValueError as exc:
         fail(str(exc))
-    options = {"--decoder-std": ("model.decoder_std", std), "--num-envs": ("num_envs", num_envs), "--prefill": ("prefill", prefill),
-               "--train-every": ("train_every", train_every), "--train-ratio": ("train_ratio", train_ratio),
-               "--eval-n": ("eval_n", eval_n), "--milestone-every": ("milestone_every", milestone_every),
-               "--milestone-n": ("milestone_n", milestone_n), "--dataset": ("dataset", dataset),
-               "--dataset-root": ("dataset_root", None if dataset_root is None else str(dataset_root))}  # fmt: skip
-    _train_command("train-dreamer", "dreamer", dcfg.default_config, filter_name=filter_name, spec_file=spec_file, steps=steps,
-                   eval_every=eval_every, seed=seed, seeds=seeds, resume=resume, tracking_uri=tracking_uri, threads=threads,
-                   settings=settings, progress=progress, options=options, parallel=parallel, ray_address=ray_address)  # fmt: skip
+    options = {
+        "--decoder-std": ("model.decoder_std", std),
+        "--num-envs": ("num_envs", num_envs),
+        "--prefill": ("prefill", prefill),
+        "--train-every": ("train_every", train_every),
+        "--train-ratio": ("train_ratio", train_ratio),
+        "--eval-n": ("eval_n", eval_n),
+        "--milestone-every": ("milestone_every", milestone_every),
+        "--milestone-n": ("milestone_n", milestone_n),
+        "--dataset": ("dataset", dataset),
+        "--dataset-root": ("dataset_root", None if dataset_root is None else str(dataset_root)),
+    }
+    _train_command(
+        "train-dreamer",
+        "dreamer",
+        dcfg.default_config,
+        filter_name=filter_name,
+        spec_file=spec_file,
+        steps=steps,
+        eval_every=eval_every,
+        seed=seed,
+        seeds=seeds,
+        resume=resume,
+        tracking_uri=tracking_uri,
+        threads=threads,
+        settings=settings,
+        progress=progress,
+        options=options,
+        parallel=parallel,
+        ray_address=ray_address,
+    )
 
 
 @app.command("train-sac")
@@ -647,21 +853,33 @@ def train_sac(
     parallel: Optional[str] = ParallelOption,
     ray_address: Optional[str] = RayAddressOption,
     num_envs: Optional[int] = NumEnvsOption,
-    eval_every: Optional[int] = typer.Option(None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 5_000, "8p4z": 25_000})),
-    eval_n: Optional[int] = typer.Option(None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 500)."),
+    eval_every: Optional[int] = typer.Option(
+        None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 5_000, "8p4z": 25_000})
+    ),
+    eval_n: Optional[int] = typer.Option(
+        None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 500)."
+    ),
     milestone_every: Optional[int] = MilestoneEveryOption,
     milestone_n: Optional[int] = MilestoneNOption,
     tracking_uri: Optional[str] = TrackingUriOption,
     resume: Optional[str] = ResumeOption,
-    net_arch: Optional[str] = typer.Option(None, "--net-arch", help="Hidden layers of actor and critics, e.g. 64,64 (default: SB3's 256,256)."),
-    learning_starts: Optional[int] = typer.Option(None, "--learning-starts", min=0, help="Random steps before learning starts (default: SB3's 100)."),
-    buffer_size: Optional[int] = typer.Option(None, "--buffer-size", min=1, help="Replay buffer size (default: SB3's 1000000)."),
+    net_arch: Optional[str] = typer.Option(
+        None, "--net-arch", help="Hidden layers of actor and critics, e.g. 64,64 (default: SB3's 256,256)."
+    ),
+    learning_starts: Optional[int] = typer.Option(
+        None, "--learning-starts", min=0, help="Random steps before learning starts (default: SB3's 100)."
+    ),
+    buffer_size: Optional[int] = typer.Option(
+        None, "--buffer-size", min=1, help="Replay buffer size (default: SB3's 1000000)."
+    ),
     threads: Optional[int] = ThreadsOption,
     settings: Optional[list[str]] = typer.Option(
-        None, "--set", metavar="KEY=VALUE",
+        None,
+        "--set",
+        metavar="KEY=VALUE",
         help="Set any config field, repeatable, SB3's hyperparameters included: --set sac.learning_rate=1e-3 --set sac.batch_size=512"
         " (the run's params in MLflow); add --set variant_suffix=NAME to keep an ablation apart in 'cftool compare'.",
-    ),  # fmt: skip
+    ),
     progress: bool = ProgressOption,
 ) -> None:
     """Train the stable-baselines3 SAC baseline (SB3's defaults), tracked in MLflow."""
@@ -671,43 +889,91 @@ def train_sac(
         arch = sac.parse_net_arch(net_arch)
     except ValueError as exc:
         fail(str(exc))
-    options = {"--num-envs": ("num_envs", num_envs), "--eval-n": ("eval_n", eval_n), "--milestone-every": ("milestone_every", milestone_every),
-               "--milestone-n": ("milestone_n", milestone_n), "--net-arch": ("sac.net_arch", arch),
-               "--learning-starts": ("sac.learning_starts", learning_starts), "--buffer-size": ("sac.buffer_size", buffer_size)}  # fmt: skip
-    _train_command("train-sac", "sac", sac.default_config, filter_name=filter_name, spec_file=spec_file, steps=steps,
-                   eval_every=eval_every, seed=seed, seeds=seeds, resume=resume, tracking_uri=tracking_uri, threads=threads,
-                   settings=settings, progress=progress, options=options, parallel=parallel, ray_address=ray_address)  # fmt: skip
+    options = {
+        "--num-envs": ("num_envs", num_envs),
+        "--eval-n": ("eval_n", eval_n),
+        "--milestone-every": ("milestone_every", milestone_every),
+        "--milestone-n": ("milestone_n", milestone_n),
+        "--net-arch": ("sac.net_arch", arch),
+        "--learning-starts": ("sac.learning_starts", learning_starts),
+        "--buffer-size": ("sac.buffer_size", buffer_size),
+    }
+    _train_command(
+        "train-sac",
+        "sac",
+        sac.default_config,
+        filter_name=filter_name,
+        spec_file=spec_file,
+        steps=steps,
+        eval_every=eval_every,
+        seed=seed,
+        seeds=seeds,
+        resume=resume,
+        tracking_uri=tracking_uri,
+        threads=threads,
+        settings=settings,
+        progress=progress,
+        options=options,
+        parallel=parallel,
+        ray_address=ray_address,
+    )
 
 
 @app.command()
 def evaluate(
-    run: Optional[str] = typer.Option(None, "--run", metavar="RUN", help="A training run (id or name): its newest checkpoint, or the one at --step."),
+    run: Optional[str] = typer.Option(
+        None, "--run", metavar="RUN", help="A training run (id or name): its newest checkpoint, or the one at --step."
+    ),
     checkpoint: Optional[Path] = typer.Option(
-        None, "--checkpoint", help="A checkpoint file or folder: SAC (model.zip) or Dreamer (agent.pt), detected from its content."
+        None,
+        "--checkpoint",
+        help="A checkpoint file or folder: SAC (model.zip) or Dreamer (agent.pt), detected from its content.",
     ),
     policy: Optional[str] = typer.Option(
-        None, "--policy", "-p", help="A baseline policy by name, as cftool.agents.base.make_policy knows them (an unknown name lists them); needs --filter or --spec."
+        None,
+        "--policy",
+        "-p",
+        help="A baseline policy by name, as cftool.agents.base.make_policy knows them (an unknown name lists them); needs --filter or --spec.",
     ),
     filter_name: Optional[str] = typer.Option(
-        None, "--filter", "-f", help="Built-in filter (6p2z, 8p4z) to evaluate on; with --run or no source, only narrows the run search."
+        None,
+        "--filter",
+        "-f",
+        help="Built-in filter (6p2z, 8p4z) to evaluate on; with --run or no source, only narrows the run search.",
     ),
     spec_file: Optional[Path] = SpecOption,
     n: int = typer.Option(10_000, "--n", "-n", help="Evaluation filters (one episode each)."),
-    seed: int = typer.Option(0, "--seed", help="Evaluation seed: the same seed gives the same filters (never training ones) and the same numbers."),
+    seed: int = typer.Option(
+        0,
+        "--seed",
+        help="Evaluation seed: the same seed gives the same filters (never training ones) and the same numbers.",
+    ),
     num_envs: int = typer.Option(256, "--num-envs", help="Filters simulated together in one batch."),
-    step: Optional[int] = typer.Option(None, "--step", help="With --run: the checkpoint at this environment step (default: the newest)."),
+    step: Optional[int] = typer.Option(
+        None, "--step", help="With --run: the checkpoint at this environment step (default: the newest)."
+    ),
     tracking_uri: Optional[str] = typer.Option(
-        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+        None,
+        "--tracking-uri",
+        help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory).",
     ),
     save_dataset: Optional[str] = typer.Option(
-        None, "--save-dataset", metavar="ID", help="Keep the trajectories as a Minari-layout HDF5 dataset namespace/name-vN."
+        None,
+        "--save-dataset",
+        metavar="ID",
+        help="Keep the trajectories as a Minari-layout HDF5 dataset namespace/name-vN.",
     ),
     root: Optional[Path] = DatasetRootOption,
     root_alias: Optional[Path] = DatasetRootAlias,
     figure: Optional[Path] = typer.Option(
-        None, "--figure", dir_okay=False, help="Draw the first evaluation episodes step by step (the paper's Figure 3) into FILE.png."
+        None,
+        "--figure",
+        dir_okay=False,
+        help="Draw the first evaluation episodes step by step (the paper's Figure 3) into FILE.png.",
     ),
-    json_output: bool = typer.Option(False, "--json", help="Print the results as one JSON object (and nothing else) on stdout."),
+    json_output: bool = typer.Option(
+        False, "--json", help="Print the results as one JSON object (and nothing else) on stdout."
+    ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar on stderr."),
 ) -> None:
     """Evaluate an agent on n i.i.d. detuned filters and log an evaluation run."""
@@ -721,8 +987,9 @@ def evaluate(
     try:
         ev.check_options(n, seed, num_envs, figure, save_dataset)
         check_tracking_store(tracking_uri)
-        target = ev.resolve_target(run, checkpoint, policy, filter_name, spec_file, step, seed, tracking_uri,
-                                   notes=notes)  # fmt: skip
+        target = ev.resolve_target(
+            run, checkpoint, policy, filter_name, spec_file, step, seed, tracking_uri, notes=notes
+        )
     except ev.EvaluateError as exc:
         fail(str(exc), code=2 if exc.usage else 1)
     except KeyboardInterrupt:
@@ -735,8 +1002,17 @@ def evaluate(
     bar = ev.EvaluationProgress(n, description=f"evaluate {target.label}") if progress else None
     try:
         with bar if bar is not None else contextlib.nullcontext():
-            outcome = ev.evaluate(target, n=n, seed=seed, num_envs=num_envs, tracking_uri=tracking_uri, dataset_id=save_dataset,
-                                  root=root, figure=figure, progress=bar.update if bar is not None else None)  # fmt: skip
+            outcome = ev.evaluate(
+                target,
+                n=n,
+                seed=seed,
+                num_envs=num_envs,
+                tracking_uri=tracking_uri,
+                dataset_id=save_dataset,
+                root=root,
+                figure=figure,
+                progress=bar.update if bar is not None else None,
+            )
     except ev.EvaluateError as exc:
         fail(str(exc), code=2 if exc.usage else 1)
     except (DatasetError, TrackingError) as exc:
@@ -759,20 +1035,34 @@ def evaluate(
 @app.command()
 def compare(
     filter_name: Optional[str] = typer.Option(
-        None, "--filter", "-f", help="The filter whose runs to compare: 6p2z, 8p4z, or the name of a spec file's filter (its experiment cftool-<filter>)."
+        None,
+        "--filter",
+        "-f",
+        help="The filter whose runs to compare: 6p2z, 8p4z, or the name of a spec file's filter (its experiment cftool-<filter>).",
     ),
-    spec_file: Optional[Path] = typer.Option(None, "--spec", help="Compare the runs of this spec file's filter (instead of --filter).", dir_okay=False),
-    targets: str = typer.Option("0.9,0.99", "--targets", help="Success-rate targets for the steps-to-target columns, each in (0, 1]."),
+    spec_file: Optional[Path] = typer.Option(
+        None, "--spec", help="Compare the runs of this spec file's filter (instead of --filter).", dir_okay=False
+    ),
+    targets: str = typer.Option(
+        "0.9,0.99", "--targets", help="Success-rate targets for the steps-to-target columns, each in (0, 1]."
+    ),
     out: Optional[Path] = typer.Option(
-        None, "--out", file_okay=False, help="Folder for summary.csv, summary.md, curves.csv, curves.png (default: compare-<filter>)."
+        None,
+        "--out",
+        file_okay=False,
+        help="Folder for summary.csv, summary.md, curves.csv, curves.png (default: compare-<filter>).",
     ),
     tracking_uri: Optional[str] = typer.Option(
-        None, "--tracking-uri", help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory)."
+        None,
+        "--tracking-uri",
+        help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory).",
     ),
     log_x: bool = typer.Option(False, "--log-x", help="Logarithmic env-step axis in curves.png."),
     no_log: bool = typer.Option(False, "--no-log", help="Write the files only; do not log a comparison run to MLflow."),
     all_specs: bool = typer.Option(
-        False, "--all-specs", help="Pool runs of every version of the filter's spec file (default: only runs of the current file, by its SHA-256)."
+        False,
+        "--all-specs",
+        help="Pool runs of every version of the filter's spec file (default: only runs of the current file, by its SHA-256).",
     ),
 ) -> None:
     """Sample-complexity tables and learning curves from the tracked runs."""
@@ -820,14 +1110,18 @@ def compare(
     Console(width=200 if wide else None).print(cmp.rich_table(comparison))
     out_dir = out if out is not None else Path(f"compare-{filter_name}")
     paths: list[Path] = []
-    _write_output("comparison files in", out_dir, lambda: paths.extend(cmp.write_outputs(comparison, out_dir, log_x=log_x)))
+    _write_output(
+        "comparison files in", out_dir, lambda: paths.extend(cmp.write_outputs(comparison, out_dir, log_x=log_x))
+    )
     typer.echo(f"Wrote {', '.join(p.name for p in paths)} to {out_dir}")
     if no_log:
         return
     try:
         run = cmp.log_comparison(comparison, paths, uri)
     except Exception as exc:  # noqa: BLE001 - the files are written; say why the run is not
-        fail(f"cannot log the comparison run to {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1)
+        fail(
+            f"cannot log the comparison run to {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1
+        )
     typer.echo(f"Logged comparison run {run.run_id} in experiment {tracking.experiment_name(filter_name)}")
 
 

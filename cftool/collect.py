@@ -158,7 +158,9 @@ def collect(
         metadata = read_metadata(path)
         stored = metadata.get("cftool")
         if not isinstance(stored, dict) or "spec" not in stored or "policy" not in stored:
-            raise DatasetError(f"{path / METADATA_FILE}: not written by cftool collect (no 'cftool' block); cannot resume it")
+            raise DatasetError(
+                f"{path / METADATA_FILE}: not written by cftool collect (no 'cftool' block); cannot resume it"
+            )
         stored_spec = spec_from_metadata(metadata)
         if spec is None:
             spec = stored_spec
@@ -171,11 +173,15 @@ def collect(
         if policy is None:
             policy = stored["policy"]
         elif policy != stored["policy"]:
-            raise CollectError(f"dataset {dataset_id} was collected with --policy {stored['policy']}, not {policy}", usage=True)
+            raise CollectError(
+                f"dataset {dataset_id} was collected with --policy {stored['policy']}, not {policy}", usage=True
+            )
         if seed is None:
             seed = int(stored.get("seed", 0))
         elif seed != int(stored.get("seed", 0)):
-            raise CollectError(f"dataset {dataset_id} was collected with --seed {stored.get('seed', 0)}, not {seed}", usage=True)
+            raise CollectError(
+                f"dataset {dataset_id} was collected with --seed {stored.get('seed', 0)}, not {seed}", usage=True
+            )
     if spec is None:
         raise CollectError("give --filter or --spec", usage=True)
     if policy is None:
@@ -203,7 +209,9 @@ def collect(
             try:
                 policy_obj = load_agent(policy, spec, tracking_uri)
             except TargetError as exc:
-                raise ValueError(f"unknown policy {policy!r}: not a baseline ({', '.join(POLICY_NAMES)}), nor a trained agent: {exc}") from None
+                raise ValueError(
+                    f"unknown policy {policy!r}: not a baseline ({', '.join(POLICY_NAMES)}), nor a trained agent: {exc}"
+                ) from None
     except (ValueError, KeyError, FileNotFoundError) as exc:
         if writer:
             writer.abort()

@@ -76,7 +76,9 @@ def flatten_config(config: Any, sep: str = ".", prefix: str = "") -> dict[str, s
     (``[256, 256]``), ``None`` as ``"None"``, booleans as ``true``/``false``. Values longer than
     :data:`MAX_PARAM_VALUE_LENGTH` are truncated (ending in ``...``).
     """
-    data = config_to_dict(config) if dataclasses.is_dataclass(config) and not isinstance(config, type) else _plain(config)
+    data = (
+        config_to_dict(config) if dataclasses.is_dataclass(config) and not isinstance(config, type) else _plain(config)
+    )
     if not isinstance(data, dict):
         raise TypeError("flatten_config needs a dataclass instance or a mapping")
     out: dict[str, str] = {}

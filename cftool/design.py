@@ -352,8 +352,14 @@ def synthesize(
     best = None
     for x0 in starts if starts is not None else _start_points(spec, layout, return_loss_db):
         fit = scipy.optimize.least_squares(
-            lambda y: residual_batch(y[None])[0], layout.reduce(x0), jac=jacobian, method="lm",
-            xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=400,
+            lambda y: residual_batch(y[None])[0],
+            layout.reduce(x0),
+            jac=jacobian,
+            method="lm",
+            xtol=1e-15,
+            ftol=1e-15,
+            gtol=1e-15,
+            max_nfev=400,
         )
         worst = float(np.max(np.abs(fit.fun)))
         if best is None or worst < best[1]:
@@ -483,8 +489,16 @@ class _Polish:
     def solve(self, y0: np.ndarray, t: float, max_nfev: int) -> tuple[np.ndarray, float]:
         """Least squares at rejection target ``t`` → (reduced vector, worst residual in dB)."""
         fit = scipy.optimize.least_squares(
-            self.residuals, y0, jac=self.jacobian, args=(t,), method="lm", x_scale="jac",
-            xtol=1e-12, ftol=1e-12, gtol=1e-12, max_nfev=max_nfev,
+            self.residuals,
+            y0,
+            jac=self.jacobian,
+            args=(t,),
+            method="lm",
+            x_scale="jac",
+            xtol=1e-12,
+            ftol=1e-12,
+            gtol=1e-12,
+            max_nfev=max_nfev,
         )
         return fit.x, float(self.residuals(fit.x, t).max(initial=0.0))
 
@@ -717,8 +731,13 @@ def _design_at(
         f"{low_text} (bisection of least-squares fits), best of {len(guesses)} zero guess(es)"
     )
     return evaluate_design(
-        spec, best[0], target_return_loss_db=return_loss_db, oversample=oversample, low_qu=low_qu,
-        all_pole=all_pole, method=method,
+        spec,
+        best[0],
+        target_return_loss_db=return_loss_db,
+        oversample=oversample,
+        low_qu=low_qu,
+        all_pole=all_pole,
+        method=method,
     )
 
 
@@ -761,12 +780,17 @@ def design_nominal(
     if low_qu is not None and low_qu >= spec.nominal.qu:
         low_qu = None
     options = dict(
-        insertion_loss_margin_db=insertion_loss_margin_db, low_qu=low_qu, oversample=oversample,
-        max_nfev=max_nfev, resolution_db=resolution_db,
+        insertion_loss_margin_db=insertion_loss_margin_db,
+        low_qu=low_qu,
+        oversample=oversample,
+        max_nfev=max_nfev,
+        resolution_db=resolution_db,
     )
     rl = target_return_loss_db
     result = _design_at(spec, rl, all_pole=False, **options)
-    while result.worst_rejection_margin_db < rejection_margin_db and rl - return_loss_step_db >= min_return_loss_db - 1e-9:
+    while (
+        result.worst_rejection_margin_db < rejection_margin_db and rl - return_loss_step_db >= min_return_loss_db - 1e-9
+    ):
         rl = round(rl - return_loss_step_db, 6)
         result = _design_at(spec, rl, all_pole=False, **options)
     notes = []
@@ -802,8 +826,14 @@ def design_all_pole(
     if return_loss_db is None:
         return_loss_db = -max(m.level_db for m in spec.masks if m.parameter == "S11")
     return _design_at(
-        spec, return_loss_db, all_pole=True, insertion_loss_margin_db=insertion_loss_margin_db, low_qu=None,
-        oversample=oversample, max_nfev=max_nfev, resolution_db=resolution_db,
+        spec,
+        return_loss_db,
+        all_pole=True,
+        insertion_loss_margin_db=insertion_loss_margin_db,
+        low_qu=None,
+        oversample=oversample,
+        max_nfev=max_nfev,
+        resolution_db=resolution_db,
     )
 
 
@@ -956,10 +986,9 @@ def _wrap_comment(
 
 def design_comment(result: DesignResult, tolerances: list[ScrewTolerance], command: str) -> list[str]:
     """The comment block recording how the nominal was made and what it achieves."""
+
     def rejection_text(r: DesignResult) -> str:
-        return ", ".join(
-            f"{db:.2f} dB on {label.split('@ ')[1]}" for label, db in r.rejection_db.items()
-        )
+        return ", ".join(f"{db:.2f} dB on {label.split('@ ')[1]}" for label, db in r.rejection_db.items())
 
     def level(r: DesignResult) -> str:
         masks = {label.split(" dB")[0].split()[-1] for label in r.rejection_db}
@@ -980,9 +1009,7 @@ def design_comment(result: DesignResult, tolerances: list[ScrewTolerance], comma
         )
     )
     if result.zeros_mhz:
-        lines += _wrap_comment(
-            "Transmission zeros: " + ", ".join(f"{z:.2f}" for z in result.zeros_mhz) + " MHz."
-        )
+        lines += _wrap_comment("Transmission zeros: " + ", ".join(f"{z:.2f}" for z in result.zeros_mhz) + " MHz.")
     for note in result.notes:
         lines += _wrap_comment(f"Note: {note}.")
     comparisons = (
@@ -1059,7 +1086,8 @@ def _report(result: DesignResult, tolerances: list[ScrewTolerance] | None) -> st
     out.append(f"  m_S, m_L    {result.source_coupling:.6g}, {result.load_coupling:.6g}")
     out.append(
         f"  return loss {result.return_loss_db:.3f} dB (target {result.target_return_loss_db:g}; ripple peaks "
-        + ", ".join(f"{p:.2f}" for p in result.return_loss_peaks_db) + ")"
+        + ", ".join(f"{p:.2f}" for p in result.return_loss_peaks_db)
+        + ")"
     )
     il = f"  insertion loss {result.insertion_loss_db:.3f} dB (margin {result.insertion_loss_margin_db:+.3f})"
     if result.insertion_loss_low_qu_db is not None:

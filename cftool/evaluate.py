@@ -90,7 +90,11 @@ def resolve_target(
     """The :class:`Target` of one ``cftool evaluate`` (see the module docstring); raises
     :class:`EvaluateError` with one line for anything that cannot be evaluated. ``--run NAME`` means
     the newest run of that name with a checkpoint; what was passed over goes into ``notes``."""
-    given = [name for name, value in (("--run", run), ("--checkpoint", checkpoint), ("--policy", policy)) if value is not None]
+    given = [
+        name
+        for name, value in (("--run", run), ("--checkpoint", checkpoint), ("--policy", policy))
+        if value is not None
+    ]
     if len(given) > 1:
         raise EvaluateError(f"give one of --run, --checkpoint and --policy, not {' and '.join(given)}")
     if filter_name is not None and spec_file is not None:
@@ -98,13 +102,17 @@ def resolve_target(
     if step is not None and step < 0:
         raise EvaluateError("--step must be >= 0")
     if step is not None and (checkpoint is not None or policy is not None):
-        raise EvaluateError("--step picks a checkpoint of a training run: use it with --run (or give that checkpoint's folder to --checkpoint)")
+        raise EvaluateError(
+            "--step picks a checkpoint of a training run: use it with --run (or give that checkpoint's folder to --checkpoint)"
+        )
     if policy is not None:
         return _policy_target(policy, filter_name, spec_file, seed)
     if checkpoint is not None:
         return from_checkpoint(Path(checkpoint), filter_name, spec_file, tracking_uri)
     if spec_file is not None:
-        raise EvaluateError("a training run is evaluated on the spec snapshot stored with it: drop --spec (or give --checkpoint or --policy)")
+        raise EvaluateError(
+            "a training run is evaluated on the spec snapshot stored with it: drop --spec (or give --checkpoint or --policy)"
+        )
     from cftool import tracking
 
     try:
@@ -131,7 +139,9 @@ def _policy_target(name: str, filter_name: str | None, spec_file: str | Path | N
         policy = make_policy(name, spec, seed=seed)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         raise EvaluateError(" ".join(str(exc).strip("'\"").split())) from None
-    return Target(policy, spec, policy_name=name, algorithm=name, variant="default", spec_text=text, spec_file_name=file_name)
+    return Target(
+        policy, spec, policy_name=name, algorithm=name, variant="default", spec_text=text, spec_file_name=file_name
+    )
 
 
 def _one_line(exc: BaseException) -> str:
@@ -158,7 +168,9 @@ def check_options(n: int, seed: int, num_envs: int, figure: Path | None = None, 
         raise EvaluateError(str(exc)) from None
     if figure is not None:
         if figure.suffix.lower().lstrip(".") not in FIGURE_FORMATS:
-            raise EvaluateError(f"--figure {figure}: unsupported image format; use one of {', '.join('.' + f for f in FIGURE_FORMATS)}")
+            raise EvaluateError(
+                f"--figure {figure}: unsupported image format; use one of {', '.join('.' + f for f in FIGURE_FORMATS)}"
+            )
         if not figure.parent.resolve().is_dir():
             raise EvaluateError(f"--figure {figure}: no folder {figure.parent}")
     if dataset_id is not None:
@@ -215,8 +227,12 @@ def evaluate(
                 truncations=record.truncations,
                 infos={"success": record.success, "violation_db": record.violation_db},
                 seed=record.seed,
-                attrs={"filter": target.spec.name, "policy": target.policy_name, "success": bool(record.terminations[-1]),
-                       "return": float(np.sum(record.rewards))},  # fmt: skip
+                attrs={
+                    "filter": target.spec.name,
+                    "policy": target.policy_name,
+                    "success": bool(record.terminations[-1]),
+                    "return": float(np.sum(record.rewards)),
+                },
             )
         if record.seed in shown:
             records[record.seed] = record
@@ -225,9 +241,15 @@ def evaluate(
     t0 = time.perf_counter()
     try:
         result = evaluate_policy(
-            target.policy, target.spec, n=n, seed=seed, num_envs=num_envs, progress=progress, record=record,
+            target.policy,
+            target.spec,
+            n=n,
+            seed=seed,
+            num_envs=num_envs,
+            progress=progress,
+            record=record,
             on_episode=on_episode if record else None,
-        )  # fmt: skip
+        )
         if writer is not None:
             writer.close()
     except BaseException:
@@ -235,12 +257,16 @@ def evaluate(
             writer.abort()  # the episodes listed so far stay readable
         raise
     wall = time.perf_counter() - t0
-    outcome = EvaluateOutcome(target, result, num_envs, wall, payload={}, dataset_path=None if writer is None else writer.data_path)
+    outcome = EvaluateOutcome(
+        target, result, num_envs, wall, payload={}, dataset_path=None if writer is None else writer.data_path
+    )
     if figure is not None:
         try:
             first = int(evaluation_seeds(seed, 1)[0])
             labels = [f"episode {s - first}" for s in sorted(records)]
-            write_episode_figure(target.spec, [records[s] for s in sorted(records)], figure, labels=labels, title=target.label)
+            write_episode_figure(
+                target.spec, [records[s] for s in sorted(records)], figure, labels=labels, title=target.label
+            )
             outcome.figure_path = figure
         except (OSError, ValueError) as exc:
             reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else _one_line(exc)
@@ -253,7 +279,9 @@ def evaluate(
         except Exception as exc:  # noqa: BLE001 - keep the numbers: the caller reports them, then the error
             from cftool.tracking import describe_uri, resolve_tracking_uri
 
-            outcome.error = f"cannot log the evaluation run to {describe_uri(resolve_tracking_uri(tracking_uri))}: {_one_line(exc)}"
+            outcome.error = (
+                f"cannot log the evaluation run to {describe_uri(resolve_tracking_uri(tracking_uri))}: {_one_line(exc)}"
+            )
     return outcome
 
 
@@ -353,13 +381,16 @@ def log_evaluation(outcome: EvaluateOutcome, tracking_uri: str | None = None):
     tags = tracking.standard_tags(t.algorithm, t.spec.name, seed, t.variant, extra=extra)
     run = tracking.start_run(t.spec.name, t.run_name, tags=tags, tracking_uri=tracking_uri)
     try:
-        run.log_params({"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name})
+        run.log_params(
+            {"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name}
+        )
         run.log_metrics({**r.metrics(), "eval/n": r.n, "time/eval_seconds": outcome.wall_seconds}, step=t.step)
         tracking.log_summary(run, r, t.step)
         payload = {**outcome.payload, "evaluation_run_id": run.run_id}
         run.write_text("evaluation.json", json.dumps(payload, indent=2, allow_nan=False) + "\n")
         rows = ["seed,success,steps,return"] + [
-            f"{s},{int(ok)},{length},{ret:.6g}" for s, ok, length, ret in zip(_seeds(r), r.success, r.lengths, r.returns)
+            f"{s},{int(ok)},{length},{ret:.6g}"
+            for s, ok, length, ret in zip(_seeds(r), r.success, r.lengths, r.returns)
         ]
         run.write_text("episodes.csv", "\n".join(rows) + "\n")
         if t.spec_text is not None:
@@ -446,7 +477,12 @@ def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = N
 
 
 def write_episode_figure(
-    spec: FilterSpec, records: list, path: str | Path, labels: list[str] | None = None, title: str | None = None, dpi: int = 110
+    spec: FilterSpec,
+    records: list,
+    path: str | Path,
+    labels: list[str] | None = None,
+    title: str | None = None,
+    dpi: int = 110,
 ) -> Path:
     """Draw :func:`episode_figure` into ``path`` (format from the suffix)."""
     path = Path(path)
@@ -471,7 +507,14 @@ class EvaluationProgress:
 
     def __enter__(self) -> "EvaluationProgress":
         from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         self._progress = Progress(
             TextColumn("[bold]{task.description}"),
@@ -531,13 +574,19 @@ def print_report(outcome: EvaluateOutcome, console=None) -> None:
     table.add_row("seed", str(r.seed))
     table.add_row("checkpoint step", f"{t.step:,d}")
     rate = outcome.env_steps / outcome.wall_seconds if outcome.wall_seconds > 0 else 0.0
-    table.add_row("wall time", f"{outcome.wall_seconds:.1f} s ({min(outcome.num_envs, r.n)} filters at a time, {rate:,.0f} env steps/s)")
+    table.add_row(
+        "wall time",
+        f"{outcome.wall_seconds:.1f} s ({min(outcome.num_envs, r.n)} filters at a time, {rate:,.0f} env steps/s)",
+    )
     console.print(table)
     if outcome.run is not None:
         from cftool.tracking import describe_uri
 
-        console.print(f"Logged evaluation run {outcome.run.name} (id {outcome.run.run_id}) at {describe_uri(outcome.run.tracking_uri)}",
-                      highlight=False, soft_wrap=True)  # fmt: skip
+        console.print(
+            f"Logged evaluation run {outcome.run.name} (id {outcome.run.run_id}) at {describe_uri(outcome.run.tracking_uri)}",
+            highlight=False,
+            soft_wrap=True,
+        )
     if outcome.dataset_path is not None:
         console.print(f"Wrote {r.n:,d} episodes to dataset {outcome.dataset_path}", highlight=False, soft_wrap=True)
     if outcome.figure_path is not None:

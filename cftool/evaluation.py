@@ -110,10 +110,16 @@ class _EpisodeBuffers:
 
     def record(self, i: int, seed: int) -> EpisodeRecord:
         n = int(self.length[i])
-        return EpisodeRecord(seed=seed, observations=self.obs[i, : n + 1].copy(), actions=self.act[i, :n].copy(),
-                             rewards=self.rew[i, :n].copy(), terminations=self.term[i, :n].copy(),
-                             truncations=self.trunc[i, :n].copy(), success=self.succ[i, :n].copy(),
-                             violation_db=self.viol[i, :n].copy())  # fmt: skip
+        return EpisodeRecord(
+            seed=seed,
+            observations=self.obs[i, : n + 1].copy(),
+            actions=self.act[i, :n].copy(),
+            rewards=self.rew[i, :n].copy(),
+            terminations=self.term[i, :n].copy(),
+            truncations=self.trunc[i, :n].copy(),
+            success=self.succ[i, :n].copy(),
+            violation_db=self.viol[i, :n].copy(),
+        )
 
 
 def run_episodes(
@@ -175,12 +181,26 @@ def run_episodes(
         obs = result.obs
         active = slot_episode >= 0
         if record:
-            buffers.add(np.flatnonzero(active), obs, actions, result.reward, result.terminated, result.truncated, report.tuned,
-                        report.violation_db)  # fmt: skip
+            buffers.add(
+                np.flatnonzero(active),
+                obs,
+                actions,
+                result.reward,
+                result.terminated,
+                result.truncated,
+                report.tuned,
+                report.violation_db,
+            )
         finished = np.flatnonzero(done & active)
         for i in finished:
             j = int(slot_episode[i])
-            summary = EpisodeSummary(seeds[j], bool(result.terminated[i]), int(core.steps[i]), float(returns[i]), report.violation_db[i].copy())
+            summary = EpisodeSummary(
+                seeds[j],
+                bool(result.terminated[i]),
+                int(core.steps[i]),
+                float(returns[i]),
+                report.violation_db[i].copy(),
+            )
             summaries[j] = summary
             if record and on_episode is not None:
                 on_episode(buffers.record(i, seeds[j]))
@@ -307,6 +327,12 @@ def evaluate_policy(
 ) -> EvaluationResult:
     """Success rate (95 % Wilson interval) of ``policy`` on ``n`` i.i.d. detuned evaluation filters."""
     summaries = run_episodes(
-        policy, spec, evaluation_seeds(seed, n), num_envs=num_envs, record=record, on_episode=on_episode, progress=progress
+        policy,
+        spec,
+        evaluation_seeds(seed, n),
+        num_envs=num_envs,
+        record=record,
+        on_episode=on_episode,
+        progress=progress,
     )
     return summarise(spec, summaries, seed=seed)

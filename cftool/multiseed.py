@@ -113,7 +113,9 @@ class MultiSeedResult:
     def remaining(self) -> list[int]:
         """Seeds not started (an interrupted seed is resumed with --resume, a failed one is not
         listed either)."""
-        started = {o.seed for o in self.outcomes} | ({self.interrupted_seed} if self.interrupted_seed is not None else set())
+        started = {o.seed for o in self.outcomes} | (
+            {self.interrupted_seed} if self.interrupted_seed is not None else set()
+        )
         started |= set(self.interrupted_runs) | set(self.failed)
         return [s for s in self.seeds if s not in started]
 
@@ -122,12 +124,21 @@ class MultiSeedResult:
         rows = []
         for o in self.outcomes:
             r, ev = o.result, o.result.last_eval
-            rows.append({
-                "seed": o.seed, "run_id": r.run_id, "run_name": r.run_name, "steps": r.steps, "total_steps": r.total_steps,
-                "interrupted": bool(r.interrupted), "wall_seconds": round(float(r.wall_seconds), 1),
-                "success_rate": None if ev is None else ev.success_rate, "ci_low": None if ev is None else ev.ci_low,
-                "ci_high": None if ev is None else ev.ci_high, "eval_n": None if ev is None else ev.n,
-            })  # fmt: skip
+            rows.append(
+                {
+                    "seed": o.seed,
+                    "run_id": r.run_id,
+                    "run_name": r.run_name,
+                    "steps": r.steps,
+                    "total_steps": r.total_steps,
+                    "interrupted": bool(r.interrupted),
+                    "wall_seconds": round(float(r.wall_seconds), 1),
+                    "success_rate": None if ev is None else ev.success_rate,
+                    "ci_low": None if ev is None else ev.ci_low,
+                    "ci_high": None if ev is None else ev.ci_high,
+                    "eval_n": None if ev is None else ev.n,
+                }
+            )
         return rows
 
 
@@ -176,8 +187,14 @@ def train_seeds(
     return out
 
 
-def open_parent(algorithm: str, variant: str, filter_name: str, seeds: Sequence[int],
-                tracking_uri: str | None = None, extra_tags: Mapping[str, Any] | None = None):
+def open_parent(
+    algorithm: str,
+    variant: str,
+    filter_name: str,
+    seeds: Sequence[int],
+    tracking_uri: str | None = None,
+    extra_tags: Mapping[str, Any] | None = None,
+):
     """Create the parent run of ``seeds`` (see the module docstring); returns it with an empty
     :class:`MultiSeedResult`. Shared by the sequential protocol and :mod:`cftool.parallel`."""
     from cftool import tracking
@@ -188,8 +205,17 @@ def open_parent(algorithm: str, variant: str, filter_name: str, seeds: Sequence[
         raise ValueError("--seeds: no seed given")
     uri = tracking.resolve_tracking_uri(tracking_uri)
     text = format_seeds(seeds)
-    tags = tracking.standard_tags(algorithm, filter_name, text, variant, extra={
-        tracking.RUN_KIND_TAG: tracking.RUN_KIND_PARENT, "seeds": ",".join(map(str, seeds)), **(extra_tags or {})})  # fmt: skip
+    tags = tracking.standard_tags(
+        algorithm,
+        filter_name,
+        text,
+        variant,
+        extra={
+            tracking.RUN_KIND_TAG: tracking.RUN_KIND_PARENT,
+            "seeds": ",".join(map(str, seeds)),
+            **(extra_tags or {}),
+        },
+    )
     kind = registry.get(algorithm)
     in_name = variant and (kind is None or kind.variant_in_run_name)
     name = "-".join([algorithm] + ([variant] if in_name else []) + [f"seeds{text}"])

@@ -254,11 +254,14 @@ def _finished_result(run_id: str, uri: str, total_steps: int):
     metrics = info.data.metrics
     last_eval = None
     if "eval/success_rate" in metrics:
-        last_eval = LoggedEvaluation(n=int(metrics.get("eval/n", 0)), success_rate=metrics["eval/success_rate"],
-                                     ci_low=metrics.get("eval/success_ci_low", float("nan")),
-                                     ci_high=metrics.get("eval/success_ci_high", float("nan")),
-                                     mean_return=metrics.get("eval/mean_return", float("nan")),
-                                     mean_steps=metrics.get("eval/mean_steps", float("nan")))  # fmt: skip
+        last_eval = LoggedEvaluation(
+            n=int(metrics.get("eval/n", 0)),
+            success_rate=metrics["eval/success_rate"],
+            ci_low=metrics.get("eval/success_ci_low", float("nan")),
+            ci_high=metrics.get("eval/success_ci_high", float("nan")),
+            mean_return=metrics.get("eval/mean_return", float("nan")),
+            mean_steps=metrics.get("eval/mean_steps", float("nan")),
+        )
     if info.info.status != "FINISHED":  # what execute() does after training
         from cftool.training.plots import write_learning_curve
 
@@ -270,10 +273,19 @@ def _finished_result(run_id: str, uri: str, total_steps: int):
             tracking.log_summary(run, last_eval, total_steps)
         run.finish("FINISHED")
     history = run.metric_history("eval/success_rate")
-    return TrainResult(run_id=run.run_id, run_name=run.name, experiment_id=run.experiment_id, tracking_uri=uri,
-                       steps=total_steps, total_steps=total_steps, interrupted=False, wall_seconds=0.0,
-                       evaluations=history, last_eval=last_eval,
-                       run_wall_seconds=float(metrics.get("time/wall_seconds", 0.0)))  # fmt: skip
+    return TrainResult(
+        run_id=run.run_id,
+        run_name=run.name,
+        experiment_id=run.experiment_id,
+        tracking_uri=uri,
+        steps=total_steps,
+        total_steps=total_steps,
+        interrupted=False,
+        wall_seconds=0.0,
+        evaluations=history,
+        last_eval=last_eval,
+        run_wall_seconds=float(metrics.get("time/wall_seconds", 0.0)),
+    )
 
 
 def _warm_up() -> None:
@@ -327,8 +339,13 @@ def _seed_task(kind_name: str, config, spec_name: str, spec_text: str, board) ->
             if step >= config.total_steps:
                 report.result = _finished_result(resumable.info.run_id, uri, config.total_steps)
             elif relay.late is None:
-                report.result = module.resume(resumable.info.run_id, total_steps=config.total_steps, tracking_uri=uri,
-                                              progress=False, threads=config.threads)  # fmt: skip
+                report.result = module.resume(
+                    resumable.info.run_id,
+                    total_steps=config.total_steps,
+                    tracking_uri=uri,
+                    progress=False,
+                    threads=config.threads,
+                )
             return report
         for run in existing:  # died before its first checkpoint: nothing to resume
             client = tracking.client(uri)
@@ -396,8 +413,13 @@ def _connect(plan_: Plan) -> bool:
             why = " ".join(str(exc).split())[:300]
             raise ClusterError(f"cannot reach the Ray cluster at {plan_.address}: {why}") from exc
     else:
-        ray.init(address="local", num_cpus=plan_.parallel * plan_.threads, include_dashboard=False,
-                 logging_level=logging.WARNING, log_to_driver=True)  # fmt: skip
+        ray.init(
+            address="local",
+            num_cpus=plan_.parallel * plan_.threads,
+            include_dashboard=False,
+            logging_level=logging.WARNING,
+            log_to_driver=True,
+        )
     return True
 
 
@@ -438,9 +460,11 @@ def train_seeds_parallel(
     console = make_console(console)
     uri = tracking.check_store(tracking_uri)
     if plan_.address and _is_local_store(uri):
-        raise ValueError(f"--ray-address: the seeds train on the cluster's machines, which cannot write {uri} on"
-                         " this one; give --tracking-uri http://HOST:PORT of an mlflow server that every node"
-                         " reaches")  # fmt: skip
+        raise ValueError(
+            f"--ray-address: the seeds train on the cluster's machines, which cannot write {uri} on"
+            " this one; give --tracking-uri http://HOST:PORT of an mlflow server that every node"
+            " reaches"
+        )
     spec_path = Path(spec_path)
     spec_text = spec_path.read_text()
     _import_ray()  # before anything starts
@@ -468,13 +492,17 @@ def train_seeds_parallel(
                 raise KeyboardInterrupt  # before anything exists: nothing to stop or resume
             parent, out = driver.begin(first, worker_uri, params)
             if plan_.address and parent.local_artifact_dir is not None:
-                console.print(f"[yellow]Warning: artifacts go to {parent.local_artifact_dir} (the experiment's artifact"
-                              " location): every node must see that folder, or the server must proxy artifacts"
-                              " (mlflow server --artifacts-destination).[/yellow]")  # fmt: skip
+                console.print(
+                    f"[yellow]Warning: artifacts go to {parent.local_artifact_dir} (the experiment's artifact"
+                    " location): every node must see that folder, or the server must proxy artifacts"
+                    " (mlflow server --artifacts-destination).[/yellow]"
+                )
             served = f" through mlflow server {worker_uri}" if server is not None else ""
-            console.print(f"Seeds {format_seeds(seeds)} of {kind.label} on {first.filter} {plan_.describe()}; runs in "
-                          f"{tracking.describe_uri(uri)}{served}; parent run {parent.name} ({parent.run_id})",
-                          highlight=False)  # fmt: skip
+            console.print(
+                f"Seeds {format_seeds(seeds)} of {kind.label} on {first.filter} {plan_.describe()}; runs in "
+                f"{tracking.describe_uri(uri)}{served}; parent run {parent.name} ({parent.run_id})",
+                highlight=False,
+            )
             driver.loop()
     finally:
         if driver is not None:
@@ -499,8 +527,17 @@ class _Driver:
     """The driver's side of the seeds: keep ``plan.parallel`` seeds running, collect their reports,
     resubmit a seed whose worker died, pass stop requests on (see the module docstring)."""
 
-    def __init__(self, kind, configs: Mapping[int, Any], spec_name: str, spec_text: str, plan_: Plan, retries: int,
-                 console, stop: _DriverStop):  # fmt: skip
+    def __init__(
+        self,
+        kind,
+        configs: Mapping[int, Any],
+        spec_name: str,
+        spec_text: str,
+        plan_: Plan,
+        retries: int,
+        console,
+        stop: _DriverStop,
+    ):
         import ray
 
         self.kind, self.configs, self.spec_name, self.spec_text = kind, configs, spec_name, spec_text
@@ -517,7 +554,8 @@ class _Driver:
     def submit(self, seed: int) -> None:
         self.attempts[seed] += 1
         ref = self.task.options(num_cpus=self.plan.threads, max_retries=0, name=f"seed{seed}").remote(
-            self.kind.name, self.configs[seed], self.spec_name, self.spec_text, self.board)  # fmt: skip
+            self.kind.name, self.configs[seed], self.spec_name, self.spec_text, self.board
+        )
         self.running[ref] = seed
 
     def fill(self) -> None:
@@ -560,8 +598,10 @@ class _Driver:
                 ray.get(self.board.request.remote(stop.level, stop.signum))
                 out.interrupted, out.signal = True, int(stop.signum)
                 then = " (again to abort)" if stop.level == 1 else "; aborting (again to stop waiting)"
-                console.print(f"[yellow]{what}: stopping {len(self.running)} running seed(s) at their next step to"
-                              f" save a checkpoint{then}...[/yellow]")  # fmt: skip
+                console.print(
+                    f"[yellow]{what}: stopping {len(self.running)} running seed(s) at their next step to"
+                    f" save a checkpoint{then}...[/yellow]"
+                )
                 self.told = stop.level
             if not self.running:
                 break
@@ -583,8 +623,11 @@ class _Driver:
                     elif self.attempts[seed] <= self.retries:
                         out.retries[seed] = out.retries.get(seed, 0) + 1
                         attempt = f"attempt {self.attempts[seed] + 1} of {self.retries + 1}"
-                        console.print(f"[yellow]Seed {seed}: its worker died ({type(exc).__name__}); retrying from"
-                                      f" its last checkpoint ({attempt})[/yellow]", highlight=False)  # fmt: skip
+                        console.print(
+                            f"[yellow]Seed {seed}: its worker died ({type(exc).__name__}); retrying from"
+                            f" its last checkpoint ({attempt})[/yellow]",
+                            highlight=False,
+                        )
                         self.queue.appendleft(seed)
                     else:
                         out.failed[seed] = f"its worker died {self.attempts[seed]} times ({type(exc).__name__})"
@@ -631,4 +674,3 @@ def _record(report: SeedReport, parent, out: MultiSeedResult, console) -> None:
     again = " (resumed after its worker died)" if report.resumed else ""
     line = f"Seed {report.seed} finished{again}{score} (run {result.run_name}, {result.run_id})"
     console.print(line, highlight=False)
-

@@ -100,9 +100,7 @@ def _draw(ax, spec: FilterSpec, sparams: SParameters, index: int, title: str | N
     return l11, l21
 
 
-def plot_response(
-    spec: FilterSpec, sparams: SParameters, index: int = 0, ax=None, title: str | None = None, ylim=None
-):
+def plot_response(spec: FilterSpec, sparams: SParameters, index: int = 0, ax=None, title: str | None = None, ylim=None):
     """Plot instance ``index`` of ``sparams`` with the spec's masks; returns the matplotlib figure.
 
     With ``ax=None`` a new :class:`matplotlib.figure.Figure` with an Agg canvas is created, its legend

@@ -21,7 +21,6 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 
-
 def _spec_dir() -> Path:
     """The built-in spec folder: the repository's ``specs/``, installed as package ``cftool.specs``."""
     try:
@@ -334,5 +333,7 @@ def resolve_spec(filter_name: str | None = None, spec_file: str | Path | None = 
         raise SpecError(f"give --filter ({', '.join(builtin_filters())}) or --spec FILE")
     path = SPEC_DIR / f"{filter_name}.yaml"
     if not path.is_file():
-        raise SpecError(f"unknown filter {filter_name!r}; built-in filters: {', '.join(builtin_filters())} (or --spec FILE)")
+        raise SpecError(
+            f"unknown filter {filter_name!r}; built-in filters: {', '.join(builtin_filters())} (or --spec FILE)"
+        )
     return load_spec(path)

@@ -148,6 +148,7 @@ def run_kind(tags: Mapping[str, str]) -> str:
     """What a run is, from its tags (runs without the tag are training runs)."""
     return tags.get(RUN_KIND_TAG, RUN_KIND_TRAINING)
 
+
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
 _LOCK_RETRY_SECONDS = 60.0
 
@@ -200,7 +201,10 @@ def git_state() -> tuple[str | None, bool | None]:
             ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5, check=True
         ).stdout.strip()
         status = subprocess.run(
-            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True, timeout=5
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
         )
         dirty = bool(status.stdout.strip()) if status.returncode == 0 else None
     except (OSError, subprocess.SubprocessError):
@@ -313,7 +317,7 @@ def client(tracking_uri: str | None = None) -> "MlflowClient":
 def describe_uri(uri: str) -> str:
     """The URI, with the absolute path of a relative SQLite file (``sqlite:///mlflow.db (/work/mlflow.db)``)."""
     if uri.startswith("sqlite:///") and not uri.startswith("sqlite:////"):
-        return f"{uri} ({Path(uri[len('sqlite:///'):]).resolve()})"
+        return f"{uri} ({Path(uri[len('sqlite:///') :]).resolve()})"
     return uri
 
 
@@ -340,7 +344,9 @@ def get_or_create_experiment(filter_name: str, tracking_uri: str | None = None) 
     except TrackingError:
         raise
     except Exception as exc:  # noqa: BLE001
-        raise TrackingError(f"cannot open tracking store {describe_uri(resolve_tracking_uri(tracking_uri))}: {_one_line(exc)}") from exc
+        raise TrackingError(
+            f"cannot open tracking store {describe_uri(resolve_tracking_uri(tracking_uri))}: {_one_line(exc)}"
+        ) from exc
 
 
 def view_state() -> str:
@@ -498,7 +504,11 @@ class TrackedRun:
         from mlflow.entities import Metric
 
         now = int(time.time() * 1000)
-        items = [Metric(str(k), float(v), now, int(step)) for k, v in metrics.items() if v is not None and not _not_a_number(v)]
+        items = [
+            Metric(str(k), float(v), now, int(step))
+            for k, v in metrics.items()
+            if v is not None and not _not_a_number(v)
+        ]
         for i in range(0, len(items), 1000):
             _retry(lambda: self.client.log_batch(self.run_id, metrics=items[i : i + 1000]))
 
@@ -574,7 +584,9 @@ class TrackedRun:
         try:
             out = _retry(lambda: self.client.download_artifacts(self.run_id, artifact_file, str(cached.parent)))
         except Exception as exc:  # noqa: BLE001
-            raise TrackingError(f"cannot download artifact {artifact_file!r} of run {self.run_id}: {_one_line(exc)}") from exc
+            raise TrackingError(
+                f"cannot download artifact {artifact_file!r} of run {self.run_id}: {_one_line(exc)}"
+            ) from exc
         return Path(out)
 
     # --- lifecycle ---
@@ -595,12 +607,14 @@ def summary_metrics(evaluation: Any, env_steps: int) -> dict[str, float]:
     first) only the env steps."""
     metrics = {SUMMARY_ENV_STEPS: float(env_steps)}
     if evaluation is not None:
-        metrics.update({
-            SUMMARY_SUCCESS: round(100.0 * float(evaluation.success_rate), 2),
-            SUMMARY_CI_LOW: round(100.0 * float(evaluation.ci_low), 2),
-            SUMMARY_CI_HIGH: round(100.0 * float(evaluation.ci_high), 2),
-            SUMMARY_EVAL_N: float(evaluation.n),
-        })  # fmt: skip
+        metrics.update(
+            {
+                SUMMARY_SUCCESS: round(100.0 * float(evaluation.success_rate), 2),
+                SUMMARY_CI_LOW: round(100.0 * float(evaluation.ci_low), 2),
+                SUMMARY_CI_HIGH: round(100.0 * float(evaluation.ci_high), 2),
+                SUMMARY_EVAL_N: float(evaluation.n),
+            }
+        )
     return metrics
 
 
@@ -658,7 +672,7 @@ def sqlite_store_path(uri: str) -> Path | None:
     """The file of a ``sqlite:///`` tracking URI (None for other stores and in-memory SQLite)."""
     if not uri.startswith("sqlite:///"):
         return None
-    path = uri[len("sqlite:///"):].split("?", 1)[0]
+    path = uri[len("sqlite:///") :].split("?", 1)[0]
     return Path(path) if path and path != ":memory:" else None
 
 
@@ -711,8 +725,10 @@ def check_store(tracking_uri: str | None = None, timeout: float = STORE_CHECK_TI
     elif scheme in ("", "file") or (len(scheme) == 1 and os.name == "nt"):
         _check_folder(local_path_of(uri), fail)
     elif scheme not in _OTHER_SCHEMES and scheme not in _plugin_schemes():
-        known = ("sqlite:///FILE.db, http(s)://HOST:PORT (a tracking server), postgresql://, mysql://, mssql://, "
-                 "databricks or a folder")
+        known = (
+            "sqlite:///FILE.db, http(s)://HOST:PORT (a tracking server), postgresql://, mysql://, mssql://, "
+            "databricks or a folder"
+        )
         fail(f"unknown scheme {scheme!r}; MLflow takes {known}", usage=True)
     return uri
 
@@ -732,8 +748,11 @@ def _check_sqlite(uri: str, fail) -> None:
     if path is None:
         if uri.split("?", 1)[0] in ("sqlite://", "sqlite:///:memory:"):
             return  # in memory
-        fail("a SQLite URI names its file after three slashes: sqlite:///mlflow.db (relative) or "
-             "sqlite:////abs/mlflow.db", usage=True)
+        fail(
+            "a SQLite URI names its file after three slashes: sqlite:///mlflow.db (relative) or "
+            "sqlite:////abs/mlflow.db",
+            usage=True,
+        )
     path = path.absolute()
     if path.exists():
         if path.is_dir():
@@ -877,10 +896,15 @@ def find_run(
             try:
                 run = _retry(lambda: c.get_run(ref))
             except Exception as exc:  # noqa: BLE001 - not an id after all: try it as a name
-                if "RESOURCE_DOES_NOT_EXIST" not in str(getattr(exc, "error_code", "")) and "not found" not in str(exc).lower():
+                if (
+                    "RESOURCE_DOES_NOT_EXIST" not in str(getattr(exc, "error_code", ""))
+                    and "not found" not in str(exc).lower()
+                ):
                     raise
             else:
-                return TrackedRun(run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri)
+                return TrackedRun(
+                    run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri
+                )
         experiment_ids = _cftool_experiments(c, filter_name)
         runs = []
         if experiment_ids:
@@ -908,8 +932,10 @@ def find_run(
             listed = ", ".join(f"{r.info.run_id} ({r.info.status})" for r in skipped[:3])
             listed += ", ..." if len(skipped) > 3 else ""
             newer = "a newer run" if len(skipped) == 1 else f"{len(skipped)} newer runs"
-            note = (f"skipped {newer} named {ref!r} without a checkpoint: {listed}; using run {run.info.run_id} "
-                    f"({run.info.status}, {run.data.tags[CHECKPOINT_TAG]})")  # fmt: skip
+            note = (
+                f"skipped {newer} named {ref!r} without a checkpoint: {listed}; using run {run.info.run_id} "
+                f"({run.info.status}, {run.data.tags[CHECKPOINT_TAG]})"
+            )
     info = run.info
     return TrackedRun(info.run_id, uri, info.experiment_id, info.run_name, info.artifact_uri, lookup_note=note)
 
@@ -928,7 +954,13 @@ def list_runs(filter_name: str | None = None, tracking_uri: str | None = None, f
     token = None
     while True:
         page = _retry(
-            lambda: c.search_runs(experiment_ids, filter_string=filter_string, order_by=["attributes.start_time DESC"], max_results=1000, page_token=token)
+            lambda: c.search_runs(
+                experiment_ids,
+                filter_string=filter_string,
+                order_by=["attributes.start_time DESC"],
+                max_results=1000,
+                page_token=token,
+            )
         )
         out.extend(page)
         token = page.token

@@ -90,9 +90,23 @@ class LocalTrackingServer:
         return f"sqlite:///{self.store}"
 
     def command(self) -> list[str]:
-        return [sys.executable, "-m", "mlflow", "server", "--backend-store-uri", self.backend_uri,
-                "--default-artifact-root", str(self.artifact_root), "--no-serve-artifacts",
-                "--host", HOST, "--port", str(self.port), "--workers", "1"]  # fmt: skip
+        return [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--backend-store-uri",
+            self.backend_uri,
+            "--default-artifact-root",
+            str(self.artifact_root),
+            "--no-serve-artifacts",
+            "--host",
+            HOST,
+            "--port",
+            str(self.port),
+            "--workers",
+            "1",
+        ]
 
     def start(self) -> None:
         """Launch the server (returns at once)."""
@@ -103,8 +117,14 @@ class LocalTrackingServer:
         with open(self.log_path, "wb") as log:
             linux = sys.platform.startswith("linux")
             self.process = subprocess.Popen(  # noqa: PLW1509 - prctl only, before exec
-                self.command(), stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT, env=env,
-                start_new_session=True, preexec_fn=_die_with_parent if linux else None)  # fmt: skip
+                self.command(),
+                stdin=subprocess.DEVNULL,
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=env,
+                start_new_session=True,
+                preexec_fn=_die_with_parent if linux else None,
+            )
 
     @property
     def log_path(self) -> Path:

@@ -62,7 +62,21 @@ def check_complete(ds: Dataset, horizon: int) -> None:
 
 def test_minari_loads_what_collect_wrote(tmp_path, monkeypatch):
     import minari  # a hard dependency: missing, the suite fails here
-    result = collect("--filter", "6p2z", "--policy", "random", "--episodes", "12", "--num-envs", "5", "--dataset-id", "cftool/mini-v0", "--root", str(tmp_path))
+
+    result = collect(
+        "--filter",
+        "6p2z",
+        "--policy",
+        "random",
+        "--episodes",
+        "12",
+        "--num-envs",
+        "5",
+        "--dataset-id",
+        "cftool/mini-v0",
+        "--root",
+        str(tmp_path),
+    )
     assert result.exit_code == 0, result.output
     assert "Wrote 12 episodes" in result.stdout
     monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path))
@@ -176,8 +190,14 @@ def _one_usage_error(result, *needles: str) -> None:
 @pytest.mark.parametrize("option, value", [("--episodes", "0"), ("--num-envs", "0"), ("--episodes", "-3")])
 def test_counts_below_one_are_usage_errors_and_create_nothing(tmp_path, monkeypatch, option, value):
     monkeypatch.chdir(tmp_path)
-    args = {"--filter": "6p2z", "--policy": "zero", "--episodes": "2", "--num-envs": "2",
-            "--dataset-id": "cftool/none-v0", "--root": str(tmp_path / "root")}  # fmt: skip
+    args = {
+        "--filter": "6p2z",
+        "--policy": "zero",
+        "--episodes": "2",
+        "--num-envs": "2",
+        "--dataset-id": "cftool/none-v0",
+        "--root": str(tmp_path / "root"),
+    }
     args[option] = value
     result = collect(*[x for pair in args.items() for x in pair])
     _one_usage_error(result, option, "greater than or equal to 1")
@@ -188,14 +208,27 @@ def test_counts_below_one_are_usage_errors_and_create_nothing(tmp_path, monkeypa
     counts = {"episodes": 2, "num_envs": 2}
     counts[option.lstrip("-").replace("-", "_")] = int(value)
     with pytest.raises(CollectError, match=f"{option} must be at least 1") as info:
-        run_collect(SPEC, "zero", counts["episodes"], "cftool/none-v0", root=tmp_path / "root",
-                    num_envs=counts["num_envs"])  # fmt: skip
+        run_collect(
+            SPEC, "zero", counts["episodes"], "cftool/none-v0", root=tmp_path / "root", num_envs=counts["num_envs"]
+        )
     assert info.value.usage and not (tmp_path / "root").exists()
 
 
 def test_resume_with_another_seed_is_refused_unchanged(tmp_path):
-    args = ["--filter", "6p2z", "--policy", "zero", "--episodes", "2", "--num-envs", "2",
-            "--dataset-id", "cftool/seeded-v0", "--root", str(tmp_path)]  # fmt: skip
+    args = [
+        "--filter",
+        "6p2z",
+        "--policy",
+        "zero",
+        "--episodes",
+        "2",
+        "--num-envs",
+        "2",
+        "--dataset-id",
+        "cftool/seeded-v0",
+        "--root",
+        str(tmp_path),
+    ]
     assert collect(*args, "--seed", "3").exit_code == 0
     path = data_path(tmp_path, "cftool/seeded-v0")
     before = digest(path)
@@ -216,13 +249,34 @@ def test_foreign_dataset_is_refused_unchanged(tmp_path):
 
     path = data_path(tmp_path, "cftool/foreign-v0")
     obs_space, act_space = make_spaces(SPEC)
-    with DatasetWriter.create(path, dataset_id="cftool/foreign-v0", observation_space=obs_space, action_space=act_space,
-                              algorithm_name="other") as w:  # fmt: skip
-        w.append(np.zeros((3, SPEC.obs_dim), np.float32), np.zeros((2, SPEC.n_screws), np.float32), np.zeros(2),
-                 np.array([False, True]), np.zeros(2, bool), seed=1)  # fmt: skip
+    with DatasetWriter.create(
+        path,
+        dataset_id="cftool/foreign-v0",
+        observation_space=obs_space,
+        action_space=act_space,
+        algorithm_name="other",
+    ) as w:
+        w.append(
+            np.zeros((3, SPEC.obs_dim), np.float32),
+            np.zeros((2, SPEC.n_screws), np.float32),
+            np.zeros(2),
+            np.array([False, True]),
+            np.zeros(2, bool),
+            seed=1,
+        )
     before = digest(path)
-    args = ["--filter", "6p2z", "--policy", "zero", "--episodes", "3", "--dataset-id", "cftool/foreign-v0",
-            "--root", str(tmp_path)]  # fmt: skip
+    args = [
+        "--filter",
+        "6p2z",
+        "--policy",
+        "zero",
+        "--episodes",
+        "3",
+        "--dataset-id",
+        "cftool/foreign-v0",
+        "--root",
+        str(tmp_path),
+    ]
     exists = collect(*args)
     assert exists.exit_code == 1 and "already exists" in exists.stderr, exists.output
     assert "Traceback" not in exists.output
@@ -238,7 +292,9 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     base = ["--filter", "6p2z", "--policy", "zero", "--root", str(tmp_path), "--num-envs", "3"]
     assert collect(*base, "--episodes", "10", "--dataset-id", "cftool/whole-v0").exit_code == 0
     assert collect(*base, "--episodes", "4", "--dataset-id", "cftool/parts-v0").exit_code == 0
-    resumed = collect("--episodes", "10", "--dataset-id", "cftool/parts-v0", "--root", str(tmp_path), "--resume", "--num-envs", "7")
+    resumed = collect(
+        "--episodes", "10", "--dataset-id", "cftool/parts-v0", "--root", str(tmp_path), "--resume", "--num-envs", "7"
+    )
     assert resumed.exit_code == 0, resumed.output
     assert "Wrote 6 episodes" in resumed.stdout
     again = collect("--episodes", "10", "--dataset-id", "cftool/parts-v0", "--root", str(tmp_path), "--resume")
@@ -267,7 +323,19 @@ def _wait_for(predicate, timeout: float, proc: subprocess.Popen | None = None) -
 def test_sigkill_mid_run_then_resume(tmp_path):
     dataset_id = "cftool/killed-v0"
     path = data_path(tmp_path, dataset_id)
-    args = ["collect", "--filter", "6p2z", "--policy", "random", "--episodes", "400", "--dataset-id", dataset_id, "--root", str(tmp_path)]
+    args = [
+        "collect",
+        "--filter",
+        "6p2z",
+        "--policy",
+        "random",
+        "--episodes",
+        "400",
+        "--dataset-id",
+        dataset_id,
+        "--root",
+        str(tmp_path),
+    ]
     proc = subprocess.Popen([*CFTOOL, *args, "--num-envs", "8"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     try:
         _wait_for(lambda: listed(path) >= 12, timeout=240, proc=proc)
@@ -293,7 +361,21 @@ def test_full_disk_stops_with_one_line_and_resumes(tmp_path):
     """A file-size limit makes the disk refuse data mid-run (EFBIG, handled like ENOSPC)."""
     dataset_id = "cftool/full-v0"
     path = data_path(tmp_path, dataset_id)
-    args = ["collect", "--filter", "6p2z", "--policy", "random", "--episodes", "30", "--num-envs", "4", "--dataset-id", dataset_id, "--root", str(tmp_path)]
+    args = [
+        "collect",
+        "--filter",
+        "6p2z",
+        "--policy",
+        "random",
+        "--episodes",
+        "30",
+        "--num-envs",
+        "4",
+        "--dataset-id",
+        dataset_id,
+        "--root",
+        str(tmp_path),
+    ]
 
     def limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (1_500_000, 1_500_000))
@@ -317,7 +399,16 @@ def test_collect_library_progress(tmp_path):
     from cftool.collect import collect as run_collect
 
     states = []
-    result = run_collect(SPEC, "zero", 5, "cftool/lib-v0", root=tmp_path, num_envs=2, seed=3, progress=lambda s: states.append((s.done, s.total, s.steps)))
+    result = run_collect(
+        SPEC,
+        "zero",
+        5,
+        "cftool/lib-v0",
+        root=tmp_path,
+        num_envs=2,
+        seed=3,
+        progress=lambda s: states.append((s.done, s.total, s.steps)),
+    )
     assert result.new_episodes == 5 and result.total_episodes == 5 and result.new_steps == result.total_steps
     assert [s[0] for s in states] == [0, 1, 2, 3, 4, 5] and states[-1][1] == 5 and states[-1][2] == result.new_steps
     with open_dataset("cftool/lib-v0", tmp_path) as ds:

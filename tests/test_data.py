@@ -58,7 +58,14 @@ def make_episode(index: int, steps: int, terminated: bool, obs_dim: int = OBS_DI
 
 
 def create(path: Path, **kw) -> DatasetWriter:
-    return DatasetWriter.create(path, dataset_id="test/unit-v0", observation_space=OBS_SPACE, action_space=ACT_SPACE, algorithm_name="unit", **kw)
+    return DatasetWriter.create(
+        path,
+        dataset_id="test/unit-v0",
+        observation_space=OBS_SPACE,
+        action_space=ACT_SPACE,
+        algorithm_name="unit",
+        **kw,
+    )
 
 
 def write_dataset(path: Path, lengths=(3, 1, 7, 12), **kw) -> list[dict]:
@@ -93,6 +100,7 @@ def test_default_root_follows_minari(monkeypatch, tmp_path):
 
 def test_space_serialisation_matches_minari():
     from minari import serialization  # a hard dependency: missing, the suite fails here
+
     space = gym.spaces.Box(-1.0, 1.0, (808,), dtype=np.float32)
     assert serialize_space(space) == serialization.serialize_space(space)
     back = deserialize_space(serialize_space(space))
@@ -119,7 +127,9 @@ def test_round_trip(tmp_path, options):
             assert stored.success == (i % 2 == 0)
         assert ds[-1].id == 3
     metadata = json.loads((path / "metadata.json").read_text())
-    assert metadata["total_episodes"] == 4 and metadata["total_steps"] == 23 and metadata["dataset_id"] == "test/unit-v0"
+    assert (
+        metadata["total_episodes"] == 4 and metadata["total_steps"] == 23 and metadata["dataset_id"] == "test/unit-v0"
+    )
     assert metadata["algorithm_name"] == "unit" and metadata["data_format"] == "hdf5"
     assert not journal_path(path / "main_data.hdf5").exists()  # a clean close leaves no journal
 
@@ -130,7 +140,9 @@ def test_every_compression_level_compresses_and_reads_back(tmp_path, level):
     obs = np.repeat(np.linspace(-1, 1, 6, dtype=np.float32)[:, None], OBS_SPACE.shape[0], axis=1)
     ep = make_episode(0, 5, True)
     path = tmp_path / "data"
-    with DatasetWriter.create(path, dataset_id="t/lvl-v0", observation_space=OBS_SPACE, action_space=ACT_SPACE, compression_level=level) as w:
+    with DatasetWriter.create(
+        path, dataset_id="t/lvl-v0", observation_space=OBS_SPACE, action_space=ACT_SPACE, compression_level=level
+    ) as w:
         w.append(obs, ep["actions"], ep["rewards"], ep["terminations"], ep["truncations"], seed=1)
     with h5py.File(path / "main_data.hdf5", "r") as f:
         dset = f["episode_0/observations"]
@@ -142,7 +154,13 @@ def test_every_compression_level_compresses_and_reads_back(tmp_path, level):
 
 def test_unknown_compression_level_is_refused(tmp_path):
     with pytest.raises(ValueError, match="compression_level"):
-        DatasetWriter.create(tmp_path / "data", dataset_id="t/lvl-v0", observation_space=OBS_SPACE, action_space=ACT_SPACE, compression_level=9)
+        DatasetWriter.create(
+            tmp_path / "data",
+            dataset_id="t/lvl-v0",
+            observation_space=OBS_SPACE,
+            action_space=ACT_SPACE,
+            compression_level=9,
+        )
     assert not (tmp_path / "data").exists()  # refused before anything was written
 
 
@@ -157,7 +175,12 @@ def test_large_episode_spans_several_compressed_chunks(tmp_path):
         writer.append(obs, ep["actions"], ep["rewards"], ep["terminations"], ep["truncations"], seed=1)
     with h5py.File(path / "main_data.hdf5", "r") as f:
         dset = f["episode_0/observations"]
-        assert dset.compression == "gzip" and dset.shuffle and dset.chunks == (64, obs_dim) and dset.maxshape == (None, obs_dim)
+        assert (
+            dset.compression == "gzip"
+            and dset.shuffle
+            and dset.chunks == (64, obs_dim)
+            and dset.maxshape == (None, obs_dim)
+        )
         np.testing.assert_array_equal(dset[()], obs)
         assert f["episode_0/terminations"].compression == "gzip"
 
@@ -198,9 +221,19 @@ def test_open_dataset_by_id(tmp_path):
     [
         (lambda p: (p / "metadata.json").write_text("{not json"), "not valid JSON"),
         (lambda p: (p / "metadata.json").write_text(json.dumps({"hello": 1})), "not a Minari metadata file"),
-        (lambda p: (p / "metadata.json").write_text(json.dumps({**json.loads((p / "metadata.json").read_text()), "data_format": "arrow"})), "arrow"),
+        (
+            lambda p: (p / "metadata.json").write_text(
+                json.dumps({**json.loads((p / "metadata.json").read_text()), "data_format": "arrow"})
+            ),
+            "arrow",
+        ),
         (lambda p: (p / "main_data.hdf5").write_bytes(b"this is not an HDF5 file" * 100), "not a readable HDF5 file"),
-        (lambda p: (p / "metadata.json").write_text(json.dumps({**json.loads((p / "metadata.json").read_text()), "total_episodes": 9})), "episode_4 is missing"),
+        (
+            lambda p: (p / "metadata.json").write_text(
+                json.dumps({**json.loads((p / "metadata.json").read_text()), "total_episodes": 9})
+            ),
+            "episode_4 is missing",
+        ),
     ],
     ids=["bad-json", "foreign-json", "arrow", "not-hdf5", "missing-episode"],
 )
@@ -285,7 +318,9 @@ def test_stale_journal_is_dropped_without_undo(tmp_path):
     write_dataset(path)
     # a journal of an earlier commit (2 episodes) next to metadata listing 4: the commit went through
     jpath = journal_path(path / "main_data.hdf5")
-    jpath.write_bytes(journal_module._HEADER.pack(journal_module.MAGIC, 2, 10) + journal_module._RECORD.pack(0, 4) + b"junk")
+    jpath.write_bytes(
+        journal_module._HEADER.pack(journal_module.MAGIC, 2, 10) + journal_module._RECORD.pack(0, 4) + b"junk"
+    )
     with Dataset(path) as ds:
         assert not ds.recovered and len(ds) == 4
     assert not jpath.exists()
@@ -433,13 +468,23 @@ def _sequential_buffer(episodes, size, n_envs, handle_timeout_termination=True, 
     """What SB3's own add() stores for the same steps (the reference)."""
     from stable_baselines3.common.buffers import ReplayBuffer
 
-    buffer = ReplayBuffer(size, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=n_envs, handle_timeout_termination=handle_timeout_termination, optimize_memory_usage=optimize)
+    buffer = ReplayBuffer(
+        size,
+        OBS_SPACE,
+        ACT_SPACE,
+        device="cpu",
+        n_envs=n_envs,
+        handle_timeout_termination=handle_timeout_termination,
+        optimize_memory_usage=optimize,
+    )
     rows = []
     for ep in episodes:
         for t in range(len(ep["rewards"])):
             done = bool(ep["terminations"][t] or ep["truncations"][t])
             trunc = bool(ep["truncations"][t] and not ep["terminations"][t])
-            rows.append((ep["observations"][t], ep["observations"][t + 1], ep["actions"][t], ep["rewards"][t], done, trunc))
+            rows.append(
+                (ep["observations"][t], ep["observations"][t + 1], ep["actions"][t], ep["rewards"][t], done, trunc)
+            )
     for start in range(0, len(rows) - len(rows) % n_envs, n_envs):
         chunk = rows[start : start + n_envs]
         buffer.add(
@@ -508,7 +553,9 @@ def test_replay_buffer_optimize_memory_usage(tmp_path):
     path = tmp_path / "data"
     episodes = write_dataset(path)
     reference = _sequential_buffer(episodes, 50, 1, handle_timeout_termination=False, optimize=True)
-    buffer = ReplayBuffer(50, OBS_SPACE, ACT_SPACE, device="cpu", optimize_memory_usage=True, handle_timeout_termination=False)
+    buffer = ReplayBuffer(
+        50, OBS_SPACE, ACT_SPACE, device="cpu", optimize_memory_usage=True, handle_timeout_termination=False
+    )
     with Dataset(path) as ds:
         fill_replay_buffer(buffer, ds)
     np.testing.assert_array_equal(buffer.observations, reference.observations)

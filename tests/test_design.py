@@ -177,7 +177,9 @@ def test_synthesis_realises_the_generalized_chebyshev_response(name, zeros):
         M[i, j] = M[j, i] = value
     m_s, m_l = np.zeros(n), np.zeros(n)
     m_s[spec.source_index], m_l[spec.load_index] = x[-2], x[-1]
-    np.testing.assert_allclose(np.sort(transmission_zeros(M, spec.source_index, spec.load_index).real), zeros, atol=1e-8)
+    np.testing.assert_allclose(
+        np.sort(transmission_zeros(M, spec.source_index, spec.load_index).real), zeros, atol=1e-8
+    )
     lam = np.linspace(-4, 4, 1601)
     s = s_parameters(M, m_s, m_l, np.inf, spec.f0_hz, spec.bw_hz, lambda_to_mhz(lam, spec.f0_hz, spec.bw_hz) * 1e6)
     s11, s21 = generalized_chebyshev_response(lam, n, 26.0, zeros)

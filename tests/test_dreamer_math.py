@@ -143,8 +143,12 @@ def test_kl_balancing_splits_the_gradient_between_prior_and_posterior(balance):
     assert float(loss.detach()) == pytest.approx(kl_mean, rel=1e-6)
     loss.backward()
     g_m1, g_s1, g_m2, g_s2 = (g.detach() / 2 for g in closed_form_gradients(m1, s1, m2, s2))  # batch of 2
-    for grad, want, share in ((m1.grad, g_m1, 1 - balance), (s1.grad, g_s1, 1 - balance),
-                              (m2.grad, g_m2, balance), (s2.grad, g_s2, balance)):  # fmt: skip
+    for grad, want, share in (
+        (m1.grad, g_m1, 1 - balance),
+        (s1.grad, g_s1, 1 - balance),
+        (m2.grad, g_m2, balance),
+        (s2.grad, g_s2, balance),
+    ):
         np.testing.assert_allclose(grad.numpy(), (share * want).numpy(), rtol=1e-5, atol=1e-7)
 
 
@@ -181,8 +185,13 @@ def test_world_model_uses_the_configured_balance_and_free_nats(monkeypatch):
     cfg = tiny_config("6p2z", kl_balance=0.65, kl_free=0.25, kl_scale=2.0)
     agent = DreamerAgent(cfg, 20, 3, num_envs=1, seed=0)
     rng = np.random.default_rng(0)
-    agent.replay.add_episode(rng.uniform(-1, 1, (21, 20)), rng.uniform(-1, 1, (20, 3)), -rng.uniform(0, 1, 20),
-                             np.r_[np.zeros(19, bool), True], stream=0)  # fmt: skip
+    agent.replay.add_episode(
+        rng.uniform(-1, 1, (21, 20)),
+        rng.uniform(-1, 1, (20, 3)),
+        -rng.uniform(0, 1, 20),
+        np.r_[np.zeros(19, bool), True],
+        stream=0,
+    )
     seen = []
     real = RSSM.kl_loss
 

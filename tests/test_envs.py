@@ -167,7 +167,15 @@ def test_sac_learns_on_the_sb3_vec_env():
 
     spec = resolve_spec("6p2z")
     env = make_sb3_vec_env(2, filter_name="6p2z", seed=0)
-    model = SAC("MlpPolicy", env, learning_starts=50, batch_size=32, buffer_size=1000, policy_kwargs={"net_arch": [32, 32]}, seed=0)
+    model = SAC(
+        "MlpPolicy",
+        env,
+        learning_starts=50,
+        batch_size=32,
+        buffer_size=1000,
+        policy_kwargs={"net_arch": [32, 32]},
+        seed=0,
+    )
     actor = [p.detach().clone() for p in model.actor.parameters()]
     model.learn(total_timesteps=300)
     assert model.num_timesteps == 300
@@ -215,7 +223,9 @@ def test_batched_core_equals_single_cores():
         np.testing.assert_array_equal(done, [i for i, p in enumerate(parts) if p.terminated[0] or p.truncated[0]])
         if done.size:
             new_obs, _ = batched.reset(done)
-            np.testing.assert_allclose(new_obs, np.concatenate([singles[i].reset()[0] for i in done]), rtol=0, atol=1e-6)
+            np.testing.assert_allclose(
+                new_obs, np.concatenate([singles[i].reset()[0] for i in done]), rtol=0, atol=1e-6
+            )
 
 
 @pytest.mark.parametrize("name", ["6p2z", "8p4z"])

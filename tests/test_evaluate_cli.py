@@ -21,10 +21,39 @@ from cftool.spec import SPEC_DIR, resolve_spec
 
 runner = CliRunner()
 SPEC = resolve_spec("6p2z")
-TINY_SAC = ["--filter", "6p2z", "--steps", "100", "--eval-every", "100", "--eval-n", "4", "--net-arch", "16,16", "--buffer-size", "1000",
-            "--no-progress", "--torch-threads", "1"]  # fmt: skip
-KEYS = {"success_rate", "ci_low", "ci_high", "mean_steps", "mean_return", "n", "seed", "failures_per_mask", "policy", "filter",
-        "training_run_id", "step", "successes", "evaluation_run_id"}  # fmt: skip
+TINY_SAC = [
+    "--filter",
+    "6p2z",
+    "--steps",
+    "100",
+    "--eval-every",
+    "100",
+    "--eval-n",
+    "4",
+    "--net-arch",
+    "16,16",
+    "--buffer-size",
+    "1000",
+    "--no-progress",
+    "--torch-threads",
+    "1",
+]
+KEYS = {
+    "success_rate",
+    "ci_low",
+    "ci_high",
+    "mean_steps",
+    "mean_return",
+    "n",
+    "seed",
+    "failures_per_mask",
+    "policy",
+    "filter",
+    "training_run_id",
+    "step",
+    "successes",
+    "evaluation_run_id",
+}
 VARYING = {"wall_seconds", "evaluation_run_id"}  # all other fields must repeat exactly
 
 
@@ -79,7 +108,14 @@ def test_random_policy_json_is_reproducible_and_matches_the_engine(uri):
     assert KEYS <= set(first)
     assert numbers(first) == numbers(again)
     assert first["evaluation_run_id"] != again["evaluation_run_id"]
-    assert (first["policy"], first["filter"], first["n"], first["seed"], first["step"], first["training_run_id"]) == ("random", "6p2z", 20, 3, 0, None)
+    assert (first["policy"], first["filter"], first["n"], first["seed"], first["step"], first["training_run_id"]) == (
+        "random",
+        "6p2z",
+        20,
+        3,
+        0,
+        None,
+    )
     # The numbers are the shared engine's on the evaluation filters of seed 3, the policy seeded with it.
     from cftool.agents.base import make_policy
 
@@ -88,27 +124,49 @@ def test_random_policy_json_is_reproducible_and_matches_the_engine(uri):
     assert first["successes"] == direct.successes and first["success_rate"] == direct.successes / 20
     assert (first["ci_low"], first["ci_high"]) == pytest.approx(wilson_interval(direct.successes, 20))
     assert first["failures_per_mask"] == direct.failures_per_mask
-    other = evaluate_json("--policy", "random", "--filter", "6p2z", "--n", "20", "--seed", "4", "--num-envs", "8", uri=uri)
+    other = evaluate_json(
+        "--policy", "random", "--filter", "6p2z", "--n", "20", "--seed", "4", "--num-envs", "8", uri=uri
+    )
     assert other["mean_return"] != first["mean_return"]
 
 
 def test_evaluation_run_has_the_tags_params_metrics_and_artifacts(uri):
     from cftool import tracking
 
-    payload = evaluate_json("--policy", "zero", "--filter", "6p2z", "--n", "12", "--seed", "5", "--num-envs", "4", uri=uri)
+    payload = evaluate_json(
+        "--policy", "zero", "--filter", "6p2z", "--n", "12", "--seed", "5", "--num-envs", "4", uri=uri
+    )
     run = tracking.find_run(payload["evaluation_run_id"], tracking_uri=uri)
     assert run.name == "eval-zero" and run.get().info.status == "FINISHED"
     assert run.get().info.experiment_id == tracking.get_or_create_experiment("6p2z", uri)
     tags = run.tags
     assert tracking.run_kind(tags) == tracking.RUN_KIND_EVALUATION
-    assert (tags["algorithm"], tags["variant"], tags["filter"], tags["seed"], tags["eval_seed"]) == ("zero", "default", "6p2z", "5", "5")
+    assert (tags["algorithm"], tags["variant"], tags["filter"], tags["seed"], tags["eval_seed"]) == (
+        "zero",
+        "default",
+        "6p2z",
+        "5",
+        "5",
+    )
     assert tracking.TRAINING_RUN_TAG not in tags
-    assert {k: run.params[k] for k in ("n", "seed", "num_envs", "step")} == {"n": "12", "seed": "5", "num_envs": "4", "step": "0"}
-    for key, value in (("eval/success_rate", payload["success_rate"]), ("eval/success_ci_low", payload["ci_low"]),
-                       ("eval/success_ci_high", payload["ci_high"]), ("eval/mean_return", payload["mean_return"]), ("eval/n", 12)):  # fmt: skip
+    assert {k: run.params[k] for k in ("n", "seed", "num_envs", "step")} == {
+        "n": "12",
+        "seed": "5",
+        "num_envs": "4",
+        "step": "0",
+    }
+    for key, value in (
+        ("eval/success_rate", payload["success_rate"]),
+        ("eval/success_ci_low", payload["ci_low"]),
+        ("eval/success_ci_high", payload["ci_high"]),
+        ("eval/mean_return", payload["mean_return"]),
+        ("eval/n", 12),
+    ):
         assert run.metric_history(key) == [(0, pytest.approx(value))], key
-    (step, mean_steps), = run.metric_history("eval/mean_steps")
-    assert payload["mean_steps"] is None and step == 0 and np.isnan(mean_steps)  # no success: NaN in MLflow, null in JSON
+    ((step, mean_steps),) = run.metric_history("eval/mean_steps")
+    assert (
+        payload["mean_steps"] is None and step == 0 and np.isnan(mean_steps)
+    )  # no success: NaN in MLflow, null in JSON
     assert json.loads(run.fetch("evaluation.json").read_text()) == payload
     rows = run.fetch("episodes.csv").read_text().splitlines()
     assert rows[0] == "seed,success,steps,return" and len(rows) == 13
@@ -121,8 +179,22 @@ def test_save_dataset_and_figure(uri, tmp_path):
     from cftool.data import open_dataset
 
     figure = tmp_path / "episodes.png"
-    args = ["--policy", "zero", "--filter", "6p2z", "--n", "6", "--num-envs", "4", "--save-dataset", "cftool/eval-zero-v0",
-            "--root", str(tmp_path), "--figure", str(figure)]  # fmt: skip
+    args = [
+        "--policy",
+        "zero",
+        "--filter",
+        "6p2z",
+        "--n",
+        "6",
+        "--num-envs",
+        "4",
+        "--save-dataset",
+        "cftool/eval-zero-v0",
+        "--root",
+        str(tmp_path),
+        "--figure",
+        str(figure),
+    ]
     payload = evaluate_json(*args, uri=uri)
     with open_dataset("cftool/eval-zero-v0", tmp_path) as ds:
         episodes = list(ds)
@@ -147,7 +219,9 @@ def test_figure_steps_and_observation_response():
     from cftool.evaluate import figure_steps, observation_sparams
     from cftool.envs.single import CavityFilterEnv
 
-    assert figure_steps(100) == [0, 1, 2, 3, 100] and figure_steps(2) == [0, 1, 2] and figure_steps(4) == [0, 1, 2, 3, 4]
+    assert (
+        figure_steps(100) == [0, 1, 2, 3, 100] and figure_steps(2) == [0, 1, 2] and figure_steps(4) == [0, 1, 2, 3, 4]
+    )
     env = CavityFilterEnv(spec=SPEC)
     obs, _ = env.reset(seed=7)
     s = observation_sparams(SPEC, obs)
@@ -197,15 +271,27 @@ def test_evaluate_run_loads_the_checkpoint_and_links_the_training_run(seeds_run,
     run = tracking.find_run(payload["evaluation_run_id"], tracking_uri=uri)
     tags = run.tags
     assert run.name == "eval-sac-seed1" and tags[tracking.TRAINING_RUN_TAG] == training.run_id
-    assert (tags["algorithm"], tags["variant"], tags["seed"], tags[tracking.RUN_KIND_TAG]) == ("sac", "sb3-default", "1", "evaluation")
-    assert run.metric_history("eval/success_rate") == [(100, pytest.approx(payload["success_rate"]))]  # step = the checkpoint's env step
+    assert (tags["algorithm"], tags["variant"], tags["seed"], tags[tracking.RUN_KIND_TAG]) == (
+        "sac",
+        "sb3-default",
+        "1",
+        "evaluation",
+    )
+    assert run.metric_history("eval/success_rate") == [
+        (100, pytest.approx(payload["success_rate"]))
+    ]  # step = the checkpoint's env step
     # No source: the newest finished training run (not the evaluation or parent runs logged since).
     assert evaluate_json("--n", "10", uri=uri)["training_run_id"] == training.run_id
     # The checkpoint folder itself: detected as SAC, linked to its run, the same numbers.
     folder = training.local_artifact_dir / "checkpoints/step-000000100"
     from_folder = evaluate_json("--checkpoint", str(folder), "--n", "10", uri=uri)
     assert numbers(from_folder) | {"checkpoint": None} == numbers(payload) | {"checkpoint": None}
-    assert evaluate_json("--checkpoint", str(folder / "model.zip"), "--filter", "6p2z", "--n", "10", uri=uri)["mean_return"] == payload["mean_return"]
+    assert (
+        evaluate_json("--checkpoint", str(folder / "model.zip"), "--filter", "6p2z", "--n", "10", uri=uri)[
+            "mean_return"
+        ]
+        == payload["mean_return"]
+    )
 
 
 def test_collect_plays_a_trained_agent_from_a_run_or_a_checkpoint(seeds_run, uri, tmp_path, monkeypatch):
@@ -219,20 +305,66 @@ def test_collect_plays_a_trained_agent_from_a_run_or_a_checkpoint(seeds_run, uri
     folder = training.local_artifact_dir / "checkpoints/step-000000100"
     model = load_sac_policy(folder)
     for ref, name in ((training.run_id, "by-run-v0"), (str(folder), "by-folder-v0")):
-        result = runner.invoke(app, ["collect", "--filter", "6p2z", "--policy", ref, "--episodes", "3", "--num-envs", "3",
-                                     "--dataset-id", f"cftool/{name}", "--root", str(tmp_path)])  # fmt: skip
+        result = runner.invoke(
+            app,
+            [
+                "collect",
+                "--filter",
+                "6p2z",
+                "--policy",
+                ref,
+                "--episodes",
+                "3",
+                "--num-envs",
+                "3",
+                "--dataset-id",
+                f"cftool/{name}",
+                "--root",
+                str(tmp_path),
+            ],
+        )
         assert result.exit_code == 0, result.output
         episodes = list(open_dataset(f"cftool/{name}", tmp_path).episodes())
         assert len(episodes) == 3
         first = episodes[0]
         expected, _ = model.predict(first.observations[:-1], deterministic=True)
         np.testing.assert_allclose(first.actions, np.clip(expected, -1, 1), atol=1e-6)
-    bad = runner.invoke(app, ["collect", "--filter", "8p4z", "--policy", training.run_id, "--episodes", "1",
-                              "--dataset-id", "cftool/bad-v0", "--root", str(tmp_path)])  # fmt: skip
+    bad = runner.invoke(
+        app,
+        [
+            "collect",
+            "--filter",
+            "8p4z",
+            "--policy",
+            training.run_id,
+            "--episodes",
+            "1",
+            "--dataset-id",
+            "cftool/bad-v0",
+            "--root",
+            str(tmp_path),
+        ],
+    )
     assert bad.exit_code == 2 and "does not fit 8p4z" in bad.output and "Traceback" not in bad.output, bad.output
-    unknown = runner.invoke(app, ["collect", "--filter", "6p2z", "--policy", "no-such-agent", "--episodes", "1",
-                                  "--dataset-id", "cftool/bad-v0", "--root", str(tmp_path)])  # fmt: skip
-    assert unknown.exit_code == 2 and "unknown policy" in unknown.output and len(unknown.stderr.strip().splitlines()) == 1, unknown.output
+    unknown = runner.invoke(
+        app,
+        [
+            "collect",
+            "--filter",
+            "6p2z",
+            "--policy",
+            "no-such-agent",
+            "--episodes",
+            "1",
+            "--dataset-id",
+            "cftool/bad-v0",
+            "--root",
+            str(tmp_path),
+        ],
+    )
+    assert (
+        unknown.exit_code == 2 and "unknown policy" in unknown.output and len(unknown.stderr.strip().splitlines()) == 1
+    ), unknown.output
 
 
 def test_evaluate_a_dreamer_run_and_checkpoint(uri):
@@ -241,7 +373,12 @@ def test_evaluate_a_dreamer_run_and_checkpoint(uri):
 
     trained = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     payload = evaluate_json("--run", trained.run_id, "--n", "4", "--num-envs", "4", uri=uri)
-    assert (payload["policy"], payload["variant"], payload["step"], payload["training_run_id"]) == ("dreamer", "learned", 60, trained.run_id)
+    assert (payload["policy"], payload["variant"], payload["step"], payload["training_run_id"]) == (
+        "dreamer",
+        "learned",
+        60,
+        trained.run_id,
+    )
     from cftool import tracking
 
     folder = tracking.find_run(trained.run_id, tracking_uri=uri).local_artifact_dir / "checkpoints/step-000000060"
@@ -259,7 +396,9 @@ def test_seeds_on_train_dreamer(uri, monkeypatch):
         return dcfg.tiny_config(filter_name, total_steps=total_steps or 40, eval_every=eval_every or 20, **overrides)
 
     monkeypatch.setattr(dcfg, "default_config", tiny_default)
-    result = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--seeds", "5,7", "--no-progress", "--tracking-uri", uri])
+    result = runner.invoke(
+        app, ["train-dreamer", "--filter", "6p2z", "--seeds", "5,7", "--no-progress", "--tracking-uri", uri]
+    )
     assert result.exit_code == 0, result.output
     parent = tracking.find_run("dreamer-learned-seeds5,7", "6p2z", uri)
     assert tracking.run_kind(parent.tags) == tracking.RUN_KIND_PARENT and parent.tags["variant"] == "learned"
@@ -325,7 +464,9 @@ def unfinished_run(uri):
     """A training run without a checkpoint (it stopped before its first one)."""
     from cftool import tracking
 
-    run = tracking.start_run("6p2z", "sac-nockpt", tags=tracking.standard_tags("sac", "6p2z", 9, "sb3-default"), tracking_uri=uri)
+    run = tracking.start_run(
+        "6p2z", "sac-nockpt", tags=tracking.standard_tags("sac", "6p2z", 9, "sb3-default"), tracking_uri=uri
+    )
     run.finish("KILLED")
     return run
 
@@ -336,7 +477,10 @@ def unfinished_run(uri):
         (["--run", "no-such-run"], "no run with id or name 'no-such-run'"),
         (["--run", "sac-nockpt"], "has no checkpoint"),
         (["--run", "x", "--policy", "random"], "give one of --run, --checkpoint and --policy"),
-        (["--policy", "no-such-policy", "--filter", "6p2z"], "unknown policy 'no-such-policy'; expected one of: random"),
+        (
+            ["--policy", "no-such-policy", "--filter", "6p2z"],
+            "unknown policy 'no-such-policy'; expected one of: random",
+        ),
         (["--policy", "random"], "needs the filter"),
         (["--policy", "random", "--filter", "6p2z", "--n", "0"], "--n must be at least 1"),
         (["--policy", "random", "--filter", "6p2z", "--seed", "-1"], "--seed must be >= 0"),
@@ -377,7 +521,11 @@ def test_parse_and_format_seeds():
 
     assert parse_seeds("0-9") == list(range(10)) and parse_seeds("0,3,5") == [0, 3, 5] and parse_seeds("4") == [4]
     assert parse_seeds("0-2, 7") == [0, 1, 2, 7]
-    assert format_seeds(range(10)) == "0-9" and format_seeds([0, 3, 5]) == "0,3,5" and format_seeds([0, 1, 2, 7, 8]) == "0-2,7,8"
+    assert (
+        format_seeds(range(10)) == "0-9"
+        and format_seeds([0, 3, 5]) == "0,3,5"
+        and format_seeds([0, 1, 2, 7, 8]) == "0-2,7,8"
+    )
     assert format_seeds([4]) == "4" and format_seeds([0, 1]) == "0,1"
 
 
@@ -391,7 +539,9 @@ def test_train_dreamer_set_changes_config_fields_and_logs_them(uri, monkeypatch)
 
     monkeypatch.setattr(dcfg, "default_config", tiny_default)
     args = ["train-dreamer", "--filter", "6p2z", "--no-progress", "--tracking-uri", uri]
-    result = runner.invoke(app, [*args, "--set", "model.discount=0.5", "--set", "batch_length=6", "--set", "variant_suffix=g05"])
+    result = runner.invoke(
+        app, [*args, "--set", "model.discount=0.5", "--set", "batch_length=6", "--set", "variant_suffix=g05"]
+    )
     assert result.exit_code == 0, result.output
     run = tracking.find_run("dreamer-learned-g05-seed0", "6p2z", uri)
     params = run.get().data.params

@@ -67,7 +67,9 @@ def test_recorded_trajectories_are_complete():
     spec = resolve_spec("6p2z")
     records = []
     seeds = evaluation_seeds(0, 5)
-    summaries = run_episodes(make_policy("random", spec), spec, seeds, num_envs=2, record=True, on_episode=records.append)
+    summaries = run_episodes(
+        make_policy("random", spec), spec, seeds, num_envs=2, record=True, on_episode=records.append
+    )
     assert sorted(r.seed for r in records) == sorted(int(s) for s in seeds)
     for r in records:
         t = len(r.actions)
@@ -98,7 +100,11 @@ def test_recorded_trajectories_replay_on_a_single_env():
         for t, action in enumerate(r.actions):
             obs, reward, terminated, truncated, info = env.step(action)
             np.testing.assert_allclose(obs, r.observations[t + 1], atol=1e-6)
-            assert reward == pytest.approx(r.rewards[t]) and terminated == r.terminations[t] and truncated == r.truncations[t]
+            assert (
+                reward == pytest.approx(r.rewards[t])
+                and terminated == r.terminations[t]
+                and truncated == r.truncations[t]
+            )
             assert info["is_success"] == r.success[t]
 
 

@@ -92,10 +92,20 @@ def test_former_module_reexports_the_kernels_themselves():
         threads,
     )
 
-    owners = {"prepared_batch": assembly, "pole_residue_batch": eigensolver, "LANES": jit, "measure_batch": measurement,
-              "measure_rows": measurement, "PARALLEL_MIN_BATCH": threads, "kernel_threads": threads,
-              "run_split": threads, "set_kernel_threads": threads, "JITTER_STREAM": random_normals,
-              "NOISE_STREAM": random_normals, "normals_batch": random_normals}  # fmt: skip
+    owners = {
+        "prepared_batch": assembly,
+        "pole_residue_batch": eigensolver,
+        "LANES": jit,
+        "measure_batch": measurement,
+        "measure_rows": measurement,
+        "PARALLEL_MIN_BATCH": threads,
+        "kernel_threads": threads,
+        "run_split": threads,
+        "set_kernel_threads": threads,
+        "JITTER_STREAM": random_normals,
+        "NOISE_STREAM": random_normals,
+        "normals_batch": random_normals,
+    }
     assert sorted(_kernels.__all__) == sorted(owners)
     for name, owner in owners.items():
         assert getattr(_kernels, name) is getattr(owner, name), name

@@ -28,8 +28,19 @@ from typer.testing import CliRunner
 from cftool.cli import app
 
 runner = CliRunner()
-TINY_SAC = ["--filter", "6p2z", "--eval-n", "4", "--net-arch", "16", "--buffer-size", "2000", "--no-progress",
-            "--threads", "1"]  # fmt: skip
+TINY_SAC = [
+    "--filter",
+    "6p2z",
+    "--eval-n",
+    "4",
+    "--net-arch",
+    "16",
+    "--buffer-size",
+    "2000",
+    "--no-progress",
+    "--threads",
+    "1",
+]
 
 
 @pytest.fixture
@@ -272,10 +283,24 @@ def test_ctrl_c_stops_every_seed_with_a_checkpoint_and_prints_the_resume_command
     checkpoint: exit 130, both runs KILLED with a checkpoint, one --resume line per seed, the server gone."""
     from cftool import tracking
 
-    command = [sys.executable, "-m", "cftool", "train-sac", *TINY_SAC, "--steps", "5000", "--eval-every", "100",
-               "--seeds", "0-1", "--parallel", "2"]  # fmt: skip
-    process = subprocess.Popen(command, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                               start_new_session=True)  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "cftool",
+        "train-sac",
+        *TINY_SAC,
+        "--steps",
+        "5000",
+        "--eval-every",
+        "100",
+        "--seeds",
+        "0-1",
+        "--parallel",
+        "2",
+    ]
+    process = subprocess.Popen(
+        command, cwd=folder, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
     try:
         deadline = time.monotonic() + 400
         while time.monotonic() < deadline and not (_checkpoints(folder, 0) and _checkpoints(folder, 1)):
@@ -312,10 +337,20 @@ def test_a_seed_whose_worker_died_after_its_last_checkpoint_is_read_back_from_it
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     tags = tracking.standard_tags("sac", "6p2z", 1, "sb3-default")
     run = tracking.start_run("6p2z", "sac-seed1", tags=tags, tracking_uri=uri)
-    run.log_metrics({"eval/success_rate": 0.25, "eval/success_ci_low": 0.05, "eval/success_ci_high": 0.7, "eval/n": 4},
-                    100)  # fmt: skip
-    run.log_metrics({"eval/success_rate": 0.5, "eval/success_ci_low": 0.15, "eval/success_ci_high": 0.85, "eval/n": 4,
-                     "eval/mean_return": -300.0, "time/wall_seconds": 42.0}, 200)  # fmt: skip
+    run.log_metrics(
+        {"eval/success_rate": 0.25, "eval/success_ci_low": 0.05, "eval/success_ci_high": 0.7, "eval/n": 4}, 100
+    )
+    run.log_metrics(
+        {
+            "eval/success_rate": 0.5,
+            "eval/success_ci_low": 0.15,
+            "eval/success_ci_high": 0.85,
+            "eval/n": 4,
+            "eval/mean_return": -300.0,
+            "time/wall_seconds": 42.0,
+        },
+        200,
+    )
     run.set_tags({"cftool.checkpoint": "checkpoints/step-000000200", "cftool.checkpoint_step": "200"})
     result = parallel._finished_result(run.run_id, uri, 200)
     assert (result.run_id, result.steps, result.total_steps, result.interrupted) == (run.run_id, 200, 200, False)
@@ -349,8 +384,9 @@ def test_a_worker_killed_before_its_first_checkpoint_starts_the_seed_over_in_one
 
     killer = threading.Thread(target=kill_seed1_once_its_run_exists, daemon=True)
     killer.start()
-    result = runner.invoke(app, ["train-sac", *TINY_SAC, "--steps", "300", "--eval-every", "300", "--seeds", "0-1",
-                                 "--parallel", "2"])  # fmt: skip
+    result = runner.invoke(
+        app, ["train-sac", *TINY_SAC, "--steps", "300", "--eval-every", "300", "--seeds", "0-1", "--parallel", "2"]
+    )
     killer.join(5)
     assert result.exit_code == 0, result.output
     assert killed, "seed 1 checkpointed before it could be killed"
@@ -377,14 +413,48 @@ def test_on_a_ray_cluster_through_a_team_server_with_proxied_artifacts(folder):
     bin_dir = Path(sys.executable).parent
     ray_port, server_port = free_port(), free_port()
     env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"}
-    head = subprocess.Popen([str(bin_dir / "ray"), "start", "--head", "--port", str(ray_port), "--num-cpus", "2",
-                             "--include-dashboard", "false", "--block"], cwd=folder, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
-    server = subprocess.Popen([sys.executable, "-m", "mlflow", "server", "--backend-store-uri",
-                               f"sqlite:///{folder}/team.db", "--artifacts-destination", str(folder / "mlartifacts"),
-                               "--host", "127.0.0.1",
-                               "--port", str(server_port), "--workers", "1"], cwd=folder, env=env,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
+    head = subprocess.Popen(
+        [
+            str(bin_dir / "ray"),
+            "start",
+            "--head",
+            "--port",
+            str(ray_port),
+            "--num-cpus",
+            "2",
+            "--include-dashboard",
+            "false",
+            "--block",
+        ],
+        cwd=folder,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
+    server = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "mlflow",
+            "server",
+            "--backend-store-uri",
+            f"sqlite:///{folder}/team.db",
+            "--artifacts-destination",
+            str(folder / "mlartifacts"),
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(server_port),
+            "--workers",
+            "1",
+        ],
+        cwd=folder,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     uri = f"http://127.0.0.1:{server_port}"
     killed: dict[str, int] = {}
 
@@ -409,9 +479,25 @@ def test_on_a_ray_cluster_through_a_team_server_with_proxied_artifacts(folder):
         time.sleep(2)  # the server's port opens before it serves
         killer = threading.Thread(target=kill_seed1_after_its_first_checkpoint, daemon=True)
         killer.start()
-        result = runner.invoke(app, ["train-sac", *TINY_SAC, "--steps", "1500", "--eval-every", "100", "--seeds", "0-1",
-                                     "--parallel", "auto", "--ray-address", f"127.0.0.1:{ray_port}",
-                                     "--tracking-uri", uri])  # fmt: skip
+        result = runner.invoke(
+            app,
+            [
+                "train-sac",
+                *TINY_SAC,
+                "--steps",
+                "1500",
+                "--eval-every",
+                "100",
+                "--seeds",
+                "0-1",
+                "--parallel",
+                "auto",
+                "--ray-address",
+                f"127.0.0.1:{ray_port}",
+                "--tracking-uri",
+                uri,
+            ],
+        )
         killer.join(5)
         assert result.exit_code == 0, result.output
         assert f"on the Ray cluster at 127.0.0.1:{ray_port}, 2 at once, 1 torch thread each" in result.stderr

@@ -142,8 +142,9 @@ def s11_dips_mhz(model: FilterModel, drift_mhz: float) -> np.ndarray:
     minima = np.flatnonzero((level[1:-1] < level[:-2]) & (level[1:-1] < level[2:])) + 1
     dips = []
     for i in minima:
-        res = minimize_scalar(lambda f: float(s11_db(f)[0]), bounds=(grid[i - 1], grid[i + 1]), method="bounded",
-                              options={"xatol": 1e-6})  # fmt: skip
+        res = minimize_scalar(
+            lambda f: float(s11_db(f)[0]), bounds=(grid[i - 1], grid[i + 1]), method="bounded", options={"xatol": 1e-6}
+        )
         dips.append(res.x)
     return np.array(dips)
 
@@ -213,7 +214,7 @@ def test_numpy_solver_in_chunks_and_its_fallback(monkeypatch):
     M[97] = [[0.0, 0.5], [0.5, 0.0]]
     m_s[97], m_l[97] = [math.sqrt(1.5), 0.0], [0.0, math.sqrt(0.5)]
     lam = np.linspace(-3, 3, 61)  # includes λ = 0, where the defective pole sits
-    freq = (F0 * (lam * BW / F0 + np.sqrt((lam * BW / F0) ** 2 + 4)) / 2)
+    freq = F0 * (lam * BW / F0 + np.sqrt((lam * BW / F0) ** 2 + 4)) / 2
     got = s_parameters_numpy(M, m_s, m_l, qu, F0, BW, freq)
     assert calls == [1]
     assert np.isfinite(got.stacked()).all()

@@ -56,8 +56,10 @@ def _pair(spec, steps, **kwargs):
 
 def _adam_state(optimizer, params):
     """(step, exp_avg, exp_avg_sq) per parameter, in ``params`` order."""
-    return [(float(optimizer.state[p]["step"]), optimizer.state[p]["exp_avg"], optimizer.state[p]["exp_avg_sq"])
-            for p in params]
+    return [
+        (float(optimizer.state[p]["step"]), optimizer.state[p]["exp_avg"], optimizer.state[p]["exp_avg_sq"])
+        for p in params
+    ]
 
 
 # --- SB3's defaults ------------------------------------------------------------------------------
@@ -66,24 +68,51 @@ def _adam_state(optimizer, params):
 def test_cftool_sac_keeps_sb3s_default_hyperparameters(spec):
     """The training code builds ``FastSAC(..., **SACHyperparams().sb3_kwargs())``: every value must
     be SB3's own default, and the built model must equal a plain ``SAC("MlpPolicy", env)``."""
-    defaults = {k: p.default for k, p in inspect.signature(SAC.__init__).parameters.items()
-                if p.default is not inspect.Parameter.empty}
+    defaults = {
+        k: p.default
+        for k, p in inspect.signature(SAC.__init__).parameters.items()
+        if p.default is not inspect.Parameter.empty
+    }
     kwargs = SACHyperparams().sb3_kwargs()
-    for name in ("learning_rate", "batch_size", "buffer_size", "tau", "gamma", "target_entropy", "ent_coef",
-                 "train_freq", "gradient_steps", "learning_starts", "target_update_interval"):
+    for name in (
+        "learning_rate",
+        "batch_size",
+        "buffer_size",
+        "tau",
+        "gamma",
+        "target_entropy",
+        "ent_coef",
+        "train_freq",
+        "gradient_steps",
+        "learning_starts",
+        "target_update_interval",
+    ):
         assert kwargs[name] == defaults[name], name
     assert "policy_kwargs" not in kwargs  # SB3's default network
 
     small = {**kwargs, "buffer_size": 1000}  # only to keep the test's memory small
     fast = FastSAC("MlpPolicy", make_env(spec, 1, 0), device="cpu", **small)
     plain = SAC("MlpPolicy", make_env(spec, 1, 0), device="cpu", buffer_size=1000)
-    for name in ("learning_rate", "batch_size", "tau", "gamma", "target_entropy", "learning_starts",
-                 "gradient_steps", "target_update_interval", "train_freq", "ent_coef"):
+    for name in (
+        "learning_rate",
+        "batch_size",
+        "tau",
+        "gamma",
+        "target_entropy",
+        "learning_starts",
+        "gradient_steps",
+        "target_update_interval",
+        "train_freq",
+        "ent_coef",
+    ):
         assert getattr(fast, name) == getattr(plain, name), name
     assert fast.target_entropy == -float(spec.n_screws)  # SB3's "auto": -dim(action space)
     assert fast.train_freq.frequency == 1 and fast.train_freq.unit.value == "step" and fast.gradient_steps == 1
-    for a, b in ((fast.actor.optimizer, plain.actor.optimizer), (fast.critic.optimizer, plain.critic.optimizer),
-                 (fast.ent_coef_optimizer, plain.ent_coef_optimizer)):
+    for a, b in (
+        (fast.actor.optimizer, plain.actor.optimizer),
+        (fast.critic.optimizer, plain.critic.optimizer),
+        (fast.ent_coef_optimizer, plain.ent_coef_optimizer),
+    ):
         assert type(a) is type(b) is torch.optim.Adam
         assert a.defaults == b.defaults and a.param_groups[0]["lr"] == LR
     assert [p.shape for p in fast.policy.parameters()] == [p.shape for p in plain.policy.parameters()]
@@ -113,14 +142,21 @@ def _capture_grads(plain, fast):
 
         setattr(owner, attr, step)
 
-    for name, opt in (("actor", plain.actor.optimizer), ("critic", plain.critic.optimizer),
-                      ("ent", plain.ent_coef_optimizer)):
+    for name, opt in (
+        ("actor", plain.actor.optimizer),
+        ("critic", plain.critic.optimizer),
+        ("ent", plain.ent_coef_optimizer),
+    ):
         params = opt.param_groups[0]["params"]
         wrap(opt, "step", seen["plain"], lambda params=params: {id(p): p.grad.clone() for p in params})
     step = fast._fast_step()
     for packed in (step.pa, step.pc, step.pe):
-        wrap(packed, "adam_step", seen["fast"],
-             lambda packed=packed: {id(p): packed.view(packed.grad, i).clone() for i, p in enumerate(packed.params)})
+        wrap(
+            packed,
+            "adam_step",
+            seen["fast"],
+            lambda packed=packed: {id(p): packed.view(packed.grad, i).clone() for i, p in enumerate(packed.params)},
+        )
     return seen
 
 
@@ -156,8 +192,14 @@ def test_first_update_has_sb3s_gradients(spec):
     "kwargs",
     [
         {},  # SB3's defaults (buffer aside)
-        {"num_envs": 2, "ent_coef": 0.1, "policy_kwargs": {"net_arch": [64, 32], "n_critics": 3},
-         "train_freq": 2, "gradient_steps": 3, "target_update_interval": 2},
+        {
+            "num_envs": 2,
+            "ent_coef": 0.1,
+            "policy_kwargs": {"net_arch": [64, 32], "n_critics": 3},
+            "train_freq": 2,
+            "gradient_steps": 3,
+            "target_update_interval": 2,
+        },
     ],
     ids=["defaults", "2envs-fixed-alpha-3critics-3steps-every-2"],
 )
@@ -184,10 +226,13 @@ def test_seeded_run_gives_sb3s_weights_after_20_updates(spec, kwargs):
         assert (a - b).abs().max().item() <= 0.1 * LR  # measured: 5.7e-6 = 0.02 of it
         moved = max(moved, (b - s).abs().max().item())
     assert moved > 10 * LR  # the comparison is not between two untrained networks
-    for opt_a, opt_b, mods in ((plain.actor.optimizer, fast.actor.optimizer, (plain.actor, fast.actor)),
-                               (plain.critic.optimizer, fast.critic.optimizer, (plain.critic, fast.critic))):
-        for (sa, ma, va), (sb, mb, vb) in zip(_adam_state(opt_a, list(mods[0].parameters())),
-                                              _adam_state(opt_b, list(mods[1].parameters()))):
+    for opt_a, opt_b, mods in (
+        (plain.actor.optimizer, fast.actor.optimizer, (plain.actor, fast.actor)),
+        (plain.critic.optimizer, fast.critic.optimizer, (plain.critic, fast.critic)),
+    ):
+        for (sa, ma, va), (sb, mb, vb) in zip(
+            _adam_state(opt_a, list(mods[0].parameters())), _adam_state(opt_b, list(mods[1].parameters()))
+        ):
             assert sa == sb == n
             assert (ma - mb).abs().max() <= 1e-4 * ma.abs().max()  # measured: 2e-6
             assert (va - vb).abs().max() <= 1e-4 * va.abs().max()
@@ -228,8 +273,10 @@ def test_checkpoint_loads_with_plain_sb3_and_back(spec, tmp_path):
     for a, b in zip(fast.policy.state_dict().values(), plain.policy.state_dict().values()):
         assert torch.equal(a, b)
     assert plain.log_ent_coef.item() == fast.log_ent_coef.item()
-    for opt_f, opt_p in ((fast.actor.optimizer, plain.actor.optimizer),
-                         (fast.critic.optimizer, plain.critic.optimizer)):
+    for opt_f, opt_p in (
+        (fast.actor.optimizer, plain.actor.optimizer),
+        (fast.critic.optimizer, plain.critic.optimizer),
+    ):
         sf, sp = opt_f.state_dict()["state"], opt_p.state_dict()["state"]
         assert sf.keys() == sp.keys()
         for i in sf:
@@ -270,8 +317,10 @@ def test_loaded_model_continues_like_plain_sb3(spec, tmp_path):
     assert fast.fast_path == "fast"
     for a, b in zip(plain.policy.parameters(), fast.policy.parameters()):
         assert (a - b).abs().max().item() <= 0.1 * LR
-    for (sa, _, va), (sb, _, vb) in zip(_adam_state(plain.critic.optimizer, list(plain.critic.parameters())),
-                                        _adam_state(fast.critic.optimizer, list(fast.critic.parameters()))):
+    for (sa, _, va), (sb, _, vb) in zip(
+        _adam_state(plain.critic.optimizer, list(plain.critic.parameters())),
+        _adam_state(fast.critic.optimizer, list(fast.critic.parameters())),
+    ):
         assert sa == sb == 8
         assert (va - vb).abs().max() <= 1e-4 * va.abs().max()
 

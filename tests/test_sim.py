@@ -296,7 +296,9 @@ def test_lowpass_frequency_maps_the_band_edges_to_plus_minus_one():
     lam = lowpass_frequency(np.array([spec.passband.start_mhz, spec.passband.stop_mhz]) * 1e6, spec.f0_hz, spec.bw_hz)
     np.testing.assert_allclose(lam, [-1.0, 1.0], atol=1e-12)
     f = np.linspace(4600e6, 5200e6, 7)
-    np.testing.assert_allclose(lambda_to_mhz(lowpass_frequency(f, spec.f0_hz, spec.bw_hz), spec.f0_hz, spec.bw_hz) * 1e6, f)
+    np.testing.assert_allclose(
+        lambda_to_mhz(lowpass_frequency(f, spec.f0_hz, spec.bw_hz), spec.f0_hz, spec.bw_hz) * 1e6, f
+    )
 
 
 # --- Touchstone --------------------------------------------------------------------------------------
@@ -305,6 +307,7 @@ def test_lowpass_frequency_maps_the_band_edges_to_plus_minus_one():
 @pytest.mark.parametrize("name, points", [("6p2z", 101), ("8p4z", 121)])
 def test_touchstone_round_trip(tmp_path, name, points):
     import skrf  # a hard dependency: missing, the suite fails here
+
     spec = resolve_spec(name)
     model = FilterModel(spec)
     offsets, nt = model.sample(np.random.default_rng(0), 3)
@@ -382,7 +385,9 @@ def test_fast_path_lanes_and_single_instances_agree():
     full = s_parameters(M, m_s, m_l, qu, F0, BW, FREQ).stacked()
     alone = np.concatenate([s_parameters(M[i], m_s[i], m_l[i], qu[i], F0, BW, FREQ).stacked() for i in range(len(M))])
     np.testing.assert_allclose(alone, full, rtol=0, atol=1e-11)
-    np.testing.assert_array_equal(s_parameters(M[:LANES], m_s[:LANES], m_l[:LANES], qu[:LANES], F0, BW, FREQ).stacked(), full[:LANES])
+    np.testing.assert_array_equal(
+        s_parameters(M[:LANES], m_s[:LANES], m_l[:LANES], qu[:LANES], F0, BW, FREQ).stacked(), full[:LANES]
+    )
     shifted = s_parameters(M[3:20], m_s[3:20], m_l[3:20], qu[3:20], F0, BW, FREQ).stacked()
     np.testing.assert_allclose(shifted, full[3:20], rtol=0, atol=1e-11)
     direct = s_parameters_direct(M, m_s, m_l, qu, F0, BW, FREQ).stacked()

@@ -182,7 +182,9 @@ def test_json_with_outputs_keeps_stdout_clean(tmp_path):
 
 
 def test_custom_spec_example(tmp_path):
-    result = run("--spec", str(CUSTOM), "--plot", str(tmp_path / "custom.png"), "--touchstone", str(tmp_path / "custom.s2p"))
+    result = run(
+        "--spec", str(CUSTOM), "--plot", str(tmp_path / "custom.png"), "--touchstone", str(tmp_path / "custom.s2p")
+    )
     assert result.exit_code == 0, result.output
     spec = resolve_spec(spec_file=CUSTOM)
     for mask in spec.masks:

@@ -39,7 +39,9 @@ class Outer:
 
 def test_apply_overrides_sets_nested_fields_with_their_types():
     config = Outer()
-    keys = apply_overrides(config, ["inner.lr=1e-3", "flag=false", "inner.layers=[64, 64]", "inner.mode=0.5", "inner.extra=3", "name=run"])
+    keys = apply_overrides(
+        config, ["inner.lr=1e-3", "flag=false", "inner.layers=[64, 64]", "inner.mode=0.5", "inner.extra=3", "name=run"]
+    )
     assert keys == ["inner.lr", "flag", "inner.layers", "inner.mode", "inner.extra", "name"]
     assert config.inner.lr == 1e-3 and isinstance(config.inner.lr, float)
     assert config.flag is False and config.inner.layers == (64, 64) and config.inner.mode == 0.5

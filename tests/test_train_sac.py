@@ -94,7 +94,9 @@ def test_incremental_replay_checkpoints_restore_the_buffer_exactly(tmp_path, num
 
     setup_torch(1)
     env = sac.make_env(resolve_spec("6p2z"), num_envs, base_seed=0)
-    model = SAC("MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=0, device="cpu")
+    model = SAC(
+        "MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=0, device="cpu"
+    )
     run = FolderRun(tmp_path)
     ckpt = sac.Checkpointer(run)
     for total in (30, 75, 200, 231):  # the buffer (60 // num_envs rows) wraps, once between two checkpoints
@@ -102,7 +104,9 @@ def test_incremental_replay_checkpoints_restore_the_buffer_exactly(tmp_path, num
         state = {"step": model.num_timesteps, **ckpt.save(model, step_dir(model.num_timesteps), model.num_timesteps)}
     assert (tmp_path / step_dir(231) / "model.zip").is_file() and (tmp_path / step_dir(231) / "rng.pkl").is_file()
 
-    fresh = SAC("MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=1, device="cpu")
+    fresh = SAC(
+        "MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=1, device="cpu"
+    )
     restored = sac.Checkpointer.restore_buffer(run, fresh, state)
     a, b = model.replay_buffer, fresh.replay_buffer
     assert (b.pos, b.full) == (a.pos, a.full) and a.full
@@ -143,7 +147,9 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
     from cftool.spec import resolve_spec
 
     root, uri = in_store
-    result = _train("--filter", "6p2z", "--steps", "300", "--eval-every", "100", "--seed", "0", "--tracking-uri", uri, *TINY)
+    result = _train(
+        "--filter", "6p2z", "--steps", "300", "--eval-every", "100", "--seed", "0", "--tracking-uri", uri, *TINY
+    )
     assert result.exit_code == 0, result.output
     assert "Finished run sac-seed0" in result.stdout
 
@@ -157,7 +163,11 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
     assert (tags["algorithm"], tags["filter"], tags["seed"], tags["variant"]) == ("sac", "6p2z", "0", "sb3-default")
     assert tags[sac.CHECKPOINT_TAG] == "checkpoints/step-000000300"
     params = run.params
-    assert params["total_steps"] == "300" and params["sac.learning_rate"] == "0.0003" and params["sac.net_arch"] == "[32, 32]"
+    assert (
+        params["total_steps"] == "300"
+        and params["sac.learning_rate"] == "0.0003"
+        and params["sac.net_arch"] == "[32, 32]"
+    )
     assert run.get().info.status == "FINISHED"
 
     # Checkpoints are artifacts, on local disk under the run's artifact folder (./mlruns of the cwd).
@@ -192,9 +202,20 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
 
     # --resume continues the same run from step 300 to the new total; metrics continue at 400, 500.
     result = _train(
-        "--resume", "sac-seed0", "--filter", "6p2z", "--steps", "500", "--eval-every", "100",  # same --eval-every: allowed
-        "--tracking-uri", uri, "--no-progress", "--torch-threads", "1",
-    )  # fmt: skip
+        "--resume",
+        "sac-seed0",
+        "--filter",
+        "6p2z",
+        "--steps",
+        "500",
+        "--eval-every",
+        "100",  # same --eval-every: allowed
+        "--tracking-uri",
+        uri,
+        "--no-progress",
+        "--torch-threads",
+        "1",
+    )
     assert result.exit_code == 0, result.output
     assert "at step 300 of 500" in result.output
     run = tracking.find_run(run.run_id, tracking_uri=uri)
@@ -243,7 +264,9 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues(in_store, monkeypatch, h
     _, uri = in_store
     seed = {"sigint": "1", "keyboardinterrupt": "2", "sigterm": "3"}[how]
     _interrupt_on_evaluation(monkeypatch, at_call=2, how=how)
-    result = _train("--filter", "6p2z", "--steps", "400", "--eval-every", "100", "--seed", seed, "--tracking-uri", uri, *TINY)
+    result = _train(
+        "--filter", "6p2z", "--steps", "400", "--eval-every", "100", "--seed", seed, "--tracking-uri", uri, *TINY
+    )
     assert result.exit_code == (143 if how == "sigterm" else 130), result.output
     lines = [line for line in result.stderr.splitlines() if line.startswith("Interrupted")]
     assert len(lines) == 1 and "checkpoint saved" in lines[0] and "--resume" in lines[0]

@@ -41,8 +41,9 @@ def _sac_run(uri: str):
     from cftool.agents import sac
     from cftool.spec import SPEC_DIR
 
-    config = sac.config_from_options("6p2z", steps=300, seed=0, eval_every=100, eval_n=8, net_arch="32,32", buffer_size=5000,
-                                     threads=1)  # fmt: skip
+    config = sac.config_from_options(
+        "6p2z", steps=300, seed=0, eval_every=100, eval_n=8, net_arch="32,32", buffer_size=5000, threads=1
+    )
     result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     return tracking.find_run(result.run_id, tracking_uri=uri)
 
@@ -82,12 +83,14 @@ def test_the_same_run_twice_gives_identical_histories(tmp_path, monkeypatch):
         run = _sac_run(f"sqlite:///{tmp_path / name / 'mlflow.db'}")
         histories.append({k: run.metric_history(k) for k in GOLDEN["sac"]})
     assert histories[0] == histories[1] or all(
-        np.allclose(np.array(histories[0][k]), np.array(histories[1][k]), rtol=0, atol=0, equal_nan=True) for k in GOLDEN["sac"]
+        np.allclose(np.array(histories[0][k]), np.array(histories[1][k]), rtol=0, atol=0, equal_nan=True)
+        for k in GOLDEN["sac"]
     )
     # each logged eval/mean_return at step S is a fresh evaluation of the step-S checkpoint on the same filters
     config = json.loads(run.fetch("config.json").read_text())
     for step, value in run.metric_history("eval/mean_return"):
         policy = load_sac_policy(run.run_id, step=step, tracking_uri=run.tracking_uri)
-        fresh = evaluate_policy(policy, resolve_spec("6p2z"), n=config["eval_n"], seed=config["eval_seed"],
-                                num_envs=config["eval_num_envs"])  # fmt: skip
+        fresh = evaluate_policy(
+            policy, resolve_spec("6p2z"), n=config["eval_n"], seed=config["eval_seed"], num_envs=config["eval_num_envs"]
+        )
         assert fresh.mean_return == value, step

@@ -110,8 +110,12 @@ def test_dreamer_resume_restores_weights_optimisers_replay_and_generators(store,
 
     def record(self, folder, step):
         out = real(self, folder, step)
-        saved.update(agent=_flat_state(self.agent.state_dict()), replay=[dict(s.view()) for s in self.agent.replay.streams],
-                     rng=copy.deepcopy(self.rng.bit_generator.state), sizes=self.agent.replay.sizes())  # fmt: skip
+        saved.update(
+            agent=_flat_state(self.agent.state_dict()),
+            replay=[dict(s.view()) for s in self.agent.replay.streams],
+            rng=copy.deepcopy(self.rng.bit_generator.state),
+            sizes=self.agent.replay.sizes(),
+        )
         saved["replay"] = [{k: np.array(v) for k, v in s.items()} for s in saved["replay"]]
         return out
 
@@ -139,8 +143,12 @@ def test_sac_resume_restores_weights_optimisers_replay_and_generators(store, mon
     def record(self, folder, step):
         out = real(self, folder, step)
         buffer = self.model.replay_buffer
-        saved.update(params=_flat_state(self.model.get_parameters()), rng=copy.deepcopy(strainer.rng_state(self.model)),
-                     buffer={f: np.array(getattr(buffer, f)) for f in strainer._BUFFER_FIELDS}, pos=buffer.pos)  # fmt: skip
+        saved.update(
+            params=_flat_state(self.model.get_parameters()),
+            rng=copy.deepcopy(strainer.rng_state(self.model)),
+            buffer={f: np.array(getattr(buffer, f)) for f in strainer._BUFFER_FIELDS},
+            pos=buffer.pos,
+        )
         return out
 
     monkeypatch.setattr(strainer.SACTrainer, "write_checkpoint", record)
@@ -165,15 +173,36 @@ def test_resume_keeps_the_runs_settings(store):
     from cftool.cli import app
 
     result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
-    out = runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--steps", "80", "--seed", "1", "--tracking-uri", store])
+    out = runner.invoke(
+        app, ["train-dreamer", "--resume", result.run_id, "--steps", "80", "--seed", "1", "--tracking-uri", store]
+    )
     assert out.exit_code == 2 and "has --seed 0" in out.output and "keeps its settings" in out.output
-    out = runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--set", "model.discount=0.5", "--tracking-uri", store])
+    out = runner.invoke(
+        app, ["train-dreamer", "--resume", result.run_id, "--set", "model.discount=0.5", "--tracking-uri", store]
+    )
     assert out.exit_code == 2 and "--set model.discount 0.9" in out.output
     out = runner.invoke(app, ["train-sac", "--resume", result.run_id, "--steps", "80", "--tracking-uri", store])
     assert out.exit_code == 1 and "is not a SAC run" in out.output
     # The run's own values, and another thread count, are accepted.
-    out = runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--steps", "80", "--seed", "0", "--eval-n", "4",
-                              "--threads", "1", "--no-progress", "--tracking-uri", store])  # fmt: skip
+    out = runner.invoke(
+        app,
+        [
+            "train-dreamer",
+            "--resume",
+            result.run_id,
+            "--steps",
+            "80",
+            "--seed",
+            "0",
+            "--eval-n",
+            "4",
+            "--threads",
+            "1",
+            "--no-progress",
+            "--tracking-uri",
+            store,
+        ],
+    )
     assert out.exit_code == 0, out.output
     assert "Finished run dreamer-learned-seed0" in out.stdout and "updates" in out.stdout
 
@@ -211,13 +240,42 @@ def test_a_dataset_of_evaluation_filters_is_refused_before_a_run_exists(tmp_path
     from cftool.cli import app
 
     monkeypatch.chdir(tmp_path)
-    out = runner.invoke(app, ["evaluate", "--policy", "random", "--filter", "6p2z", "--n", "3", "--num-envs", "3",
-                              "--save-dataset", "cftool/evalset-v0", "--root", str(tmp_path / "data"),
-                              "--tracking-uri", f"sqlite:///{tmp_path / 'eval.db'}"])  # fmt: skip
+    out = runner.invoke(
+        app,
+        [
+            "evaluate",
+            "--policy",
+            "random",
+            "--filter",
+            "6p2z",
+            "--n",
+            "3",
+            "--num-envs",
+            "3",
+            "--save-dataset",
+            "cftool/evalset-v0",
+            "--root",
+            str(tmp_path / "data"),
+            "--tracking-uri",
+            f"sqlite:///{tmp_path / 'eval.db'}",
+        ],
+    )
     assert out.exit_code == 0, out.output
     uri = f"sqlite:///{tmp_path / 'train.db'}"
-    out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--dataset", "cftool/evalset-v0", "--dataset-root",
-                              str(tmp_path / "data"), "--tracking-uri", uri])  # fmt: skip
+    out = runner.invoke(
+        app,
+        [
+            "train-dreamer",
+            "--filter",
+            "6p2z",
+            "--dataset",
+            "cftool/evalset-v0",
+            "--dataset-root",
+            str(tmp_path / "data"),
+            "--tracking-uri",
+            uri,
+        ],
+    )
     assert out.exit_code == 2
     lines = out.stderr.strip().splitlines()
     assert len(lines) == 1 and "evaluation filters" in lines[0] and "test set" in lines[0]
@@ -259,9 +317,26 @@ def _sigterm_then_resume(cmd, command, tmp_path, uri):
     assert tracked.get().info.status == "KILLED"
     step = int(tracked.tags["cftool.checkpoint_step"])
     assert 0 < step < 100_000
-    resumed = subprocess.run([sys.executable, "-m", "cftool", command, "--resume", run.info.run_id, "--steps", str(step + 40),
-                              "--no-progress", "--tracking-uri", uri], cwd=tmp_path, env=env, capture_output=True, text=True,
-                             timeout=300)  # fmt: skip
+    resumed = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "cftool",
+            command,
+            "--resume",
+            run.info.run_id,
+            "--steps",
+            str(step + 40),
+            "--no-progress",
+            "--tracking-uri",
+            uri,
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert f"at step {step:,d} of {step + 40:,d}" in resumed.stderr
     again = tracking.find_run(run.info.run_id, tracking_uri=uri)
@@ -270,26 +345,59 @@ def _sigterm_then_resume(cmd, command, tmp_path, uri):
 
 def test_sigterm_stops_train_sac_with_a_checkpoint_and_resume_continues(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cmd = [sys.executable, "-m", "cftool", "train-sac", "--filter", "6p2z", "--steps", "100000", "--eval-every", "100",
-           "--learning-starts", "50", "--tracking-uri", uri, *SAC_TINY]  # fmt: skip
+    cmd = [
+        sys.executable,
+        "-m",
+        "cftool",
+        "train-sac",
+        "--filter",
+        "6p2z",
+        "--steps",
+        "100000",
+        "--eval-every",
+        "100",
+        "--learning-starts",
+        "50",
+        "--tracking-uri",
+        uri,
+        *SAC_TINY,
+    ]
     _sigterm_then_resume(cmd, "train-sac", tmp_path, uri)
 
 
 def test_sigterm_stops_train_dreamer_with_a_checkpoint_and_resume_continues(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    script = ("import sys; from cftool.cli import main; sys.argv = ['cftool', 'train-dreamer', '--filter', '6p2z', '--steps', '100000',"
-              " '--eval-every', '30', '--eval-n', '4', '--prefill', '20', '--no-progress', '--threads', '1', '--tracking-uri', %r]"
-              + "".join(f" + ['--set', {kv!r}]" for kv in _TINY_DREAMER_SETS) + "; main()") % uri  # fmt: skip
+    script = (
+        "import sys; from cftool.cli import main; sys.argv = ['cftool', 'train-dreamer', '--filter', '6p2z', '--steps', '100000',"
+        " '--eval-every', '30', '--eval-n', '4', '--prefill', '20', '--no-progress', '--threads', '1', '--tracking-uri', %r]"
+        + "".join(f" + ['--set', {kv!r}]" for kv in _TINY_DREAMER_SETS)
+        + "; main()"
+    ) % uri
     _sigterm_then_resume([sys.executable, "-c", script], "train-dreamer", tmp_path, uri)
 
 
 #: ``--set`` assignments that make the default Dreamer config tiny (the fields tiny_config changes).
 _TINY_DREAMER_SETS = [
-    "model.units=32", "model.encoder_layers=1", "model.decoder_layers=1", "model.head_layers=1", "model.deter=16",
-    "model.rssm_hidden=16", "model.stoch=4", "model.actor_layers=1", "model.critic_layers=1", "model.actor_units=32",
-    "model.horizon=3", "model.imag_starts=16", "pretrain=2", "batch_size=2", "batch_length=8", "num_envs=2",
-    "eval_num_envs=4", "milestone_every=null", "log_every=10",
-]  # fmt: skip
+    "model.units=32",
+    "model.encoder_layers=1",
+    "model.decoder_layers=1",
+    "model.head_layers=1",
+    "model.deter=16",
+    "model.rssm_hidden=16",
+    "model.stoch=4",
+    "model.actor_layers=1",
+    "model.critic_layers=1",
+    "model.actor_units=32",
+    "model.horizon=3",
+    "model.imag_starts=16",
+    "pretrain=2",
+    "batch_size=2",
+    "batch_length=8",
+    "num_envs=2",
+    "eval_num_envs=4",
+    "milestone_every=null",
+    "log_every=10",
+]
 
 
 # --- the registry: a third agent kind ------------------------------------------------------------
@@ -315,10 +423,13 @@ def test_a_registered_kind_is_evaluated_by_run_without_touching_evaluate(store):
 
     spec = resolve_spec("6p2z")
     kind = registry.AgentKind(
-        name="toy", label="Toy", checkpoint_file="toy.json",
+        name="toy",
+        label="Toy",
+        checkpoint_file="toy.json",
         load=lambda path, config: _ConstantPolicy(json.loads(Path(path).read_text())["action"], spec.n_screws),
-        is_model_file=lambda path: path.name == "toy.json", variant_of=lambda config: "constant",
-    )  # fmt: skip
+        is_model_file=lambda path: path.name == "toy.json",
+        variant_of=lambda config: "constant",
+    )
     registry.register(kind)
     try:
         tags = tracking.standard_tags("toy", "6p2z", 0, "constant")
@@ -328,13 +439,32 @@ def test_a_registered_kind_is_evaluated_by_run_without_touching_evaluate(store):
         CheckpointStore(run).write_bytes("checkpoints/step-000000500/toy.json", b'{"action": 0.0}')
         CheckpointStore(run).publish("checkpoints/step-000000500", 500)
         run.finish()
-        out = runner.invoke(app, ["evaluate", "--run", "toy-seed0", "--n", "4", "--num-envs", "4", "--json", "--tracking-uri", store])
+        out = runner.invoke(
+            app, ["evaluate", "--run", "toy-seed0", "--n", "4", "--num-envs", "4", "--json", "--tracking-uri", store]
+        )
         assert out.exit_code == 0, out.output
         payload = json.loads(out.stdout)
         assert (payload["algorithm"], payload["variant"], payload["step"], payload["n"]) == ("toy", "constant", 500, 4)
-        zero = runner.invoke(app, ["evaluate", "--policy", "zero", "--filter", "6p2z", "--n", "4", "--num-envs", "4", "--json",
-                                   "--tracking-uri", store])  # fmt: skip
-        assert json.loads(zero.stdout)["mean_return"] == pytest.approx(payload["mean_return"])  # the toy never turns a screw
+        zero = runner.invoke(
+            app,
+            [
+                "evaluate",
+                "--policy",
+                "zero",
+                "--filter",
+                "6p2z",
+                "--n",
+                "4",
+                "--num-envs",
+                "4",
+                "--json",
+                "--tracking-uri",
+                store,
+            ],
+        )
+        assert json.loads(zero.stdout)["mean_return"] == pytest.approx(
+            payload["mean_return"]
+        )  # the toy never turns a screw
     finally:
         registry.unregister("toy")
 
@@ -352,7 +482,9 @@ def _imports(path: Path, module: str) -> set[str]:
         elif isinstance(node, ast.ImportFrom):
             base = node.module or ""
             if node.level:
-                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+                base = ".".join(
+                    package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else [])
+                )
             if base.startswith("cftool"):
                 found.add(base)
                 found.update(f"{base}.{a.name}" for a in node.names)
@@ -367,7 +499,10 @@ def test_the_import_graph_of_cftool_has_no_cycle():
         modules[name] = path
     graph = {m: {d for d in _imports(p, m) if d in modules and d != m} for m, p in modules.items()}
     # A package's __init__ importing its own submodules is how packages are built, not a cycle between layers.
-    graph = {m: {d for d in deps if not (modules[m].name == "__init__.py" and d.startswith(m + "."))} for m, deps in graph.items()}
+    graph = {
+        m: {d for d in deps if not (modules[m].name == "__init__.py" and d.startswith(m + "."))}
+        for m, deps in graph.items()
+    }
     state: dict[str, int] = {}
     stack: list[str] = []
 
@@ -376,7 +511,7 @@ def test_the_import_graph_of_cftool_has_no_cycle():
         stack.append(m)
         for d in sorted(graph[m]):
             if state.get(d) == 1:
-                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d):] + [d]))
+                raise AssertionError("import cycle: " + " -> ".join(stack[stack.index(d) :] + [d]))
             if d not in state:
                 visit(d)
         stack.pop()
@@ -410,11 +545,26 @@ def test_warm_start_datasets_that_cannot_be_used_leave_no_run(tmp_path, monkeypa
     (corrupt.parent / "metadata.json").write_text("{not json")
     (corrupt / "main_data.hdf5").write_bytes(b"\x89HDF\r\n\x1a\n" + b"\0" * 64)
     uri = f"sqlite:///{tmp_path / 'train.db'}"
-    cases = {"cftool/other-filter-v0": "observations of 968", "cftool/corrupt-v0": "--dataset cftool/corrupt-v0",
-             "cftool/missing-v0": "--dataset cftool/missing-v0"}  # fmt: skip
+    cases = {
+        "cftool/other-filter-v0": "observations of 968",
+        "cftool/corrupt-v0": "--dataset cftool/corrupt-v0",
+        "cftool/missing-v0": "--dataset cftool/missing-v0",
+    }
     for dataset, message in cases.items():
-        out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--dataset", dataset, "--dataset-root", str(root),
-                                  "--tracking-uri", uri])  # fmt: skip
+        out = runner.invoke(
+            app,
+            [
+                "train-dreamer",
+                "--filter",
+                "6p2z",
+                "--dataset",
+                dataset,
+                "--dataset-root",
+                str(root),
+                "--tracking-uri",
+                uri,
+            ],
+        )
         assert message in _one_error_line(out), dataset
     assert not (tmp_path / "train.db").exists() and not (tmp_path / "mlruns").exists()
 
@@ -423,10 +573,16 @@ def test_resume_errors(store):
     from cftool import tracking
     from cftool.cli import app
 
-    run = tracking.start_run("6p2z", "dreamer-learned-seed0", tags=tracking.standard_tags("dreamer", "6p2z", 0, "learned"),
-                             tracking_uri=store)  # fmt: skip
+    run = tracking.start_run(
+        "6p2z",
+        "dreamer-learned-seed0",
+        tags=tracking.standard_tags("dreamer", "6p2z", 0, "learned"),
+        tracking_uri=store,
+    )
     run.finish("KILLED")  # stopped before its first checkpoint
-    line = _one_error_line(runner.invoke(app, ["train-dreamer", "--resume", run.run_id, "--tracking-uri", store]), code=1)
+    line = _one_error_line(
+        runner.invoke(app, ["train-dreamer", "--resume", run.run_id, "--tracking-uri", store]), code=1
+    )
     assert "no checkpoint" in line
     line = _one_error_line(runner.invoke(app, ["train-sac", "--resume", "no-such-run", "--tracking-uri", store]))
     assert "no run with id or name 'no-such-run'" in line
@@ -450,8 +606,12 @@ def test_train_dreamer_refuses_to_resume_a_sac_run(store):
     from cftool.agents import sac
     from cftool.cli import app
 
-    config = sac.config_from_options("6p2z", steps=60, eval_every=60, eval_n=2, net_arch="8", buffer_size=200, threads=1)
+    config = sac.config_from_options(
+        "6p2z", steps=60, eval_every=60, eval_n=2, net_arch="8", buffer_size=200, threads=1
+    )
     result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
-    line = _one_error_line(runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--steps", "90", "--tracking-uri", store]),
-                           code=1)  # fmt: skip
+    line = _one_error_line(
+        runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--steps", "90", "--tracking-uri", store]),
+        code=1,
+    )
     assert "is not a Dreamer run" in line

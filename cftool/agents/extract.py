@@ -93,7 +93,12 @@ class ExtractionModel:
         self.loss_scale = spec.f0_hz / spec.bw_hz  # g = loss_scale / Qu
         nominal_loss = np.full(self.n_loss, self.loss_scale / spec.nominal.qu)
         self.x_nominal = np.concatenate(
-            [spec.nominal.resonators, spec.nominal.couplings, [spec.nominal.source_coupling, spec.nominal.load_coupling], nominal_loss]
+            [
+                spec.nominal.resonators,
+                spec.nominal.couplings,
+                [spec.nominal.source_coupling, spec.nominal.load_coupling],
+                nominal_loss,
+            ]
         ).astype(float)
 
     # --- x ↔ circuit --------------------------------------------------------------------------
@@ -235,7 +240,9 @@ class MaskTarget:
                 out.append(np.maximum((mask.level_db + self.margin_ge_db + 0.1 * extra) - values, 0.0))
         return np.concatenate(out, axis=1)
 
-    def solve(self, p0: np.ndarray, x_fit: np.ndarray, correction: np.ndarray, extra_margin: float = 0.0, max_nfev: int = 30) -> np.ndarray:
+    def solve(
+        self, p0: np.ndarray, x_fit: np.ndarray, correction: np.ndarray, extra_margin: float = 0.0, max_nfev: int = 30
+    ) -> np.ndarray:
         """Target tunables ``[n_tunable]`` for one instance (``x_fit`` ``[n_fit]``, ``correction``
         ``[4, F]``), by scipy's trust-region least squares from ``p0``; ``p0`` itself if it already
         meets the margins."""
@@ -385,7 +392,9 @@ class ExtractionPolicy:
         starts = np.repeat(fm.x_nominal[None], c * r, axis=0).reshape(c, r, -1)
         starts[:, 1:, fm.tunable_index] = self.screws.parameters(offsets).reshape(c, self.n_starts, -1)
         weight = np.ones((c * r, *measured.shape[1:]))
-        cost = np.sum(fm.residual(starts.reshape(c * r, -1), np.repeat(measured, r, axis=0), weight) ** 2, axis=1).reshape(c, r)
+        cost = np.sum(
+            fm.residual(starts.reshape(c * r, -1), np.repeat(measured, r, axis=0), weight) ** 2, axis=1
+        ).reshape(c, r)
         best = np.take_along_axis(starts, np.argsort(cost, axis=1)[:, :top, None], axis=1).reshape(c * top, -1)
         # Two stages: a few iterations from all refined starts, the rest from the best two only
         # (most of the cost of a cold fit is this refinement).
@@ -459,6 +468,8 @@ class ExtractionPolicy:
             slot.d = d_est[i] + actions[i]
             # Warm start of the next fit: the screw model's prediction of the parameters after this turn.
             x_next = x_fit[i].copy()
-            x_next[fm.tunable_index] += self.screws.parameters(slot.d[None])[0] - self.screws.parameters(d_est[i : i + 1])[0]
+            x_next[fm.tunable_index] += (
+                self.screws.parameters(slot.d[None])[0] - self.screws.parameters(d_est[i : i + 1])[0]
+            )
             slot.x = x_next
         return actions.astype(np.float32), state

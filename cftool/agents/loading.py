@@ -103,7 +103,9 @@ def _load(kind, model_file: Path, config: dict | None):
     return policy
 
 
-def resolve_spec_file(filter_name: str | None, spec_file: str | Path | None) -> tuple[FilterSpec, str | None, str | None]:
+def resolve_spec_file(
+    filter_name: str | None, spec_file: str | Path | None
+) -> tuple[FilterSpec, str | None, str | None]:
     """(spec, its file's text, its file name) for ``--filter``/``--spec``."""
     from cftool.spec import SPEC_DIR, SpecError, resolve_spec
 
@@ -127,12 +129,20 @@ def newest_training_run(filter_name: str | None, tracking_uri: str | None):
     try:
         runs = tracking.list_runs(filter_name, uri, filter_string="attributes.status = 'FINISHED'")
     except Exception as exc:  # noqa: BLE001 - an unreachable or broken store
-        raise tracking.TrackingError(f"cannot search tracking store {tracking.describe_uri(uri)}: {one_line(exc)}") from None
+        raise tracking.TrackingError(
+            f"cannot search tracking store {tracking.describe_uri(uri)}: {one_line(exc)}"
+        ) from None
     known = registry.names()
     for run in runs:
         tags = run.data.tags
-        if tracking.run_kind(tags) == tracking.RUN_KIND_TRAINING and tags.get("algorithm") in known and tags.get(CHECKPOINT_TAG):
-            return tracking.TrackedRun(run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri)
+        if (
+            tracking.run_kind(tags) == tracking.RUN_KIND_TRAINING
+            and tags.get("algorithm") in known
+            and tags.get(CHECKPOINT_TAG)
+        ):
+            return tracking.TrackedRun(
+                run.info.run_id, uri, run.info.experiment_id, run.info.run_name, run.info.artifact_uri
+            )
     where = f"of filter {filter_name} " if filter_name else ""
     raise tracking.RunNotFound(
         f"no finished training run {where}with a checkpoint in {tracking.describe_uri(uri)}; give --run, --checkpoint or --policy"
@@ -149,7 +159,9 @@ def from_run(run, step: int | None = None, filter_name: str | None = None) -> Ta
     kind_tag = tracking.run_kind(tags)
     who = f"run {run.name} ({run.run_id})"
     if kind_tag == tracking.RUN_KIND_PARENT:
-        raise TargetError(f"{who} is the parent of a multi-seed training: evaluate one of its seeds (its child runs) instead")
+        raise TargetError(
+            f"{who} is the parent of a multi-seed training: evaluate one of its seeds (its child runs) instead"
+        )
     if kind_tag != tracking.RUN_KIND_TRAINING:
         raise TargetError(f"{who} is {'an' if kind_tag[0] in 'aeiou' else 'a'} {kind_tag} run, not a training run")
     algorithm = tags.get("algorithm")
@@ -166,8 +178,13 @@ def from_run(run, step: int | None = None, filter_name: str | None = None) -> Ta
         model_file = run.fetch(f"{folder}/{kind.checkpoint_file}")
     except tracking.TrackingError:
         if step is None:
-            raise TargetError(f"{who}: its checkpoint {folder}/{kind.checkpoint_file} is missing from the run's artifacts", usage=False) from None
-        raise TargetError(f"{who} has no checkpoint at step {step:,d} (its newest is at step {int(tags.get(CHECKPOINT_STEP_TAG, 0)):,d})") from None
+            raise TargetError(
+                f"{who}: its checkpoint {folder}/{kind.checkpoint_file} is missing from the run's artifacts",
+                usage=False,
+            ) from None
+        raise TargetError(
+            f"{who} has no checkpoint at step {step:,d} (its newest is at step {int(tags.get(CHECKPOINT_STEP_TAG, 0)):,d})"
+        ) from None
     match = _STEP_DIR.match(Path(folder).name)
     ckpt_step = step if step is not None else int(tags.get(CHECKPOINT_STEP_TAG) or (match.group(1) if match else 0))
     spec_artifact = tags.get("spec_artifact") or f"spec/{tags.get('filter')}.yaml"
@@ -183,12 +200,23 @@ def from_run(run, step: int | None = None, filter_name: str | None = None) -> Ta
     try:
         policy = _load(kind, Path(model_file), config)
     except Exception as exc:  # noqa: BLE001 - a corrupt checkpoint
-        raise TargetError(f"{who}: cannot load the checkpoint {folder} ({type(exc).__name__}: {one_line(exc)})", usage=False) from None
+        raise TargetError(
+            f"{who}: cannot load the checkpoint {folder} ({type(exc).__name__}: {one_line(exc)})", usage=False
+        ) from None
     target = Target(
-        policy, spec, policy_name=kind.name, algorithm=kind.name, variant=tags.get("variant", "default"), step=int(ckpt_step),
-        training_seed=_int_or_none(tags.get("seed")), training_run_id=run.run_id, training_run_name=run.name, checkpoint=folder,
-        spec_text=Path(spec_path).read_text(), spec_file_name=Path(spec_artifact).name,
-    )  # fmt: skip
+        policy,
+        spec,
+        policy_name=kind.name,
+        algorithm=kind.name,
+        variant=tags.get("variant", "default"),
+        step=int(ckpt_step),
+        training_seed=_int_or_none(tags.get("seed")),
+        training_run_id=run.run_id,
+        training_run_name=run.name,
+        checkpoint=folder,
+        spec_text=Path(spec_path).read_text(),
+        spec_file_name=Path(spec_artifact).name,
+    )
     check_dims(target)
     return target
 
@@ -216,8 +244,9 @@ def detect_checkpoint(path: Path):
     return found
 
 
-def from_checkpoint(path: Path, filter_name: str | None = None, spec_file: str | Path | None = None,
-                    tracking_uri: str | None = None) -> Target:  # fmt: skip
+def from_checkpoint(
+    path: Path, filter_name: str | None = None, spec_file: str | Path | None = None, tracking_uri: str | None = None
+) -> Target:
     """The agent of a checkpoint folder or model file (see the module docstring)."""
     from cftool.spec import SpecError, load_spec
 
@@ -235,7 +264,9 @@ def from_checkpoint(path: Path, filter_name: str | None = None, spec_file: str |
     else:
         snapshots = sorted((root / "spec").glob("*.yaml")) if root is not None and (root / "spec").is_dir() else []
         if len(snapshots) != 1:
-            raise TargetError(f"--checkpoint {path}: no spec is stored with it; give the filter with --filter or --spec")
+            raise TargetError(
+                f"--checkpoint {path}: no spec is stored with it; give the filter with --filter or --spec"
+            )
         try:
             spec = load_spec(snapshots[0])
         except SpecError as exc:
@@ -244,13 +275,21 @@ def from_checkpoint(path: Path, filter_name: str | None = None, spec_file: str |
     try:
         policy = _load(kind, model_file, config)
     except Exception as exc:  # noqa: BLE001 - not loadable: a broken or foreign file
-        raise TargetError(f"--checkpoint {path}: cannot load it as a {kind.name} checkpoint ({type(exc).__name__}: {one_line(exc)})") from None
+        raise TargetError(
+            f"--checkpoint {path}: cannot load it as a {kind.name} checkpoint ({type(exc).__name__}: {one_line(exc)})"
+        ) from None
     target = Target(
-        policy, spec, policy_name=kind.name, algorithm=kind.name, variant=kind.variant_of(getattr(policy, "config", None) or config),
-        step=_checkpoint_step(folder, policy), training_seed=_int_or_none((config or {}).get("seed")),
-        checkpoint=str((folder if model_file.name == kind.checkpoint_file else model_file).resolve()), spec_text=text,
+        policy,
+        spec,
+        policy_name=kind.name,
+        algorithm=kind.name,
+        variant=kind.variant_of(getattr(policy, "config", None) or config),
+        step=_checkpoint_step(folder, policy),
+        training_seed=_int_or_none((config or {}).get("seed")),
+        checkpoint=str((folder if model_file.name == kind.checkpoint_file else model_file).resolve()),
+        spec_text=text,
         spec_file_name=file_name,
-    )  # fmt: skip
+    )
     run = _run_of_artifacts(root, tracking_uri)
     if run is not None:
         tags = run.tags

@@ -23,7 +23,9 @@ from cftool.spec import FilterSpec
 class OracleSolver:
     """Finds screw offsets meeting every mask (with margins) for known non-tunables."""
 
-    def __init__(self, spec: FilterSpec, margin_le_db: float = 1.0, margin_ge_db: float = 0.1, restarts: int = 4, seed: int = 0):
+    def __init__(
+        self, spec: FilterSpec, margin_le_db: float = 1.0, margin_ge_db: float = 0.1, restarts: int = 4, seed: int = 0
+    ):
         self.spec = spec
         self.model = FilterModel(spec)
         self.point_masks = spec.mask_point_masks()
@@ -34,7 +36,9 @@ class OracleSolver:
     def _residuals(self, offsets: np.ndarray, nt: NonTunables, extra_margin: float) -> np.ndarray:
         """Hinge residuals ``[B, n_mask_points]`` in dB for offsets ``[B, m]`` (one instance's nt)."""
         batch = offsets.shape[0]
-        nt_b = NonTunables(*(np.repeat(getattr(nt, f), batch, axis=0) for f in ("qu", "port_scale", "parasitic", "drift_mhz")))
+        nt_b = NonTunables(
+            *(np.repeat(getattr(nt, f), batch, axis=0) for f in ("qu", "port_scale", "parasitic", "drift_mhz"))
+        )
         M, m_s, m_l, qu = self.model.assemble(self.model.parameters(offsets), nt_b)
         s = s_parameters(M, m_s, m_l, qu, self.spec.f0_hz, self.spec.bw_hz, self.model.freq_hz)
         out = []
@@ -46,7 +50,9 @@ class OracleSolver:
                 out.append(np.maximum((mask.level_db + self.margin_ge_db + 0.1 * extra_margin) - values, 0.0))
         return np.concatenate(out, axis=1)
 
-    def solve(self, nt: NonTunables, start: np.ndarray | None = None, extra_margin: float = 0.0) -> tuple[np.ndarray, float]:
+    def solve(
+        self, nt: NonTunables, start: np.ndarray | None = None, extra_margin: float = 0.0
+    ) -> tuple[np.ndarray, float]:
         """Offsets ``[m]`` for one instance (``nt`` with batch 1) and the remaining squared violation."""
         m = self.model.n_screws
         stop = self.spec.screws.end_stop
@@ -63,8 +69,20 @@ class OracleSolver:
         starts = [np.zeros(m) if start is None else np.asarray(start, dtype=float)]
         best, best_cost = starts[0], np.inf
         for attempt in range(self.restarts + 1):
-            x0 = starts[0] if attempt == 0 else 0.3 * self.rng.uniform(-1, 1, m) * np.minimum(self.model.detune_range, 1.0)
-            res = least_squares(fun, np.clip(x0, -stop + 1e-9, stop - 1e-9), jac=jac, bounds=(-stop, stop), xtol=1e-10, ftol=1e-10, max_nfev=60)
+            x0 = (
+                starts[0]
+                if attempt == 0
+                else 0.3 * self.rng.uniform(-1, 1, m) * np.minimum(self.model.detune_range, 1.0)
+            )
+            res = least_squares(
+                fun,
+                np.clip(x0, -stop + 1e-9, stop - 1e-9),
+                jac=jac,
+                bounds=(-stop, stop),
+                xtol=1e-10,
+                ftol=1e-10,
+                max_nfev=60,
+            )
             cost = float(np.sum(res.fun**2))
             if cost < best_cost:
                 best, best_cost = res.x, cost
@@ -91,7 +109,12 @@ class OraclePolicy:
 
     def _nt(self, i: int) -> NonTunables:
         inf = self.info
-        return NonTunables(inf["qu"][i : i + 1], inf["port_scale"][i : i + 1], inf["parasitic"][i : i + 1], np.atleast_1d(inf["drift_mhz"][i]))
+        return NonTunables(
+            inf["qu"][i : i + 1],
+            inf["port_scale"][i : i + 1],
+            inf["parasitic"][i : i + 1],
+            np.atleast_1d(inf["drift_mhz"][i]),
+        )
 
     def predict(self, observation, state=None, episode_start=None, deterministic=True):
         offsets = np.asarray(self.info["offsets"], dtype=float)

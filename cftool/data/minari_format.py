@@ -57,7 +57,9 @@ def parse_dataset_id(dataset_id: str) -> tuple[str | None, str, int]:
     """``(namespace, name, version)`` of ``[namespace/]name-vN``; raises :class:`DatasetIdError`."""
     match = _ID_RE.fullmatch(dataset_id or "")
     if not match or ".." in dataset_id.split("/") or "//" in dataset_id:
-        raise DatasetIdError(f"malformed dataset id {dataset_id!r}: expected [namespace/]name-vN, e.g. cftool/6p2z-random-v0")
+        raise DatasetIdError(
+            f"malformed dataset id {dataset_id!r}: expected [namespace/]name-vN, e.g. cftool/6p2z-random-v0"
+        )
     return match.group("namespace"), match.group("name"), int(match.group("version"))
 
 
@@ -122,7 +124,9 @@ def read_metadata(path: Path) -> dict[str, Any]:
     try:
         metadata = json.loads(text)
     except json.JSONDecodeError as exc:
-        raise DatasetError(f"{file}: not valid JSON ({exc.msg} at line {exc.lineno}); the metadata is corrupt") from None
+        raise DatasetError(
+            f"{file}: not valid JSON ({exc.msg} at line {exc.lineno}); the metadata is corrupt"
+        ) from None
     if not isinstance(metadata, dict):
         raise DatasetError(f"{file}: not a Minari metadata file (a JSON object is expected)")
     for key, kind in (("total_episodes", int), ("total_steps", int), ("observation_space", str), ("action_space", str)):
@@ -131,7 +135,9 @@ def read_metadata(path: Path) -> dict[str, Any]:
     if metadata["total_episodes"] < 0 or metadata["total_steps"] < 0:
         raise DatasetError(f"{file}: negative episode or step count; the metadata is corrupt")
     if metadata.get("data_format", "hdf5") != "hdf5":
-        raise DatasetError(f"{file}: the data is stored as {metadata['data_format']!r}; cftool reads only the 'hdf5' format")
+        raise DatasetError(
+            f"{file}: the data is stored as {metadata['data_format']!r}; cftool reads only the 'hdf5' format"
+        )
     return metadata
 
 

@@ -77,7 +77,9 @@ class Dataset:
         try:
             self.recovered = recover(file_path, self.total_episodes)  # undo a killed writer's unfinished episode
         except FileLockedError:
-            raise DatasetError(f"{file_path}: open for writing in another process (is a collection still running?)") from None
+            raise DatasetError(
+                f"{file_path}: open for writing in another process (is a collection still running?)"
+            ) from None
         except OSError as exc:
             raise DatasetError(f"{file_path}: an interrupted write could not be undone ({_reason(exc)})") from None
         if not file_path.exists():
@@ -97,12 +99,16 @@ class Dataset:
                 raise DatasetError(f"{file_path}: locked by a writer (is a collection still running?)") from None
             if self.total_episodes == 0:  # a writer killed while creating the file: nothing listed
                 return
-            raise DatasetError(f"{file_path}: not a readable HDF5 file ({text}); the file is corrupt or foreign") from None
+            raise DatasetError(
+                f"{file_path}: not a readable HDF5 file ({text}); the file is corrupt or foreign"
+            ) from None
         try:
             names = set(self._file.keys())
         except Exception as exc:  # noqa: BLE001
             self.close()
-            raise DatasetError(f"{file_path}: unreadable HDF5 structure ({_reason(exc)}); the file is corrupt") from None
+            raise DatasetError(
+                f"{file_path}: unreadable HDF5 structure ({_reason(exc)}); the file is corrupt"
+            ) from None
         missing = next((i for i in range(self.total_episodes) if f"episode_{i}" not in names), None)
         if missing is not None:
             self.close()
@@ -161,14 +167,18 @@ class Dataset:
         try:
             return self._file[f"episode_{index}"]
         except Exception as exc:  # noqa: BLE001 - KeyError, OSError, RuntimeError from a damaged file
-            raise DatasetError(f"{self.path / MAIN_DATA_FILE}: episode_{index} unreadable ({_reason(exc)}); the file is corrupt") from None
+            raise DatasetError(
+                f"{self.path / MAIN_DATA_FILE}: episode_{index} unreadable ({_reason(exc)}); the file is corrupt"
+            ) from None
 
     def _read(self, index: int) -> Episode:
         import h5py
 
         group = self._group(index)
         try:
-            arrays = {key: group[key][()] for key in ("observations", "actions", "rewards", "terminations", "truncations")}
+            arrays = {
+                key: group[key][()] for key in ("observations", "actions", "rewards", "terminations", "truncations")
+            }
             infos = {}
             if "infos" in group:
                 for key, value in group["infos"].items():
@@ -176,7 +186,9 @@ class Dataset:
                         infos[key] = value[()]
             attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in group.attrs.items()}
         except Exception as exc:  # noqa: BLE001
-            raise DatasetError(f"{self.path / MAIN_DATA_FILE}: episode_{index} unreadable ({_reason(exc)}); the file is corrupt") from None
+            raise DatasetError(
+                f"{self.path / MAIN_DATA_FILE}: episode_{index} unreadable ({_reason(exc)}); the file is corrupt"
+            ) from None
         steps = arrays["rewards"].shape[0]
         if arrays["observations"].shape[0] != steps + 1 or arrays["actions"].shape[0] != steps:
             raise DatasetError(f"{self.path / MAIN_DATA_FILE}: episode_{index} is incomplete (inconsistent lengths)")

@@ -51,7 +51,12 @@ class SequenceReplay:
         episode = np.zeros(capacity, np.int64)
         if old is not None:
             n = self._size
-            obs[:n], action[:n], reward[:n], episode[:n] = self._obs[:n], self._action[:n], self._reward[:n], self._episode[:n]
+            obs[:n], action[:n], reward[:n], episode[:n] = (
+                self._obs[:n],
+                self._action[:n],
+                self._reward[:n],
+                self._episode[:n],
+            )
             for k in flags:
                 flags[k][:n] = self._flags[k][:n]
         self._obs, self._action, self._reward, self._flags, self._episode = obs, action, reward, flags, episode
@@ -62,7 +67,9 @@ class SequenceReplay:
         """All (or the given) episodes of a :class:`~cftool.data.Dataset`."""
         replay = cls(dataset.obs_dim, dataset.action_dim, capacity=max(1, dataset.total_steps + dataset.total_episodes))
         for episode in dataset.episodes(indices):
-            replay.add_episode(episode.observations, episode.actions, episode.rewards, episode.terminations, episode.truncations)
+            replay.add_episode(
+                episode.observations, episode.actions, episode.rewards, episode.terminations, episode.truncations
+            )
         return replay
 
     def add_episode(self, observations, actions, rewards, terminations, truncations=None) -> None:
@@ -143,7 +150,9 @@ class SequenceReplay:
         }
 
 
-def sample_sequences(dataset, batch_size: int, length: int, seed: int | None = None, cross_episodes: bool = True) -> dict[str, np.ndarray]:
+def sample_sequences(
+    dataset, batch_size: int, length: int, seed: int | None = None, cross_episodes: bool = True
+) -> dict[str, np.ndarray]:
     """One batch of sequences from a dataset (loads it; keep a :class:`SequenceReplay` to sample often)."""
     return SequenceReplay.from_dataset(dataset).sample(batch_size, length, rng=seed, cross_episodes=cross_episodes)
 
@@ -207,7 +216,9 @@ def _flush_rows(buffer, staged: list[dict[str, np.ndarray]], keep_remainder: boo
     if buffer.optimize_memory_usage:  # obs and next obs share one array: replay SB3's own add()
         for r in range(rows):
             infos = [{"TimeLimit.truncated": bool(t)} for t in data["timeout"][r]]
-            buffer.add(data["obs"][r], data["next_obs"][r], data["action"][r], data["reward"][r], data["done"][r], infos)
+            buffer.add(
+                data["obs"][r], data["next_obs"][r], data["action"][r], data["reward"][r], data["done"][r], infos
+            )
         return used
     size = buffer.buffer_size
     first = max(0, rows - size)  # rows that later rows would overwrite anyway

@@ -129,7 +129,9 @@ def _encode(arrays: dict[str, np.ndarray], chunks: dict[str, tuple[int, ...]], l
 
 def _check_level(level: int | None) -> None:
     if level is not None and level not in COMPRESSION_LEVELS:
-        raise ValueError(f"compression_level must be one of {COMPRESSION_LEVELS} (ISA-L's deflate levels) or None, got {level!r}")
+        raise ValueError(
+            f"compression_level must be one of {COMPRESSION_LEVELS} (ISA-L's deflate levels) or None, got {level!r}"
+        )
 
 
 def _as_stored(array: Any, dtype: np.dtype, name: str) -> np.ndarray:
@@ -148,7 +150,13 @@ class DatasetWriter:
     """
 
     def __init__(
-        self, data_path: Path, metadata: dict[str, Any], opened, compression_level: int | None, threaded: bool, commit_interval: float = 0.5
+        self,
+        data_path: Path,
+        metadata: dict[str, Any],
+        opened,
+        compression_level: int | None,
+        threaded: bool,
+        commit_interval: float = 0.5,
     ):
         self.data_path = Path(data_path)
         self.metadata = metadata
@@ -223,7 +231,14 @@ class DatasetWriter:
         metadata["dataset_size"] = 0.0
         metadata.update(extra or {})
         write_metadata(data_path, metadata)
-        return cls(data_path, metadata, _open_journaled(data_path / MAIN_DATA_FILE, 0, create=True), compression_level, threaded, commit_interval)
+        return cls(
+            data_path,
+            metadata,
+            _open_journaled(data_path / MAIN_DATA_FILE, 0, create=True),
+            compression_level,
+            threaded,
+            commit_interval,
+        )
 
     @classmethod
     def resume(
@@ -260,7 +275,9 @@ class DatasetWriter:
             _recover(path, 0)
             path.unlink(missing_ok=True)
             journal_path(path).unlink(missing_ok=True)
-            return cls(data_path, metadata, _open_journaled(path, 0, create=True), compression_level, threaded, commit_interval)
+            return cls(
+                data_path, metadata, _open_journaled(path, 0, create=True), compression_level, threaded, commit_interval
+            )
         if not path.exists():
             raise DatasetError(f"{path}: missing, but {METADATA_FILE} lists {n} episodes")
         _recover(path, n)
@@ -269,11 +286,15 @@ class DatasetWriter:
             names = set(file.keys())
             missing = [i for i in range(n) if f"episode_{i}" not in names]
             if missing:
-                raise DatasetError(f"{path}: {METADATA_FILE} lists {n} episodes but episode_{missing[0]} is missing; the file is corrupt")
+                raise DatasetError(
+                    f"{path}: {METADATA_FILE} lists {n} episodes but episode_{missing[0]} is missing; the file is corrupt"
+                )
             seeds = []
             for i in range(n):
                 group = file[f"episode_{i}"]
-                absent = [k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in group]
+                absent = [
+                    k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in group
+                ]
                 if absent:
                     raise DatasetError(f"{path}: episode_{i} has no {absent[0]!r}; the file is corrupt or foreign")
                 seed = group.attrs.get("seed")
@@ -293,7 +314,9 @@ class DatasetWriter:
                 raise
             except Exception as exc:  # noqa: BLE001
                 file.close()
-                raise DatasetError(f"{path}: cannot copy the listed episodes ({_reason(exc)}); the file is corrupt") from None
+                raise DatasetError(
+                    f"{path}: cannot copy the listed episodes ({_reason(exc)}); the file is corrupt"
+                ) from None
         file.close()
         writer = cls(data_path, metadata, _open_journaled(path, n), compression_level, threaded, commit_interval)
         writer._seeds = seeds
@@ -347,7 +370,9 @@ class DatasetWriter:
         act = _as_stored(actions, self.action_space.dtype, "actions")
         steps = obs.shape[0] - 1
         if obs.ndim != 2 or obs.shape[1:] != self.observation_space.shape or steps < 1:
-            raise ValueError(f"observations: expected (T+1, {self.observation_space.shape[0]}) with T ≥ 1, got {obs.shape}")
+            raise ValueError(
+                f"observations: expected (T+1, {self.observation_space.shape[0]}) with T ≥ 1, got {obs.shape}"
+            )
         if act.shape != (steps, *self.action_space.shape):
             raise ValueError(f"actions: expected {(steps, *self.action_space.shape)}, got {act.shape}")
         arrays = {
@@ -375,7 +400,9 @@ class DatasetWriter:
             self._guarded(self._store, item, idle)
             return
         idle = idle and not self._queue  # the writer keeps up: this episode is listed before append returns
-        while self._queue and (len(self._queue) >= MAX_PENDING or self._pending_bytes + item.nbytes > MAX_PENDING_BYTES):
+        while self._queue and (
+            len(self._queue) >= MAX_PENDING or self._pending_bytes + item.nbytes > MAX_PENDING_BYTES
+        ):
             self._reap_one()  # back-pressure: wait for the oldest
         self._queue.append((self._executor.submit(self._store, item, idle), item.nbytes))
         self._pending_bytes += item.nbytes
@@ -504,7 +531,15 @@ class DatasetWriter:
         encoded = item.encoded
         index = self.total_episodes + len(self._written)
         group = h5py.h5g.create(self._file.id, f"episode_{index}".encode())
-        self._set_attrs(group, {"id": index, "total_steps": item.steps, **({} if item.seed is None else {"seed": item.seed}), **item.attrs})
+        self._set_attrs(
+            group,
+            {
+                "id": index,
+                "total_steps": item.steps,
+                **({} if item.seed is None else {"seed": item.seed}),
+                **item.attrs,
+            },
+        )
         subgroups = {}
         for name, array in item.arrays.items():
             parent, _, leaf = name.rpartition("/")
@@ -512,7 +547,9 @@ class DatasetWriter:
                 subgroups[parent] = h5py.h5g.create(group, parent.encode())
             location = subgroups[parent] if parent else group
             space = h5py.h5s.create_simple(array.shape, (h5py.h5s.UNLIMITED, *array.shape[1:]))
-            dset = h5py.h5d.create(location, leaf.encode(), self._type(array.dtype), space, dcpl=self._dcpl(item.chunks[name], array.dtype))
+            dset = h5py.h5d.create(
+                location, leaf.encode(), self._type(array.dtype), space, dcpl=self._dcpl(item.chunks[name], array.dtype)
+            )
             if self._level is None:
                 dset.write(h5py.h5s.ALL, h5py.h5s.ALL, array)
                 continue
@@ -541,7 +578,9 @@ class DatasetWriter:
         if self._file is None:
             raise DatasetError(f"{self.data_path}: the writer is closed")
         if self._broken is not None:
-            raise DatasetError(f"{self.data_path}: an earlier write failed ({_reason(self._broken)}); reopen with resume")
+            raise DatasetError(
+                f"{self.data_path}: an earlier write failed ({_reason(self._broken)}); reopen with resume"
+            )
 
     # --- closing ---------------------------------------------------------------------------------
     def close(self) -> None:
@@ -632,7 +671,9 @@ def _open_journaled(path: Path, episodes: int, create: bool = False):
     except Exception as exc:
         journal.close()
         if isinstance(exc, OSError) and not create:
-            raise DatasetError(f"{path}: not a readable HDF5 file ({' '.join(str(exc).split())}); the file is corrupt or foreign") from None
+            raise DatasetError(
+                f"{path}: not a readable HDF5 file ({' '.join(str(exc).split())}); the file is corrupt or foreign"
+            ) from None
         raise
 
 
@@ -659,7 +700,9 @@ def _open_h5(path: Path, mode: str):
         if is_lock_error(exc):
             raise DatasetError(f"{path}: locked by another process (is a collection still writing it?)") from None
         if mode in ("a", "r") and path.exists():
-            raise DatasetError(f"{path}: not a readable HDF5 file ({' '.join(text.split())}); the file is corrupt or foreign") from None
+            raise DatasetError(
+                f"{path}: not a readable HDF5 file ({' '.join(text.split())}); the file is corrupt or foreign"
+            ) from None
         raise
 
 

@@ -125,7 +125,12 @@ class TuningCore:
         if indices is None:
             offsets, nt, keys, counters = self.offsets, self.non_tunables, self.keys.copy(), self.steps.copy()
         else:
-            offsets, nt, keys, counters = self.offsets[indices], self.non_tunables[indices], self.keys[indices], self.steps[indices]
+            offsets, nt, keys, counters = (
+                self.offsets[indices],
+                self.non_tunables[indices],
+                self.keys[indices],
+                self.steps[indices],
+            )
         prepared = self.model.prepared(self.model.parameters(offsets), nt)
         obs, worst, violation, _ = self._run(prepared, keys, counters, keep_measured=False)
         return obs, self.masks.report(worst, violation), _Measurement(self, prepared, keys, counters)
@@ -141,7 +146,9 @@ class TuningCore:
         condition = np.empty(k)
         sigma = float(self.spec.noise.measurement)
         tables = self.masks.tables
-        measurement.measure_batch(B, m_s, m_l, self._lam, keys, counters, sigma, tables, obs, measured, worst, violation, condition)
+        measurement.measure_batch(
+            B, m_s, m_l, self._lam, keys, counters, sigma, tables, obs, measured, worst, violation, condition
+        )
         bad = np.flatnonzero(~(condition <= EIG_CONDITION_LIMIT))
         if bad.size:  # near-defective instances: the direct solve, then the same noise and masks
             clean = direct_from_prepared(B[bad], m_s[bad], m_l[bad], self._lam)

@@ -6,8 +6,25 @@ from cftool.sim.jit import kernel
 
 
 @kernel(fast=False)  # no fastmath: the same IEEE operations, in the same order, as FilterModel.assemble + prepare
-def prepared_batch(params, drift_mhz, parasitic, port_scale, qu, pairs, parasitic_pairs, tunable_ports,
-                   source_index, load_index, source_nominal, load_nominal, f0_hz, bw_hz, B, m_s, m_l):  # fmt: skip
+def prepared_batch(
+    params,
+    drift_mhz,
+    parasitic,
+    port_scale,
+    qu,
+    pairs,
+    parasitic_pairs,
+    tunable_ports,
+    source_index,
+    load_index,
+    source_nominal,
+    load_nominal,
+    f0_hz,
+    bw_hz,
+    B,
+    m_s,
+    m_l,
+):
     """``B``, ``m_s``, ``m_l`` of :func:`cftool.sim.circuit.prepare` applied to
     :meth:`cftool.sim.filter.FilterModel.assemble` — bit for bit, in one pass without temporaries.
 

@@ -908,4 +908,3 @@ def pole_residue_batch(B, m_s, m_l, lam, out, condition) -> None:
     not use the pole–residue form); the caller redoes instances above its limit with the direct solve.
     """
     run_split(_forms_chunk, B.shape[0], (B, m_s, m_l, lam, out, condition))
-

@@ -42,7 +42,9 @@ class NonTunables:
 
     @staticmethod
     def concatenate(parts: list["NonTunables"]) -> "NonTunables":
-        return NonTunables(*(np.concatenate([getattr(p, f) for p in parts]) for f in ("qu", "port_scale", "parasitic", "drift_mhz")))
+        return NonTunables(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in ("qu", "port_scale", "parasitic", "drift_mhz"))
+        )
 
 
 class FilterModel:
@@ -64,7 +66,9 @@ class FilterModel:
         # Sensitivity S [n_params, n_screws]; screws and parameters share the same order.
         sc = spec.screws
         S = np.zeros((self.n_params, self.n_screws))
-        k_step = sc.coupling_step * np.maximum(np.abs(nominal_k), 1e-3) * np.sign(np.where(nominal_k == 0, 1, nominal_k))
+        k_step = (
+            sc.coupling_step * np.maximum(np.abs(nominal_k), 1e-3) * np.sign(np.where(nominal_k == 0, 1, nominal_k))
+        )
         for i in range(n):
             S[i, i] = sc.resonator_step
             for c, (a, b) in enumerate(pairs):  # resonator screw → its adjacent couplings
@@ -82,14 +86,18 @@ class FilterModel:
 
         # Largest initial offset per screw, in unit actions.
         det = spec.detuning
-        detune = [np.full(n, det.resonator / sc.resonator_step), np.full(self.n_couplings, det.coupling / sc.coupling_step)]
+        detune = [
+            np.full(n, det.resonator / sc.resonator_step),
+            np.full(self.n_couplings, det.coupling / sc.coupling_step),
+        ]
         if sc.tunable_ports:
             detune.append(np.full(2, det.port / sc.port_step))
         self.detune_range = np.concatenate(detune)
 
         coupled = {frozenset(map(int, p)) for p in pairs}
         self.parasitic_pairs = np.array(
-            [(i, j) for i in range(n) for j in range(i + 1, min(i + 3, n)) if frozenset((i, j)) not in coupled], dtype=int
+            [(i, j) for i in range(n) for j in range(i + 1, min(i + 3, n)) if frozenset((i, j)) not in coupled],
+            dtype=int,
         ).reshape(-1, 2)
         self.freq_hz = spec.freq_hz()
         # The index pairs as the compiled prepared() takes them.
@@ -190,11 +198,25 @@ class FilterModel:
         batch, n, spec = params.shape[0], self.n_resonators, self.spec
         B = np.empty((batch, n, n), dtype=complex)
         m_s, m_l = np.empty((batch, n)), np.empty((batch, n))
-        prepared_batch(params, np.ascontiguousarray(nt.drift_mhz, dtype=float), np.ascontiguousarray(nt.parasitic, dtype=float),
-                       np.ascontiguousarray(nt.port_scale, dtype=float), np.ascontiguousarray(nt.qu, dtype=float),
-                       self._pairs_c, self._parasitic_c, bool(spec.screws.tunable_ports), int(spec.source_index),
-                       int(spec.load_index), float(spec.nominal.source_coupling), float(spec.nominal.load_coupling),
-                       float(spec.f0_hz), float(spec.bw_hz), B, m_s, m_l)  # fmt: skip
+        prepared_batch(
+            params,
+            np.ascontiguousarray(nt.drift_mhz, dtype=float),
+            np.ascontiguousarray(nt.parasitic, dtype=float),
+            np.ascontiguousarray(nt.port_scale, dtype=float),
+            np.ascontiguousarray(nt.qu, dtype=float),
+            self._pairs_c,
+            self._parasitic_c,
+            bool(spec.screws.tunable_ports),
+            int(spec.source_index),
+            int(spec.load_index),
+            float(spec.nominal.source_coupling),
+            float(spec.nominal.load_coupling),
+            float(spec.f0_hz),
+            float(spec.bw_hz),
+            B,
+            m_s,
+            m_l,
+        )
         return B, m_s, m_l
 
     @property

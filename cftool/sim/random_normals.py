@@ -154,4 +154,3 @@ def normals_batch(keys, counters, stream, out):
     ubuf = np.empty((out.shape[1] + 1) // 2, dtype=np.uint64)
     for b in range(out.shape[0]):
         _fill_normals(_stream_start(keys[b], counters[b], stream), out[b], ubuf)
-

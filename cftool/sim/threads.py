@@ -91,4 +91,3 @@ def run_split(kernel, batch: int, args: tuple) -> None:
     worker()
     for future in futures:
         future.result()
-

@@ -24,6 +24,20 @@ from cftool.training.torch_setup import auto_threads, setup_torch
 from cftool.training.trainer import Trainer
 
 __all__ = [
-    "CHECKPOINT_STEP_TAG", "CHECKPOINT_TAG", "CheckpointStore", "Every", "RunConfig", "RunSession", "StopFlag", "TrainResult",
-    "Trainer", "auto_threads", "execute", "next_multiple", "resume_run", "setup_torch", "start_run", "step_dir",
-]  # fmt: skip
+    "CHECKPOINT_STEP_TAG",
+    "CHECKPOINT_TAG",
+    "CheckpointStore",
+    "Every",
+    "RunConfig",
+    "RunSession",
+    "StopFlag",
+    "TrainResult",
+    "Trainer",
+    "auto_threads",
+    "execute",
+    "next_multiple",
+    "resume_run",
+    "setup_torch",
+    "start_run",
+    "step_dir",
+]

@@ -6,10 +6,22 @@ from dataclasses import dataclass
 
 #: Fields that say how a run is evaluated, logged or computed, not what is trained: ``--set`` on them
 #: needs no variant name of its own, and ``--threads`` may change on ``--resume``.
-RUN_ONLY_FIELDS = frozenset({
-    "total_steps", "eval_every", "eval_n", "eval_seed", "eval_num_envs", "milestone_every", "milestone_n",
-    "checkpoint_every", "log_every", "threads", "seed", "variant_suffix",
-})  # fmt: skip
+RUN_ONLY_FIELDS = frozenset(
+    {
+        "total_steps",
+        "eval_every",
+        "eval_n",
+        "eval_seed",
+        "eval_num_envs",
+        "milestone_every",
+        "milestone_n",
+        "checkpoint_every",
+        "log_every",
+        "threads",
+        "seed",
+        "variant_suffix",
+    }
+)
 
 
 @dataclass

@@ -22,7 +22,9 @@ def check_training_dataset(dataset_id: str, root: str | Path | None, obs_dim: in
                     f"this filter needs {obs_dim} and {action_dim}"
                 )
             scheme = (ds.cftool or {}).get("seed_scheme")
-            if scheme == "cftool.evaluation.evaluation_seeds" or any(s is not None and is_evaluation_seed(s) for s in ds.seeds):
+            if scheme == "cftool.evaluation.evaluation_seeds" or any(
+                s is not None and is_evaluation_seed(s) for s in ds.seeds
+            ):
                 raise ValueError(
                     f"dataset {dataset_id} was recorded on evaluation filters (cftool evaluate --save-dataset): "
                     "a run must not train on its own test set; collect one with 'cftool collect'"

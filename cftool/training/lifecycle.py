@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 from cftool.training.checkpoints import CHECKPOINT_TAG, STATE_FILE, CheckpointStore
-from cftool.training.config import RUN_ONLY_FIELDS
 from cftool.training.torch_setup import setup_torch
 
 
@@ -156,9 +155,20 @@ def start_run(
     threads = setup_torch(config.threads)
     uri = tracking.check_store(tracking_uri)  # an unusable store fails now, in seconds, with one line
     variant = kind.variant_of_config(config)
-    tags = tracking.standard_tags(kind.name, config.filter, config.seed, variant=variant, extra={
-        tracking.SPEC_HASH_TAG: tracking.spec_hash(text), "total_steps": config.total_steps, "torch_threads": threads,
-        "env_seed": env_seed(config.seed, config.num_envs, 0), **kind.run_tags(config), **(extra_tags or {})})  # fmt: skip
+    tags = tracking.standard_tags(
+        kind.name,
+        config.filter,
+        config.seed,
+        variant=variant,
+        extra={
+            tracking.SPEC_HASH_TAG: tracking.spec_hash(text),
+            "total_steps": config.total_steps,
+            "torch_threads": threads,
+            "env_seed": env_seed(config.seed, config.num_envs, 0),
+            **kind.run_tags(config),
+            **(extra_tags or {}),
+        },
+    )
     name = tracking.run_name(kind.name, config.seed, variant if kind.variant_in_run_name else None)
     run = tracking.start_run(config.filter, name, tags=tags, config=config, tracking_uri=uri)
     if on_run is not None:
@@ -231,10 +241,22 @@ def resume_run(
     config.validate()
     spec = load_spec(run.fetch(tags.get("spec_artifact") or f"spec/{config.filter}.yaml"))
     if run.get().info.status == "RUNNING":
-        console.print(f"[yellow]Warning: {who} is marked RUNNING (a crashed process, or one still training it).[/yellow]")
+        console.print(
+            f"[yellow]Warning: {who} is marked RUNNING (a crashed process, or one still training it).[/yellow]"
+        )
     used = setup_torch(config.threads)
-    return RunSession(run, config, spec, kind, console, used, step=step, segment=int(state.get("segment", 0)) + 1,
-                      folder=folder, state=state)  # fmt: skip
+    return RunSession(
+        run,
+        config,
+        spec,
+        kind,
+        console,
+        used,
+        step=step,
+        segment=int(state.get("segment", 0)) + 1,
+        folder=folder,
+        state=state,
+    )
 
 
 def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], progress: bool = True) -> TrainResult:
@@ -262,8 +284,13 @@ def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], prog
             )
         else:
             run.write_config_files(config)
-            run.set_tags({"total_steps": config.total_steps, "torch_threads": session.threads,
-                          f"env_seed.{session.segment}": session.env_seed})  # fmt: skip
+            run.set_tags(
+                {
+                    "total_steps": config.total_steps,
+                    "torch_threads": session.threads,
+                    f"env_seed.{session.segment}": session.env_seed,
+                }
+            )
             counters = f" ({trainer.updates:,d} updates)" if trainer.updates is not None else ""
             console.print(
                 f"Resuming run [bold]{run.name}[/bold] (id {run.run_id}) at step {session.step:,d} of {config.total_steps:,d}"

@@ -129,12 +129,20 @@ class Trainer:
         finally:
             self._stop_progress()
         return TrainResult(
-            run_id=self.run.run_id, run_name=self.run.name, experiment_id=self.run.experiment_id,
-            tracking_uri=self.run.tracking_uri, steps=self.step, total_steps=self.config.total_steps,
-            interrupted=interrupted, signal=(self.stop.signum or int(signal.SIGINT)) if interrupted else None,
-            wall_seconds=time.perf_counter() - self.t0, run_wall_seconds=self.wall_seconds(),
-            evaluations=self.evaluations, last_eval=self.last_eval, updates=self.updates,
-        )  # fmt: skip
+            run_id=self.run.run_id,
+            run_name=self.run.name,
+            experiment_id=self.run.experiment_id,
+            tracking_uri=self.run.tracking_uri,
+            steps=self.step,
+            total_steps=self.config.total_steps,
+            interrupted=interrupted,
+            signal=(self.stop.signum or int(signal.SIGINT)) if interrupted else None,
+            wall_seconds=time.perf_counter() - self.t0,
+            run_wall_seconds=self.wall_seconds(),
+            evaluations=self.evaluations,
+            last_eval=self.last_eval,
+            updates=self.updates,
+        )
 
     # --- the work --------------------------------------------------------------------------------
     def wall_seconds(self) -> float:
@@ -164,10 +172,14 @@ class Trainer:
         self.run.log_metrics(metrics, step)
         self._last_metrics = metrics
         if not self.show_progress:
-            shown = [k for k in (*self.log_line_keys, "time/steps_per_second", "time/updates_per_second") if k in metrics]
+            shown = [
+                k for k in (*self.log_line_keys, "time/steps_per_second", "time/updates_per_second") if k in metrics
+            ]
             counter = "" if updates is None else f"  updates {updates:>7,d}"
-            self.console.print(f"step {step:>9,d}{counter}  " + "  ".join(f"{k.split('/')[-1]} {metrics[k]:.4g}" for k in shown),
-                               highlight=False)  # fmt: skip
+            self.console.print(
+                f"step {step:>9,d}{counter}  " + "  ".join(f"{k.split('/')[-1]} {metrics[k]:.4g}" for k in shown),
+                highlight=False,
+            )
         self.window = (step, updates or 0, now)
         self.excluded = 0.0
         self._logged_step = step
@@ -178,7 +190,9 @@ class Trainer:
 
         c = self.config
         t = time.perf_counter()
-        result = evaluation.evaluate_policy(self.policy(), self.spec, n=n or c.eval_n, seed=c.eval_seed, num_envs=c.eval_num_envs)
+        result = evaluation.evaluate_policy(
+            self.policy(), self.spec, n=n or c.eval_n, seed=c.eval_seed, num_envs=c.eval_num_envs
+        )
         seconds = time.perf_counter() - t
         self._exclude(seconds)
         self.run.log_metrics({**result.metrics(), "eval/n": result.n, "time/eval_seconds": seconds}, step)
@@ -200,8 +214,13 @@ class Trainer:
         """A complete checkpoint at ``step``: the agent's files, ``state.json``, then the pointer tag."""
         t = time.perf_counter()
         folder = step_dir(step)
-        state = {"step": int(step), **self.write_checkpoint(folder, step), "segment": self.segment,
-                 "wall_seconds": self.wall_seconds(), "last_success": self.last_success}  # fmt: skip
+        state = {
+            "step": int(step),
+            **self.write_checkpoint(folder, step),
+            "segment": self.segment,
+            "wall_seconds": self.wall_seconds(),
+            "last_success": self.last_success,
+        }
         self.store.write_json(f"{folder}/{STATE_FILE}", state)
         self.store.publish(folder, step)  # last: a process killed above leaves the previous one in charge
         self.last_ckpt_step = step
@@ -211,7 +230,9 @@ class Trainer:
     # --- stop and progress -----------------------------------------------------------------------
     def _stop_requested(self) -> None:
         what = "Ctrl-C" if self.stop.signum == signal.SIGINT else signal.Signals(self.stop.signum).name
-        self.console.print(f"[yellow]{what}: stopping at the next step to save a checkpoint (again to abort)...[/yellow]")
+        self.console.print(
+            f"[yellow]{what}: stopping at the next step to save a checkpoint (again to abort)...[/yellow]"
+        )
 
     def _success_text(self) -> str:
         return "–" if self.last_success is None else f"{100 * self.last_success:.1f} %"
@@ -219,16 +240,35 @@ class Trainer:
     def _start_progress(self) -> None:
         if not self.show_progress:
             return
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+        from rich.progress import (
+            BarColumn,
+            MofNCompleteColumn,
+            Progress,
+            TextColumn,
+            TimeElapsedColumn,
+            TimeRemainingColumn,
+        )
 
         speed = "{task.fields[sps]} steps/s" + (" · {task.fields[ups]} updates/s" if self.updates is not None else "")
         self._progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(), TextColumn(speed),
-            TextColumn("success {task.fields[success]}"), TimeElapsedColumn(), TimeRemainingColumn(),
-            console=self.console, transient=False,
-        )  # fmt: skip
-        self._task = self._progress.add_task(self.run.name, total=self.config.total_steps, completed=self.step_at_start,
-                                             sps="–", ups="–", success=self._success_text())  # fmt: skip
+            TextColumn("[bold]{task.description}"),
+            BarColumn(),
+            MofNCompleteColumn(),
+            TextColumn(speed),
+            TextColumn("success {task.fields[success]}"),
+            TimeElapsedColumn(),
+            TimeRemainingColumn(),
+            console=self.console,
+            transient=False,
+        )
+        self._task = self._progress.add_task(
+            self.run.name,
+            total=self.config.total_steps,
+            completed=self.step_at_start,
+            sps="–",
+            ups="–",
+            success=self._success_text(),
+        )
         self._progress.start()
 
     def _tick(self, step: int, force: bool = False) -> None:
@@ -238,8 +278,13 @@ class Trainer:
         if force or now - self._last_ui > 0.25:
             self._last_ui = now
             ups = self._last_metrics.get("time/updates_per_second")
-            self._progress.update(self._task, completed=step, sps=f"{self.training_speed(step):,.0f}",
-                                  ups="–" if ups is None else f"{ups:.2f}", success=self._success_text())  # fmt: skip
+            self._progress.update(
+                self._task,
+                completed=step,
+                sps=f"{self.training_speed(step):,.0f}",
+                ups="–" if ups is None else f"{ups:.2f}",
+                success=self._success_text(),
+            )
 
     def _stop_progress(self) -> None:
         if self._progress is not None:

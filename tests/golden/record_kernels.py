@@ -102,8 +102,14 @@ def _rollout(name: str, num_envs: int, steps: int) -> dict[str, np.ndarray]:
         actions = rng.uniform(-1.0, 1.0, (num_envs, core.n_screws))
         actions[steer] = np.clip(-core.offsets[steer], -1.0, 1.0)
         result = core.step(actions)
-        values = {"obs": result.obs, "worst": result.report.worst_db, "violation": result.report.violation_db,
-                  "reward": result.reward, "terminated": result.terminated, "truncated": result.truncated}
+        values = {
+            "obs": result.obs,
+            "worst": result.report.worst_db,
+            "violation": result.report.violation_db,
+            "reward": result.reward,
+            "terminated": result.terminated,
+            "truncated": result.truncated,
+        }
         for key, value in values.items():
             rec[key].append(value)
         measured = result.measured

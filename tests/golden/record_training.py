@@ -17,10 +17,26 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-SAC_KEYS = ("train/actor_loss", "train/critic_loss", "train/ent_coef", "rollout/ep_rew_mean", "eval/mean_return",
-            "eval/success_rate", "eval/mean_steps")  # fmt: skip
-DREAMER_KEYS = ("train/recon_nll", "train/reward_loss", "train/kl", "train/actor_loss", "train/critic_loss",
-                "train/decoder_std_mean", "train/imag_return", "eval/mean_return", "eval/success_rate")  # fmt: skip
+SAC_KEYS = (
+    "train/actor_loss",
+    "train/critic_loss",
+    "train/ent_coef",
+    "rollout/ep_rew_mean",
+    "eval/mean_return",
+    "eval/success_rate",
+    "eval/mean_steps",
+)
+DREAMER_KEYS = (
+    "train/recon_nll",
+    "train/reward_loss",
+    "train/kl",
+    "train/actor_loss",
+    "train/critic_loss",
+    "train/decoder_std_mean",
+    "train/imag_return",
+    "eval/mean_return",
+    "eval/success_rate",
+)
 OUT = Path(__file__).with_name("training.json")
 
 
@@ -33,7 +49,9 @@ def sac_run(uri: str):
     from cftool.agents import sac
     from cftool.spec import SPEC_DIR
 
-    config = sac.config_from_options("6p2z", steps=300, seed=0, eval_every=100, eval_n=8, net_arch="32,32", buffer_size=5000)
+    config = sac.config_from_options(
+        "6p2z", steps=300, seed=0, eval_every=100, eval_n=8, net_arch="32,32", buffer_size=5000
+    )
     result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False, torch_threads=1)
     return tracking.find_run(result.run_id, tracking_uri=uri)
 

@@ -53,10 +53,19 @@ def _variant(config) -> str:
     return config.variant
 
 
-KIND = registry.register(registry.AgentKind(
-    name="dreamer", label="Dreamer", checkpoint_file=AGENT_FILE, load=_load, is_model_file=_is_model_file,
-    variant_of=_variant, config_class=DreamerConfig, train_command="train-dreamer", train_module="cftool.agents.dreamer.train",
-    run_tags=lambda config: {"decoder_std": config.model.decoder_std},
-))  # fmt: skip
+KIND = registry.register(
+    registry.AgentKind(
+        name="dreamer",
+        label="Dreamer",
+        checkpoint_file=AGENT_FILE,
+        load=_load,
+        is_model_file=_is_model_file,
+        variant_of=_variant,
+        config_class=DreamerConfig,
+        train_command="train-dreamer",
+        train_module="cftool.agents.dreamer.train",
+        run_tags=lambda config: {"decoder_std": config.model.decoder_std},
+    )
+)
 
 __all__ = ["KIND", "DreamerConfig", "default_config", "tiny_config"]

@@ -194,7 +194,9 @@ def parse_decoder_std(value: Any) -> str | float:
         try:
             value = float(value)
         except ValueError:
-            raise ValueError(f"--decoder-std {value!r}: give 'learned' or a positive number such as 1.0 or 0.01") from None
+            raise ValueError(
+                f"--decoder-std {value!r}: give 'learned' or a positive number such as 1.0 or 0.01"
+            ) from None
     value = float(value)
     if not value > 0:
         raise ValueError(f"--decoder-std {value:g}: a fixed σ must be positive")
@@ -213,13 +215,39 @@ def default_config(filter_name: str, **overrides: Any) -> DreamerConfig:
 
 def tiny_config(filter_name: str = "6p2z", **overrides: Any) -> DreamerConfig:
     """A model small enough for tests (a few milliseconds per update)."""
-    model = ModelConfig(units=32, encoder_layers=1, decoder_layers=1, head_layers=1, deter=16, rssm_hidden=16, stoch=4,
-                        discrete=4, actor_layers=1, critic_layers=1, actor_units=32, horizon=3, imag_starts=16,
-                        slow_target_every=2)  # fmt: skip
+    model = ModelConfig(
+        units=32,
+        encoder_layers=1,
+        decoder_layers=1,
+        head_layers=1,
+        deter=16,
+        rssm_hidden=16,
+        stoch=4,
+        discrete=4,
+        actor_layers=1,
+        critic_layers=1,
+        actor_units=32,
+        horizon=3,
+        imag_starts=16,
+        slow_target_every=2,
+    )
     for key in list(overrides):
         if key in {f.name for f in dataclasses.fields(ModelConfig)}:
             setattr(model, key, overrides.pop(key))
-    base = dict(total_steps=60, eval_every=30, prefill=20, pretrain=2, train_every=5, batch_size=2, batch_length=8,
-                eval_n=4, eval_num_envs=4, milestone_every=None, log_every=10, num_envs=2, threads=1)  # fmt: skip
+    base = dict(
+        total_steps=60,
+        eval_every=30,
+        prefill=20,
+        pretrain=2,
+        train_every=5,
+        batch_size=2,
+        batch_length=8,
+        eval_n=4,
+        eval_num_envs=4,
+        milestone_every=None,
+        log_every=10,
+        num_envs=2,
+        threads=1,
+    )
     base.update(overrides)
     return DreamerConfig(filter=filter_name, model=model, **base)

@@ -74,8 +74,15 @@ class SequenceReplay:
         for row, i in enumerate(envs):
             self.streams[i].append(self._row(obs[row], None, 0.0, first=True))
 
-    def add_step(self, obs: np.ndarray, action: np.ndarray, reward: np.ndarray, terminated: np.ndarray, truncated: np.ndarray,
-                 final_obs: np.ndarray | None = None) -> None:  # fmt: skip
+    def add_step(
+        self,
+        obs: np.ndarray,
+        action: np.ndarray,
+        reward: np.ndarray,
+        terminated: np.ndarray,
+        truncated: np.ndarray,
+        final_obs: np.ndarray | None = None,
+    ) -> None:
         """One batched env step. ``obs`` is what the env returned (for finished sub-envs already the
         next episode's first observation, with the finished episode's last one in ``final_obs``)."""
         done = np.asarray(terminated) | np.asarray(truncated)
@@ -88,14 +95,18 @@ class SequenceReplay:
     def _row(self, obs, action, reward, first=False, last=False, terminal=False) -> dict[str, np.ndarray]:
         return {
             "obs": np.asarray(obs, np.float32).reshape(1, self.obs_dim),
-            "action": np.zeros((1, self.action_dim), np.float32) if action is None else np.asarray(action, np.float32).reshape(1, -1),
+            "action": np.zeros((1, self.action_dim), np.float32)
+            if action is None
+            else np.asarray(action, np.float32).reshape(1, -1),
             "reward": np.asarray([reward], np.float32),
             "is_first": np.asarray([first]),
             "is_last": np.asarray([bool(last)]),
             "is_terminal": np.asarray([bool(terminal)]),
         }
 
-    def add_episode(self, observations, actions, rewards, terminations, truncations=None, stream: int | None = None) -> None:
+    def add_episode(
+        self, observations, actions, rewards, terminations, truncations=None, stream: int | None = None
+    ) -> None:
         """A whole stored episode (T+1 observations, T of the rest), appended to ``stream`` (a new
         extra stream by default)."""
         obs = np.asarray(observations, np.float32).reshape(-1, self.obs_dim)
@@ -104,7 +115,9 @@ class SequenceReplay:
             raise ValueError("an episode needs at least one step")
         rows = {
             "obs": obs,
-            "action": np.concatenate([np.zeros((1, self.action_dim), np.float32), np.asarray(actions, np.float32).reshape(steps, -1)]),
+            "action": np.concatenate(
+                [np.zeros((1, self.action_dim), np.float32), np.asarray(actions, np.float32).reshape(steps, -1)]
+            ),
             "reward": np.concatenate([[0.0], np.asarray(rewards, np.float32).reshape(steps)]).astype(np.float32),
             "is_first": np.zeros(steps + 1, bool),
             "is_last": np.zeros(steps + 1, bool),
@@ -133,7 +146,9 @@ class SequenceReplay:
             stream = len(self.streams) - 1
             episodes = steps = 0
             for ep in ds.episodes():
-                self.add_episode(ep.observations, ep.actions, ep.rewards, ep.terminations, ep.truncations, stream=stream)
+                self.add_episode(
+                    ep.observations, ep.actions, ep.rewards, ep.terminations, ep.truncations, stream=stream
+                )
                 episodes += 1
                 steps += len(ep)
         return episodes, steps
@@ -160,7 +175,10 @@ class SequenceReplay:
         bounds = np.cumsum(counts)
         which = np.searchsorted(bounds, flat, side="right")
         starts = flat - (bounds[which] - counts[which])
-        out = {k: np.empty((batch_size, length) + self.streams[0].data[k].shape[1:], self.streams[0].data[k].dtype) for k in FIELDS}
+        out = {
+            k: np.empty((batch_size, length) + self.streams[0].data[k].shape[1:], self.streams[0].data[k].dtype)
+            for k in FIELDS
+        }
         for b, (s, t) in enumerate(zip(which, starts)):
             data = self.streams[s].data
             for k in FIELDS:

@@ -50,11 +50,24 @@ def target_updates(config: DreamerConfig, step: int) -> int:
 class DreamerTrainer(Trainer):
     """One invocation of Dreamer training on a run (new or resumed)."""
 
-    log_line_keys = ("train/recon_nll", "train/reward_loss", "train/kl", "train/decoder_std_mean", "train/actor_loss",
-                     "train/critic_loss", "rollout/ep_return_mean")  # fmt: skip
+    log_line_keys = (
+        "train/recon_nll",
+        "train/reward_loss",
+        "train/kl",
+        "train/decoder_std_mean",
+        "train/actor_loss",
+        "train/critic_loss",
+        "rollout/ep_return_mean",
+    )
 
-    def __init__(self, session: RunSession, agent, progress: bool = True, chunks: list[str] | None = None,
-                 rng_state: dict | None = None):  # fmt: skip
+    def __init__(
+        self,
+        session: RunSession,
+        agent,
+        progress: bool = True,
+        chunks: list[str] | None = None,
+        rng_state: dict | None = None,
+    ):
         from cftool.envs.vector import CavityFilterVectorEnv
 
         config = session.config
@@ -139,8 +152,14 @@ class DreamerTrainer(Trainer):
             self.chunks = [c for c in self.chunks if c != name] + [name]
             self.saved_sizes = sizes
         stream = io.BytesIO()
-        torch.save({"agent": self.agent.state_dict(), "trainer_rng": self.rng.bit_generator.state,
-                    "torch_rng": torch.get_rng_state()}, stream)  # fmt: skip
+        torch.save(
+            {
+                "agent": self.agent.state_dict(),
+                "trainer_rng": self.rng.bit_generator.state,
+                "torch_rng": torch.get_rng_state(),
+            },
+            stream,
+        )
         self.store.write_bytes(f"{folder}/{AGENT_FILE}", stream.getvalue())
         return {"updates": int(self.agent.updates), "replay_sizes": [int(s) for s in sizes], "chunks": self.chunks}
 
@@ -168,7 +187,9 @@ def _new_trainer(progress: bool) -> Callable[[RunSession], DreamerTrainer]:
         agent = _new_agent(session)
         if config.dataset:
             episodes, steps = agent.replay.add_dataset(config.dataset, config.dataset_root)
-            session.console.print(f"Warm start: {episodes} episodes ({steps:,d} steps) of dataset {config.dataset} in the replay")
+            session.console.print(
+                f"Warm start: {episodes} episodes ({steps:,d} steps) of dataset {config.dataset} in the replay"
+            )
             session.run.set_tags({"dataset_episodes": episodes, "dataset_steps": steps})
         return DreamerTrainer(session, agent, progress)
 
@@ -180,7 +201,9 @@ def _resumed_trainer(progress: bool) -> Callable[[RunSession], DreamerTrainer]:
         import torch
 
         agent = _new_agent(session)
-        saved = torch.load(session.store.fetch(f"{session.folder}/{AGENT_FILE}"), map_location="cpu", weights_only=False)
+        saved = torch.load(
+            session.store.fetch(f"{session.folder}/{AGENT_FILE}"), map_location="cpu", weights_only=False
+        )
         agent.load_state_dict(saved["agent"])
         torch.set_rng_state(saved["torch_rng"])
         chunks = [session.store.read_npz(name) for name in session.state["chunks"]]
@@ -196,8 +219,15 @@ def _kind():
     return registry.get("dreamer")
 
 
-def train_dreamer(config: DreamerConfig, spec_path: str | Path, tracking_uri: str | None = None, progress: bool = True,
-                  console=None, on_run: Callable[[Any], None] | None = None, extra_tags: dict[str, Any] | None = None) -> TrainResult:  # fmt: skip
+def train_dreamer(
+    config: DreamerConfig,
+    spec_path: str | Path,
+    tracking_uri: str | None = None,
+    progress: bool = True,
+    console=None,
+    on_run: Callable[[Any], None] | None = None,
+    extra_tags: dict[str, Any] | None = None,
+) -> TrainResult:
     """Train Dreamer from scratch into a new MLflow run (see the module docstring). A warm-start
     dataset is checked before the run is created. ``extra_tags`` are added to the run's tags (e.g.
     ``mlflow.parentRunId`` for a seed of ``--seeds``)."""
@@ -208,22 +238,34 @@ def train_dreamer(config: DreamerConfig, spec_path: str | Path, tracking_uri: st
 
         spec = load_spec(spec_path)
         check_training_dataset(config.dataset, config.dataset_root, spec.obs_dim, spec.n_screws)
-    session = start_run(_kind(), config, spec_path, tracking_uri=tracking_uri, console=console, extra_tags=extra_tags, on_run=on_run)
+    session = start_run(
+        _kind(), config, spec_path, tracking_uri=tracking_uri, console=console, extra_tags=extra_tags, on_run=on_run
+    )
     session.description = f"Dreamer (decoder σ {config.model.decoder_std})"
     session.details = _details(config)
     return execute(session, _new_trainer(progress), progress)
 
 
-def resume_dreamer(run_ref: str, total_steps: int | None = None, filter_name: str | None = None, tracking_uri: str | None = None,
-                   progress: bool = True, console=None, options: dict[str, tuple[str, Any]] | None = None,
-                   settings: list[str] | None = None, threads: int | None = None) -> TrainResult:  # fmt: skip
+def resume_dreamer(
+    run_ref: str,
+    total_steps: int | None = None,
+    filter_name: str | None = None,
+    tracking_uri: str | None = None,
+    progress: bool = True,
+    console=None,
+    options: dict[str, tuple[str, Any]] | None = None,
+    settings: list[str] | None = None,
+    threads: int | None = None,
+) -> TrainResult:
     """Continue a run from its newest checkpoint up to ``total_steps`` (default: the run's own total),
     in the same MLflow run with the same step and update counters."""
     session = resume_run(_kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads)
     return execute(session, _resumed_trainer(progress), progress)
 
 
-def load_dreamer_policy(ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None):
+def load_dreamer_policy(
+    ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None
+):
     """A trained :class:`DreamerAgent` (a :class:`cftool.agents.base.Policy`) from a checkpoint's
     ``agent.pt``, a checkpoint folder, or a run id / name (its newest checkpoint, or the one at ``step``)."""
     import json

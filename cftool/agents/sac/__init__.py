@@ -53,13 +53,25 @@ def _variant(config) -> str:
     return f"{VARIANT}-{suffix}" if suffix else VARIANT
 
 
-KIND = registry.register(registry.AgentKind(
-    name="sac", label="SAC", checkpoint_file=MODEL_FILE, load=_load, is_model_file=_is_model_file,
-    variant_of=_variant, config_class=SACConfig, train_command="train-sac", train_module="cftool.agents.sac.trainer", variant_in_run_name=False,
-))  # fmt: skip
+KIND = registry.register(
+    registry.AgentKind(
+        name="sac",
+        label="SAC",
+        checkpoint_file=MODEL_FILE,
+        load=_load,
+        is_model_file=_is_model_file,
+        variant_of=_variant,
+        config_class=SACConfig,
+        train_command="train-sac",
+        train_module="cftool.agents.sac.trainer",
+        variant_in_run_name=False,
+    )
+)
 
 
-def load_sac_policy(ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None):
+def load_sac_policy(
+    ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None
+):
     """A trained SAC model (it has SB3's ``predict``, so it *is* a :class:`cftool.agents.base.Policy`).
 
     ``ref``: a ``model.zip``, a checkpoint folder, or a run id / run name (its newest checkpoint,
@@ -81,7 +93,22 @@ def load_sac_policy(ref: str | Path, step: int | None = None, tracking_uri: str 
 
 
 __all__ = [
-    "CHECKPOINT_STEP_TAG", "CHECKPOINT_TAG", "Checkpointer", "SACTrainer", "make_env", "DEFAULT_EVAL_EVERY", "DEFAULT_EVAL_N", "DEFAULT_STEPS", "KIND", "VARIANT",
-    "SACConfig", "SACHyperparams", "config_from_options", "default_config", "load_sac_policy", "parse_net_arch",
-    "resume_sac", "train_sac",
-]  # fmt: skip
+    "CHECKPOINT_STEP_TAG",
+    "CHECKPOINT_TAG",
+    "Checkpointer",
+    "SACTrainer",
+    "make_env",
+    "DEFAULT_EVAL_EVERY",
+    "DEFAULT_EVAL_N",
+    "DEFAULT_STEPS",
+    "KIND",
+    "VARIANT",
+    "SACConfig",
+    "SACHyperparams",
+    "config_from_options",
+    "default_config",
+    "load_sac_policy",
+    "parse_net_arch",
+    "resume_sac",
+    "train_sac",
+]

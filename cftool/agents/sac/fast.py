@@ -107,8 +107,14 @@ class _Packed:
             raise _Unsupported("optimizer parameters differ from the network's")
         if type(optimizer) is not torch.optim.Adam:
             raise _Unsupported(f"optimizer {type(optimizer).__name__} (only torch.optim.Adam)")
-        for key, ok in (("weight_decay", 0), ("amsgrad", False), ("maximize", False), ("capturable", False),
-                        ("differentiable", False), ("decoupled_weight_decay", False)):
+        for key, ok in (
+            ("weight_decay", 0),
+            ("amsgrad", False),
+            ("maximize", False),
+            ("capturable", False),
+            ("differentiable", False),
+            ("decoupled_weight_decay", False),
+        ):
             if group.get(key, ok) != ok:
                 raise _Unsupported(f"Adam with {key}={group.get(key)!r}")
         if any(p.dtype != torch.float32 or p.device.type != "cpu" for p in params):
@@ -149,11 +155,11 @@ class _Packed:
         self._check = self._pointers()
 
     def view(self, buffer: torch.Tensor, i: int) -> torch.Tensor:
-        return buffer[self.offsets[i]:self.offsets[i + 1]].view(self.params[i].shape)
+        return buffer[self.offsets[i] : self.offsets[i + 1]].view(self.params[i].shape)
 
     def span(self, buffer: torch.Tensor, first: int, count: int, shape: tuple[int, ...]) -> torch.Tensor:
         """Parameters ``first .. first + count - 1`` (consecutive in the layout) as one tensor."""
-        return buffer[self.offsets[first]:self.offsets[first + count]].view(shape)
+        return buffer[self.offsets[first] : self.offsets[first + count]].view(shape)
 
     def _pointers(self) -> tuple[int, ...]:
         ptrs = []
@@ -178,9 +184,21 @@ class _Packed:
         self.steps += 1
         if _FUSED_ADAM:
             # What Adam(fused=True) runs: the same update in one pass over memory (instead of seven).
-            torch._fused_adam_([self.flat], [self.grad], [self.exp_avg], [self.exp_avg_sq], [], [self.steps[0]],
-                               lr=lr, beta1=beta1, beta2=beta2, weight_decay=0.0, eps=eps, amsgrad=False,
-                               maximize=False)
+            torch._fused_adam_(
+                [self.flat],
+                [self.grad],
+                [self.exp_avg],
+                [self.exp_avg_sq],
+                [],
+                [self.steps[0]],
+                lr=lr,
+                beta1=beta1,
+                beta2=beta2,
+                weight_decay=0.0,
+                eps=eps,
+                amsgrad=False,
+                maximize=False,
+            )
             return
         step = float(self.steps[0])
         self.exp_avg.lerp_(self.grad, 1 - beta1)
@@ -289,7 +307,7 @@ class _FastStep:
         self.actor_w, self.actor_g = self.actor_layers(self.pa.flat), self.actor_layers(self.pa.grad)
         self.critic_w, self.critic_g = self.critic_layers(self.pc.flat), self.critic_layers(self.pc.grad)
         self.target_w = self.critic_layers(self.target_flat)
-        self.critic_w_act = self.critic_w[0][0][:, self.D:]  # first-layer columns of the action
+        self.critic_w_act = self.critic_w[0][0][:, self.D :]  # first-layer columns of the action
 
     # -- layout views --
     def actor_layers(self, buf: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -331,17 +349,30 @@ class _FastStep:
         buf = m.replay_buffer
         pe = self.pe
         return (
-            m.policy is self.policy and m.actor is self.actor and m.critic is self.critic
+            m.policy is self.policy
+            and m.actor is self.actor
+            and m.critic is self.critic
             and m.critic_target is self.target
-            and self.pa.optimizer is m.actor.optimizer and self.pc.optimizer is m.critic.optimizer
-            and self.pa.intact() and self.pc.intact()
-            and (pe is None if m.ent_coef_optimizer is None else
-                 pe is not None and pe.optimizer is m.ent_coef_optimizer and pe.params[0] is m.log_ent_coef
-                 and pe.intact())
+            and self.pa.optimizer is m.actor.optimizer
+            and self.pc.optimizer is m.critic.optimizer
+            and self.pa.intact()
+            and self.pc.intact()
+            and (
+                pe is None
+                if m.ent_coef_optimizer is None
+                else pe is not None
+                and pe.optimizer is m.ent_coef_optimizer
+                and pe.params[0] is m.log_ent_coef
+                and pe.intact()
+            )
             and tuple(p.data_ptr() for p in self.target_params) == self._target_check
             and buf is self.buffer
-            and all(getattr(buf, f) is a for f, a in zip(
-                ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"), self._arrays))
+            and all(
+                getattr(buf, f) is a
+                for f, a in zip(
+                    ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"), self._arrays
+                )
+            )
         )
 
     def _alloc(self, B: int) -> None:
@@ -358,8 +389,16 @@ class _FastStep:
         self.gw_act = torch.empty(self.C * hidden, self.A)
 
     # -- one gradient step --
-    def step(self, B: int, gamma: float, tau: float, target_entropy: float, update_target: bool,
-             ent_coef_tensor: torch.Tensor | None, mark=None) -> tuple[torch.Tensor, ...]:
+    def step(
+        self,
+        B: int,
+        gamma: float,
+        tau: float,
+        target_entropy: float,
+        update_target: bool,
+        ent_coef_tensor: torch.Tensor | None,
+        mark=None,
+    ) -> tuple[torch.Tensor, ...]:
         """One SAC gradient step on a batch of ``B``; ``mark(name)``, if given, is called after each
         part (the profile of ``benchmarks/sac_step.py``)."""
         mark = mark or _no_mark
@@ -445,8 +484,7 @@ class _FastStep:
             dq = torch.zeros_like(q_pi).scatter_(0, argmin.unsqueeze(0), -1.0 / B)
             d_action = self._critic_backward(dq, hidden)
             mark("critics backward to the action")
-            self._actor_backward(d_action, alpha / B, acts, alayers, a_pi, self.eps2[:B], std[:B],
-                                 raw_log_std[:B])
+            self._actor_backward(d_action, alpha / B, acts, alayers, a_pi, self.eps2[:B], std[:B], raw_log_std[:B])
             mark("actor backward")
             self.pa.adam_step()
             mark("actor Adam")
@@ -472,8 +510,13 @@ class _FastStep:
         w, b = layers[-1]
         return torch.baddbmm(b, w, h), (hidden if keep else None)
 
-    def _critic_backward(self, dq: torch.Tensor, hidden: list[torch.Tensor], obs: torch.Tensor | None = None,
-                         actions: torch.Tensor | None = None):
+    def _critic_backward(
+        self,
+        dq: torch.Tensor,
+        hidden: list[torch.Tensor],
+        obs: torch.Tensor | None = None,
+        actions: torch.Tensor | None = None,
+    ):
         """Back-propagate ``dq`` ``(C, 1, B)``. With the input ``(obs, actions)``: write the critic's
         weight gradients. Without: return the gradient with respect to the action ``(B, A)`` only."""
         layers = self.critic_w
@@ -493,8 +536,8 @@ class _FastStep:
             # Into contiguous products first: written straight into the (C*H, D + A) gradient,
             # whose rows are D + A = 987 floats apart on 8p4z, the product ran 1.5x slower.
             gw = grads[0][0]
-            gw[:, :self.D] = torch.mm(d, obs, out=self.gw_obs)
-            gw[:, self.D:] = torch.mm(d, actions, out=self.gw_act)
+            gw[:, : self.D] = torch.mm(d, obs, out=self.gw_obs)
+            gw[:, self.D :] = torch.mm(d, actions, out=self.gw_act)
             torch.sum(d, dim=1, keepdim=True, out=grads[0][1])
             return None
         return torch.mm(d.t(), self.critic_w_act)
@@ -587,7 +630,10 @@ class FastSAC(SAC):
         ent_coef_losses, ent_coefs, actor_losses, critic_losses = [], [], [], []
         for gradient_step in range(gradient_steps):
             critic_loss, actor_loss, alpha, ent_loss = fast.step(
-                batch_size, self.gamma, self.tau, float(self.target_entropy),
+                batch_size,
+                self.gamma,
+                self.tau,
+                float(self.target_entropy),
                 gradient_step % self.target_update_interval == 0,
                 None if self.ent_coef_optimizer is not None else self.ent_coef_tensor,
             )
@@ -614,8 +660,12 @@ class FastSAC(SAC):
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...] | None]:
         shape = self.observation_space.shape
         fast = None
-        if (isinstance(observation, np.ndarray) and observation.dtype == np.float32
-                and observation.ndim in (len(shape), len(shape) + 1) and observation.shape[-len(shape):] == shape):
+        if (
+            isinstance(observation, np.ndarray)
+            and observation.dtype == np.float32
+            and observation.ndim in (len(shape), len(shape) + 1)
+            and observation.shape[-len(shape) :] == shape
+        ):
             fast = self._fast_step()
         if fast is None:
             return super().predict(observation, state, episode_start, deterministic)

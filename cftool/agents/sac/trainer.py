@@ -47,7 +47,9 @@ class Checkpointer:
     Replay rows are numbered over the whole run (vector steps: one row holds all K sub-envs);
     SB3's buffer keeps row r at position ``r % buffer_size``, which is how chunks are put back."""
 
-    def __init__(self, run, rows_total: int = 0, last_pos: int = 0, chunks: list[dict] | None = None, last_step: int = 0):
+    def __init__(
+        self, run, rows_total: int = 0, last_pos: int = 0, chunks: list[dict] | None = None, last_step: int = 0
+    ):
         self.store = CheckpointStore(run)
         self.rows_total = rows_total  # replay rows added over the whole run
         self.last_pos = last_pos  # buffer.pos at the previous checkpoint
@@ -199,8 +201,13 @@ class SACTrainer(Trainer):
 
             # Values only, no output: SB3's default logger creates an empty /tmp/SB3-<time> folder per learn().
             model.set_logger(Logger(folder=None, output_formats=[]))
-        model.learn(total_timesteps=self.config.total_steps - self.step, callback=make_callback(self), log_interval=None,
-                    reset_num_timesteps=False, progress_bar=False)  # fmt: skip
+        model.learn(
+            total_timesteps=self.config.total_steps - self.step,
+            callback=make_callback(self),
+            log_interval=None,
+            reset_num_timesteps=False,
+            progress_bar=False,
+        )
         if self.stopped_in_step:
             # learn() left inside a step whose transition was never stored: uncount that step.
             model.num_timesteps -= model.n_envs
@@ -209,7 +216,9 @@ class SACTrainer(Trainer):
 
     def training_metrics(self) -> dict[str, float]:
         model = self.model
-        metrics = {k: float(v) for k, v in model.logger.name_to_value.items() if k.startswith("train/") and _is_number(v)}
+        metrics = {
+            k: float(v) for k, v in model.logger.name_to_value.items() if k.startswith("train/") and _is_number(v)
+        }
         if model.ep_info_buffer:
             metrics["rollout/ep_rew_mean"] = float(np.mean([e["r"] for e in model.ep_info_buffer]))
             metrics["rollout/ep_len_mean"] = float(np.mean([e["l"] for e in model.ep_info_buffer]))
@@ -257,19 +266,36 @@ def _kind():
     return registry.get("sac")
 
 
-def train_sac(config: SACConfig, spec_path: str | Path, tracking_uri: str | None = None, progress: bool = True, console=None,
-              on_run: Callable[[Any], None] | None = None, extra_tags: dict[str, Any] | None = None) -> TrainResult:  # fmt: skip
+def train_sac(
+    config: SACConfig,
+    spec_path: str | Path,
+    tracking_uri: str | None = None,
+    progress: bool = True,
+    console=None,
+    on_run: Callable[[Any], None] | None = None,
+    extra_tags: dict[str, Any] | None = None,
+) -> TrainResult:
     """Train SAC from scratch into a new MLflow run. ``config.threads``: torch threads (None: the cores
     other processes leave free). ``extra_tags`` are added to the run's tags (e.g. the parent link of
     a seed of ``--seeds``)."""
-    session = start_run(_kind(), config, spec_path, tracking_uri=tracking_uri, console=console, extra_tags=extra_tags, on_run=on_run)
+    session = start_run(
+        _kind(), config, spec_path, tracking_uri=tracking_uri, console=console, extra_tags=extra_tags, on_run=on_run
+    )
     session.description = "SAC"
     return execute(session, _new_trainer(progress), progress)
 
 
-def resume_sac(run_ref: str, total_steps: int | None = None, filter_name: str | None = None, tracking_uri: str | None = None,
-               progress: bool = True, console=None, options: dict[str, tuple[str, Any]] | None = None,
-               settings: list[str] | None = None, threads: int | None = None) -> TrainResult:  # fmt: skip
+def resume_sac(
+    run_ref: str,
+    total_steps: int | None = None,
+    filter_name: str | None = None,
+    tracking_uri: str | None = None,
+    progress: bool = True,
+    console=None,
+    options: dict[str, tuple[str, Any]] | None = None,
+    settings: list[str] | None = None,
+    threads: int | None = None,
+) -> TrainResult:
     """Continue a SAC run from its newest checkpoint up to ``total_steps`` (default: the run's own), in
     the same MLflow run with the same step counter (:func:`cftool.training.resume_run` for the rules)."""
     session = resume_run(_kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads)
