@@ -178,12 +178,14 @@ def main() -> None:
     median = {name: float(np.median([x[1] / x[2] for x in r])) for name, r in runs.items()}
     per_episode = best[names[1]][1] / best[names[1]][0]
     print(
-        f"{'':38s} {'episodes':>8s} {'steps':>8s} {'time s':>7s} {'CPU s':>6s} {'steps/s':>9s} {'median':>9s} {'1000 episodes':>14s}"
+        f"{'':38s} {'episodes':>8s} {'steps':>8s} {'time s':>7s} {'CPU s':>6s} "
+        f"{'steps/s':>9s} {'median':>9s} {'1000 episodes':>14s}"
     )
     for name in names:
         episodes, steps, seconds, cpu = best[name]
         print(
-            f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {cpu:6.1f} {rate[name]:9,.0f} {median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s"
+            f"{name:38s} {episodes:8d} {steps:8d} {seconds:7.1f} {cpu:6.1f} {rate[name]:9,.0f} "
+            f"{median[name]:9,.0f} {1000 * per_episode / rate[name]:12.1f} s"
         )
     single = max(rate[names[0]], rate[names[2]])  # the faster baseline
     ratio = rate[names[1]] / single
@@ -193,14 +195,16 @@ def main() -> None:
     episodes, steps, _, cpu = best[names[1]]
     ceiling = single and (steps / (cpu / cores)) / single
     print(
-        f"cftool collect used {cpu:.1f} CPU s: on {cores} cores at least {cpu / cores:.1f} s, so at most {ceiling:.1f}x the single-env loop"
+        f"cftool collect used {cpu:.1f} CPU s: on {cores} cores at least {cpu / cores:.1f} s, "
+        f"so at most {ceiling:.1f}x the single-env loop"
     )
     line = f"batched / faster single-env loop, both storing: {ratio:.1f}x"
     if not args.skip_env_only:
         line += f"; env only: {rate[names[4]] / rate[names[3]]:.1f}x"
     print(f"{line}; dataset {size_mb:.0f} MB for {args.episodes} episodes")
     print(
-        f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} ratio={ratio:.2f} cpu_bound_ratio={ceiling:.2f}"
+        f"{args.filter} collect_steps_per_s={rate[names[1]]:.0f} single_steps_per_s={single:.0f} "
+        f"ratio={ratio:.2f} cpu_bound_ratio={ceiling:.2f}"
     )
 
 

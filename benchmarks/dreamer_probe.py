@@ -150,7 +150,8 @@ def main() -> None:
         live = ~done
         print(f"  {name:34s} {np.clip(true_reward[live], -30, None).mean():12.3f} {predicted[live].mean():10.3f}")
     print(
-        f"probe rank_corr={rank_corr:.3f} success={done.mean():.3f} reward={reward.mean():.3f} pinned_screws={len(pinned)}"
+        f"probe rank_corr={rank_corr:.3f} success={done.mean():.3f} "
+        f"reward={reward.mean():.3f} pinned_screws={len(pinned)}"
     )
 
 

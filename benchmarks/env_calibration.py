@@ -172,7 +172,8 @@ def main() -> None:
     if args.speed_only:
         load = os.getloadavg()[0]
         table = Table(
-            title=f"env steps/s, random actions (best of {args.speed_rounds} alternating rounds of {args.seconds:g} s; load {load:.1f})"
+            title=f"env steps/s, random actions (best of {args.speed_rounds} "
+            f"alternating rounds of {args.seconds:g} s; load {load:.1f})"
         )
         columns = [
             "filter",
@@ -237,7 +238,8 @@ def main() -> None:
         console.print(
             f"{name}: mean initial reward {mean_initial_reward(spec, 1000):.2f}; env steps/s single {single:,.0f}, "
             f"batched (256 sub-envs) {batched:,.0f}, speedup {batched / single:.1f}× "
-            f"(best of {args.speed_rounds} alternating rounds; medians {sp['single_median']:,.0f} and {sp['batched_median']:,.0f})"
+            f"(best of {args.speed_rounds} alternating rounds; "
+            f"medians {sp['single_median']:,.0f} and {sp['batched_median']:,.0f})"
         )
         lines.append(
             f"{name} oracle_success={rates['oracle']:.4f} random_success={rates['random']:.4f} "

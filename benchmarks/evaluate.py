@@ -14,9 +14,10 @@
 
 The issue's target is ≤ 60 s for the command on 10 000 filters of 8p4z on the 2-core development
 machine. Other jobs on the machine slow both sides; the load average is printed first. The last line
-is machine-readable::
+is machine-readable (one line, wrapped here)::
 
-    8p4z evaluate_seconds=<command> engine_seconds=<engine> single_seconds=<extrapolated> ratio=<single / command> reproducible=<true|false>
+    8p4z evaluate_seconds=<command> engine_seconds=<engine> single_seconds=<extrapolated>
+        ratio=<single / command> reproducible=<true|false>
 
 Run: ``python benchmarks/evaluate.py [--filter 8p4z] [--n 10000] [--num-envs 256] [--single-episodes 100] [--seed 0]``.
 """
@@ -132,10 +133,12 @@ def main() -> None:
     print(f"{'':46s} {'episodes':>8s} {'seconds':>8s} {'episodes/s':>10s} {'env steps/s':>11s} {'vs single':>9s}")
     for name, episodes, seconds, n_steps in rows:
         print(
-            f"{name:46s} {episodes:8,d} {seconds:8.1f} {episodes / seconds:10,.0f} {n_steps / seconds:11,.0f} {single_total / seconds:8.1f}x"
+            f"{name:46s} {episodes:8,d} {seconds:8.1f} {episodes / seconds:10,.0f} "
+            f"{n_steps / seconds:11,.0f} {single_total / seconds:8.1f}x"
         )
     print(
-        f"the two command runs took {first_s:.1f} s and {second_s:.1f} s; load average {os.getloadavg()[0]:.1f} at the end"
+        f"the two command runs took {first_s:.1f} s and {second_s:.1f} s; "
+        f"load average {os.getloadavg()[0]:.1f} at the end"
     )
     print(f"target ≤ 60 s for {args.n:,d} filters: {'met' if command_s <= 60 else 'NOT met'} ({command_s:.1f} s)")
     print(
@@ -143,7 +146,8 @@ def main() -> None:
         f"mean return {first['mean_return']:.3f}, {first['successes']} of {first['n']} tuned)"
     )
     print(
-        f"{args.filter} evaluate_seconds={command_s:.1f} engine_seconds={engine_s:.1f} single_seconds={single_total:.1f} "
+        f"{args.filter} evaluate_seconds={command_s:.1f} engine_seconds={engine_s:.1f} "
+        f"single_seconds={single_total:.1f} "
         f"ratio={single_total / command_s:.2f} reproducible={'true' if same else 'false'}"
     )
     if not same:

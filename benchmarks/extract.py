@@ -59,7 +59,8 @@ def main() -> None:
     args = parser.parse_args()
 
     table = Table(
-        title=f"extract (target={args.target}, {'per-resonator' if args.per_resonator_qu else 'common'} Qu), n={args.n}, seed={args.seed}"
+        title=f"extract (target={args.target}, {'per-resonator' if args.per_resonator_qu else 'common'} Qu), "
+        f"n={args.n}, seed={args.seed}"
     )
     for col in (
         "filter",
@@ -98,7 +99,8 @@ def main() -> None:
             f"{warm_ms:.2f}",
         )
         lines.append(
-            f"{name} success={result.success_rate:.4f} ci=[{result.ci_low:.4f},{result.ci_high:.4f}] mean_steps={result.mean_steps:.2f} "
+            f"{name} success={result.success_rate:.4f} ci=[{result.ci_low:.4f},{result.ci_high:.4f}] "
+            f"mean_steps={result.mean_steps:.2f} "
             f"eval_ms_per_step={ms:.2f} first_step_ms={cold_ms:.2f} warm_step_ms={warm_ms:.2f}"
         )
     Console(width=180).print(table)

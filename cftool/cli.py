@@ -160,7 +160,8 @@ def simulate(
         None,
         "--seed",
         min=0,
-        help="Seed of the detuned instance (same seed, same instance as env.reset(seed=...)); default 0. Needs --detuned.",
+        help="Seed of the detuned instance (same seed, same instance as env.reset(seed=...)); "
+        "default 0. Needs --detuned.",
     ),
     plot: Optional[Path] = typer.Option(
         None, "--plot", help="Write a network-analyser style plot (PNG).", dir_okay=False
@@ -333,11 +334,13 @@ def collect(
     if result.new_episodes:
         rate = result.successes / result.new_episodes
         typer.echo(
-            f"Wrote {_plural(result.new_episodes, 'episode')} ({result.new_steps} steps, success {rate:.1%}) in {result.elapsed_s:.1f} s "
+            f"Wrote {_plural(result.new_episodes, 'episode')} ({result.new_steps} steps, success {rate:.1%}) "
+            f"in {result.elapsed_s:.1f} s "
             f"({result.steps_per_s:,.0f} steps/s)."
         )
     typer.echo(
-        f"Dataset {result.dataset_id}: {_plural(result.total_episodes, 'episode')}, {result.total_steps} steps in {result.path}"
+        f"Dataset {result.dataset_id}: {_plural(result.total_episodes, 'episode')}, {result.total_steps} steps "
+        f"in {result.path}"
     )
 
 
@@ -422,7 +425,8 @@ def _check_seeds_options(
         for option, value in (("--parallel", parallel), ("--ray-address", ray_address)):
             if value is not None:
                 fail(
-                    f"{option} runs the seeds of --seeds side by side: give --seeds too (e.g. --seeds 0-9 {option} {value})"
+                    f"{option} runs the seeds of --seeds side by side: give --seeds too "
+                    f"(e.g. --seeds 0-9 {option} {value})"
                 )
         return
     if seed is not None:
@@ -492,7 +496,8 @@ def _train_seeds(
             )
         if multi.remaining:
             typer.echo(
-                f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} "
+                f"Seeds not trained yet: {format_seeds(multi.remaining)}; "
+                f"start them with --seeds {format_seeds(multi.remaining)} "
                 "and the same options.",
                 err=True,
             )
@@ -501,13 +506,15 @@ def _train_seeds(
         lines = []
         if multi.interrupted_run_id is not None:
             lines.append(
-                f"Interrupted seed {multi.interrupted_seed}: checkpoint saved; continue it with: cftool {command} --resume {multi.interrupted_run_id}{uri}"
+                f"Interrupted seed {multi.interrupted_seed}: checkpoint saved; "
+                f"continue it with: cftool {command} --resume {multi.interrupted_run_id}{uri}"
             )
         else:
             lines.append("Interrupted before the seed in progress saved a checkpoint.")
         if multi.remaining:
             lines.append(
-                f"Seeds not trained yet: {format_seeds(multi.remaining)}; start them with --seeds {format_seeds(multi.remaining)} and the same options."
+                f"Seeds not trained yet: {format_seeds(multi.remaining)}; "
+                f"start them with --seeds {format_seeds(multi.remaining)} and the same options."
             )
         for line in lines:
             typer.echo(line, err=True)
@@ -574,7 +581,8 @@ def _report_training(command: str, result, tracking_uri: Optional[str]) -> None:
     score = (
         ""
         if ev is None
-        else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] on {ev.n} filters"
+        else f"; success {100 * ev.success_rate:.1f} % [{100 * ev.ci_low:.1f}, {100 * ev.ci_high:.1f}] "
+        f"on {ev.n} filters"
     )
     took = _clock(result.wall_seconds)
     if result.run_wall_seconds > result.wall_seconds + 1:  # a resumed run
@@ -705,14 +713,16 @@ ParallelOption = typer.Option(
     None,
     "--parallel",
     metavar="N",
-    help="Train N seeds of --seeds at once, as Ray tasks (auto: the cores, or the cluster's CPUs, over --threads; default 1: one"
+    help="Train N seeds of --seeds at once, as Ray tasks "
+    "(auto: the cores, or the cluster's CPUs, over --threads; default 1: one"
     " after another, without Ray). A local SQLite store is served by an mlflow server for the time.",
 )
 RayAddressOption = typer.Option(
     None,
     "--ray-address",
     metavar="ADDR",
-    help="Run the seeds of --seeds on this Ray cluster (default: $RAY_ADDRESS when --parallel is given, else a local Ray);"
+    help="Run the seeds of --seeds on this Ray cluster (default: $RAY_ADDRESS when --parallel is given, "
+    "else a local Ray);"
     " needs --tracking-uri http://HOST:PORT of an mlflow server every node reaches.",
 )
 NumEnvsOption = typer.Option(
@@ -727,7 +737,8 @@ ResumeOption = typer.Option(
     None,
     "--resume",
     metavar="RUN",
-    help="Continue run RUN (id or name) from its newest checkpoint up to --steps, with its own settings (options given must equal them; --threads may change).",
+    help="Continue run RUN (id or name) from its newest checkpoint up to --steps, "
+    "with its own settings (options given must equal them; --threads may change).",
 )
 ThreadsOption = typer.Option(
     None, "--threads", "--torch-threads", min=1, help="Torch threads (default: the cores other processes leave free)."
@@ -736,7 +747,8 @@ SetOption = typer.Option(
     None,
     "--set",
     metavar="KEY=VALUE",
-    help="Set any config field, repeatable: the run's params in MLflow (e.g. --set eval_seed=1); add --set variant_suffix=NAME"
+    help="Set any config field, repeatable: the run's params in MLflow "
+    "(e.g. --set eval_seed=1); add --set variant_suffix=NAME"
     " to keep an ablation apart in 'cftool compare'.",
 )
 ProgressOption = typer.Option(
@@ -748,7 +760,8 @@ MilestoneEveryOption = typer.Option(
     None,
     "--milestone-every",
     min=1,
-    help="Evaluate on --milestone-n filters at these multiples and at the end (Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off).",
+    help="Evaluate on --milestone-n filters at these multiples and at the end "
+    "(Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off).",
 )
 MilestoneNOption = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000).")
 
@@ -761,7 +774,8 @@ def train_dreamer(
     decoder_std: Optional[str] = typer.Option(
         None,
         "--decoder-std",
-        help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) or a fixed value (1.0: original Dreamer; 0.01).",
+        help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) "
+        "or a fixed value (1.0: original Dreamer; 0.01).",
     ),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP),
     seeds: Optional[str] = SeedsOption,
@@ -778,7 +792,8 @@ def train_dreamer(
         None,
         "--train-ratio",
         min=0.001,
-        help="Replayed env steps per env step (DreamerV3's train ratio): updates of batch-size × batch-length steps; overrides --train-every.",
+        help="Replayed env steps per env step (DreamerV3's train ratio): "
+        "updates of batch-size × batch-length steps; overrides --train-every.",
     ),
     eval_every: Optional[int] = typer.Option(
         None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 4_000, "8p4z": 10_000})
@@ -877,7 +892,8 @@ def train_sac(
         None,
         "--set",
         metavar="KEY=VALUE",
-        help="Set any config field, repeatable, SB3's hyperparameters included: --set sac.learning_rate=1e-3 --set sac.batch_size=512"
+        help="Set any config field, repeatable, SB3's hyperparameters included: "
+        "--set sac.learning_rate=1e-3 --set sac.batch_size=512"
         " (the run's params in MLflow); add --set variant_suffix=NAME to keep an ablation apart in 'cftool compare'.",
     ),
     progress: bool = ProgressOption,
@@ -933,7 +949,8 @@ def evaluate(
         None,
         "--policy",
         "-p",
-        help="A baseline policy by name, as cftool.agents.base.make_policy knows them (an unknown name lists them); needs --filter or --spec.",
+        help="A baseline policy by name, as cftool.agents.base.make_policy knows them "
+        "(an unknown name lists them); needs --filter or --spec.",
     ),
     filter_name: Optional[str] = typer.Option(
         None,
@@ -1038,7 +1055,8 @@ def compare(
         None,
         "--filter",
         "-f",
-        help="The filter whose runs to compare: 6p2z, 8p4z, or the name of a spec file's filter (its experiment cftool-<filter>).",
+        help="The filter whose runs to compare: 6p2z, 8p4z, or the name of a spec file's filter "
+        "(its experiment cftool-<filter>).",
     ),
     spec_file: Optional[Path] = typer.Option(
         None, "--spec", help="Compare the runs of this spec file's filter (instead of --filter).", dir_okay=False
@@ -1062,7 +1080,8 @@ def compare(
     all_specs: bool = typer.Option(
         False,
         "--all-specs",
-        help="Pool runs of every version of the filter's spec file (default: only runs of the current file, by its SHA-256).",
+        help="Pool runs of every version of the filter's spec file "
+        "(default: only runs of the current file, by its SHA-256).",
     ),
 ) -> None:
     """Sample-complexity tables and learning curves from the tracked runs."""

@@ -150,7 +150,8 @@ def collect(
         except DatasetError:
             listed = ""
         raise DatasetExistsError(
-            f"dataset {dataset_id} already exists at {path}{listed}; add --resume to continue it, or choose another --dataset-id"
+            f"dataset {dataset_id} already exists at {path}{listed}; "
+            "add --resume to continue it, or choose another --dataset-id"
         )
 
     stored: dict[str, Any] | None = None
@@ -252,7 +253,9 @@ def collect(
             action_space=act_space,
             algorithm_name=policy,
             author=author(),
-            description=f"cftool collect: {policy} policy on the {spec.name} cavity filter ({spec.description})".strip(),
+            description=(
+                f"cftool collect: {policy} policy on the {spec.name} cavity filter ({spec.description})"
+            ).strip(),
             env_spec=env_spec_json(spec, Path(spec_file) if spec_file is not None else None),
             extra={"cftool": block},
             compression_level=compression_level,

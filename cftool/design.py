@@ -726,8 +726,10 @@ def _design_at(
     low_text = f" and S21 >= mask at Qu = {low_qu:g}" if low_qu else ""
     method = (
         f"generalised Chebyshev synthesis ({spec.n_resonators} poles, {zeros_text}, {return_loss_db:g} dB) "
-        f"by Levenberg-Marquardt on the coupling values, then at Qu = {spec.nominal.qu:g} on a {oversample}x finer grid: "
-        f"max worst stopband margin s.t. return loss >= {return_loss_db:g} dB, S21 >= mask + {insertion_loss_margin_db:g} dB"
+        f"by Levenberg-Marquardt on the coupling values, then at Qu = {spec.nominal.qu:g} "
+        f"on a {oversample}x finer grid: "
+        f"max worst stopband margin s.t. return loss >= {return_loss_db:g} dB, "
+        f"S21 >= mask + {insertion_loss_margin_db:g} dB"
         f"{low_text} (bisection of least-squares fits), best of {len(guesses)} zero guess(es)"
     )
     return evaluate_design(
@@ -1105,13 +1107,15 @@ def _report(result: DesignResult, tolerances: list[ScrewTolerance] | None) -> st
             out.append(
                 f"  {name} ({r.target_return_loss_db:g} dB RL): rejection "
                 + ", ".join(f"{db:.2f}" for db in r.rejection_db.values())
-                + f" dB, worst margin {r.worst_rejection_margin_db:+.2f} dB, insertion loss {r.insertion_loss_db:.3f} dB"
+                + f" dB, worst margin {r.worst_rejection_margin_db:+.2f} dB, "
+                f"insertion loss {r.insertion_loss_db:.3f} dB"
             )
     if tolerances:
         out.append("  single-screw tolerances (unit actions; +dir / -dir; degrees; first failing mask):")
         for t in tolerances:
             out.append(
-                f"    {t.name:6s} {t.tolerance:.5f}  (+{t.positive:.5f} / -{t.negative:.5f}; {t.degrees:.1f} deg; {t.failing_mask})"
+                f"    {t.name:6s} {t.tolerance:.5f}  "
+                f"(+{t.positive:.5f} / -{t.negative:.5f}; {t.degrees:.1f} deg; {t.failing_mask})"
             )
     return "\n".join(out)
 

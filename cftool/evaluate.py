@@ -103,7 +103,8 @@ def resolve_target(
         raise EvaluateError("--step must be >= 0")
     if step is not None and (checkpoint is not None or policy is not None):
         raise EvaluateError(
-            "--step picks a checkpoint of a training run: use it with --run (or give that checkpoint's folder to --checkpoint)"
+            "--step picks a checkpoint of a training run: "
+            "use it with --run (or give that checkpoint's folder to --checkpoint)"
         )
     if policy is not None:
         return _policy_target(policy, filter_name, spec_file, seed)
@@ -111,7 +112,8 @@ def resolve_target(
         return from_checkpoint(Path(checkpoint), filter_name, spec_file, tracking_uri)
     if spec_file is not None:
         raise EvaluateError(
-            "a training run is evaluated on the spec snapshot stored with it: drop --spec (or give --checkpoint or --policy)"
+            "a training run is evaluated on the spec snapshot stored with it: "
+            "drop --spec (or give --checkpoint or --policy)"
         )
     from cftool import tracking
 
@@ -583,7 +585,8 @@ def print_report(outcome: EvaluateOutcome, console=None) -> None:
         from cftool.tracking import describe_uri
 
         console.print(
-            f"Logged evaluation run {outcome.run.name} (id {outcome.run.run_id}) at {describe_uri(outcome.run.tracking_uri)}",
+            f"Logged evaluation run {outcome.run.name} (id {outcome.run.run_id}) "
+            f"at {describe_uri(outcome.run.tracking_uri)}",
             highlight=False,
             soft_wrap=True,
         )

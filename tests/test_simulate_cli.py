@@ -225,7 +225,10 @@ def test_plot_response_into_given_axes():
 
 
 def test_cli_import_stays_light():
-    code = "import sys, cftool.cli; heavy = {'matplotlib', 'skrf', 'torch', 'mlflow'} & set(sys.modules); print(sorted(heavy))"
+    code = (
+        "import sys, cftool.cli; heavy = {'matplotlib', 'skrf', 'torch', 'mlflow'} & set(sys.modules); "
+        "print(sorted(heavy))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
 

@@ -120,7 +120,10 @@ def test_sac_config_round_trips():
 
 
 def test_importing_tracking_does_not_import_mlflow():
-    code = "import sys, cftool.tracking, cftool.config, cftool.agents.sac; print('mlflow' in sys.modules, 'torch' in sys.modules)"
+    code = (
+        "import sys, cftool.tracking, cftool.config, cftool.agents.sac; "
+        "print('mlflow' in sys.modules, 'torch' in sys.modules)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
     assert out == ["False", "False"]
 

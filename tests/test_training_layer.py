@@ -368,8 +368,10 @@ def test_sigterm_stops_train_sac_with_a_checkpoint_and_resume_continues(tmp_path
 def test_sigterm_stops_train_dreamer_with_a_checkpoint_and_resume_continues(tmp_path):
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     script = (
-        "import sys; from cftool.cli import main; sys.argv = ['cftool', 'train-dreamer', '--filter', '6p2z', '--steps', '100000',"
-        " '--eval-every', '30', '--eval-n', '4', '--prefill', '20', '--no-progress', '--threads', '1', '--tracking-uri', %r]"
+        "import sys; from cftool.cli import main; "
+        "sys.argv = ['cftool', 'train-dreamer', '--filter', '6p2z', '--steps', '100000',"
+        " '--eval-every', '30', '--eval-n', '4', '--prefill', '20', "
+        "'--no-progress', '--threads', '1', '--tracking-uri', %r]"
         + "".join(f" + ['--set', {kv!r}]" for kv in _TINY_DREAMER_SETS)
         + "; main()"
     ) % uri

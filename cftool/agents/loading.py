@@ -145,7 +145,8 @@ def newest_training_run(filter_name: str | None, tracking_uri: str | None):
             )
     where = f"of filter {filter_name} " if filter_name else ""
     raise tracking.RunNotFound(
-        f"no finished training run {where}with a checkpoint in {tracking.describe_uri(uri)}; give --run, --checkpoint or --policy"
+        f"no finished training run {where}with a checkpoint in {tracking.describe_uri(uri)}; "
+        "give --run, --checkpoint or --policy"
     )
 
 
@@ -183,7 +184,8 @@ def from_run(run, step: int | None = None, filter_name: str | None = None) -> Ta
                 usage=False,
             ) from None
         raise TargetError(
-            f"{who} has no checkpoint at step {step:,d} (its newest is at step {int(tags.get(CHECKPOINT_STEP_TAG, 0)):,d})"
+            f"{who} has no checkpoint at step {step:,d} "
+            f"(its newest is at step {int(tags.get(CHECKPOINT_STEP_TAG, 0)):,d})"
         ) from None
     match = _STEP_DIR.match(Path(folder).name)
     ckpt_step = step if step is not None else int(tags.get(CHECKPOINT_STEP_TAG) or (match.group(1) if match else 0))
@@ -371,7 +373,8 @@ def load_agent(ref: str, spec: FilterSpec, tracking_uri: str | None = None):
         target = from_run(tracked, None, None)
     if (target.spec.obs_dim, target.spec.n_screws) != (spec.obs_dim, spec.n_screws):
         raise TargetError(
-            f"{ref}: the agent was trained on filter {target.spec.name} (observation {target.spec.obs_dim}, {target.spec.n_screws} screws), "
+            f"{ref}: the agent was trained on filter {target.spec.name} (observation {target.spec.obs_dim}, "
+            f"{target.spec.n_screws} screws), "
             f"which does not fit {spec.name} (observation {spec.obs_dim}, {spec.n_screws} screws)"
         )
     target.spec = spec

@@ -218,7 +218,10 @@ class Dataset:
         self.close()
 
     def __repr__(self) -> str:
-        return f"Dataset({self.dataset_id!r}, episodes={self.total_episodes}, steps={self.total_steps}, path={str(self.path)!r})"
+        return (
+            f"Dataset({self.dataset_id!r}, episodes={self.total_episodes}, steps={self.total_steps}, "
+            f"path={str(self.path)!r})"
+        )
 
 
 def open_dataset(dataset_id: str, root: str | Path | None = None) -> Dataset:

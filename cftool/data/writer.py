@@ -287,7 +287,8 @@ class DatasetWriter:
             missing = [i for i in range(n) if f"episode_{i}" not in names]
             if missing:
                 raise DatasetError(
-                    f"{path}: {METADATA_FILE} lists {n} episodes but episode_{missing[0]} is missing; the file is corrupt"
+                    f"{path}: {METADATA_FILE} lists {n} episodes but episode_{missing[0]} is missing; "
+                    "the file is corrupt"
                 )
             seeds = []
             for i in range(n):

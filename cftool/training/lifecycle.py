@@ -277,8 +277,10 @@ def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], prog
             trainer = make_trainer(session)
             console.print(
                 f"Run [bold]{run.name}[/bold] (id {run.run_id}) in experiment {tracking.experiment_name(config.filter)}"
-                f" at {tracking.describe_uri(run.tracking_uri)}: {session.description or session.kind.label} on {config.filter},"
-                f" {config.total_steps:,d} steps, {config.num_envs} env(s), evaluation every {config.eval_every:,d} steps"
+                f" at {tracking.describe_uri(run.tracking_uri)}:"
+                f" {session.description or session.kind.label} on {config.filter},"
+                f" {config.total_steps:,d} steps, {config.num_envs} env(s),"
+                f" evaluation every {config.eval_every:,d} steps"
                 f" on {config.eval_n} filters{session.details} ({session.threads} torch threads)",
                 highlight=False,
             )
@@ -293,7 +295,8 @@ def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], prog
             )
             counters = f" ({trainer.updates:,d} updates)" if trainer.updates is not None else ""
             console.print(
-                f"Resuming run [bold]{run.name}[/bold] (id {run.run_id}) at step {session.step:,d} of {config.total_steps:,d}"
+                f"Resuming run [bold]{run.name}[/bold] (id {run.run_id}) at step {session.step:,d} "
+                f"of {config.total_steps:,d}"
                 f"{counters} from {session.folder}",
                 highlight=False,
             )
