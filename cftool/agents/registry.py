@@ -14,6 +14,7 @@ from typing import Any, Callable
 
 #: Modules that register the built-in kinds.
 BUILTIN_KIND_MODULES = ("cftool.agents.sac", "cftool.agents.dreamer")
+BUILTIN_KIND_NAMES = ("sac", "dreamer")
 
 
 @dataclass(frozen=True)
@@ -70,9 +71,11 @@ def _builtins() -> None:
 
 
 def kinds() -> dict[str, AgentKind]:
-    """Every registered kind by name."""
+    """Every registered kind by name: the built-in kinds first (SAC, Dreamer), whatever imported
+    first, then the others in the order they registered."""
     _builtins()
-    return dict(_KINDS)
+    builtin = [k for k in BUILTIN_KIND_NAMES if k in _KINDS]
+    return {name: _KINDS[name] for name in builtin + [k for k in _KINDS if k not in builtin]}
 
 
 def names() -> tuple[str, ...]:
