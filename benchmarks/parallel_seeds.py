@@ -6,7 +6,9 @@ Both sides are the command as a user runs it: a subprocess ``python -m cftool tr
 ``OMP_NUM_THREADS=1``). The time includes starting Python and the imports; the parallel side also
 starts a local Ray (2 CPUs) and the ``mlflow server`` that serves the SQLite store to the workers, and
 each of its seeds starts a worker process of its own. The two sides must train the same runs: every
-seed's final success and mean return are compared (equal, since each seed is the same training).
+seed's final success and mean return are compared (equal, since each seed is the same training). Each
+seed's own training time (its run's ``time/wall_seconds``) is printed too: it separates the fixed
+costs (Python, Ray, the server) from two seeds sharing the cores.
 
 On the 2-core development machine run it inside ``/work/runs/quiet.sh`` (the background trainings
 paused). The last line is machine-readable::
@@ -35,8 +37,9 @@ from pathlib import Path
 from cftool.multiseed import parse_seeds
 
 
-def train(folder: Path, seeds: str, steps: int, parallel: int | None) -> tuple[float, dict[int, tuple[float, float]]]:
-    """(wall seconds, seed → (final success rate, final mean return)) of one ``train-sac --seeds`` subprocess."""
+def train(folder: Path, seeds: str, steps: int, parallel: int | None) -> tuple[float, dict[int, tuple[float, ...]]]:
+    """(wall seconds, seed → (final success rate, final mean return, the run's own seconds)) of one
+    ``train-sac --seeds`` subprocess."""
     command = [
         sys.executable,
         "-m",
@@ -72,12 +75,13 @@ def train(folder: Path, seeds: str, steps: int, parallel: int | None) -> tuple[f
     return seconds, final_numbers(folder)
 
 
-def final_numbers(folder: Path) -> dict[int, tuple[float, float]]:
-    """Each child run's last ``eval/success_rate`` and ``eval/mean_return`` (read from the store)."""
+def final_numbers(folder: Path) -> dict[int, tuple[float, ...]]:
+    """Each child run's last ``eval/success_rate``, ``eval/mean_return`` and ``time/wall_seconds`` (the
+    run's own time, from its start to its last log: no Python start, no Ray, no server), from the store."""
     code = (
         "import json; from cftool import tracking; runs = tracking.list_runs('6p2z', 'sqlite:///mlflow.db');"
-        "print(json.dumps({r.data.tags['seed']: [r.data.metrics['eval/success_rate'],"
-        " r.data.metrics['eval/mean_return']] for r in runs if 'mlflow.parentRunId' in r.data.tags}))"
+        "print(json.dumps({r.data.tags['seed']: [r.data.metrics[k] for k in ('eval/success_rate',"
+        " 'eval/mean_return', 'time/wall_seconds')] for r in runs if 'mlflow.parentRunId' in r.data.tags}))"
     )
     out = subprocess.run([sys.executable, "-c", code], cwd=folder, capture_output=True, text=True, check=True).stdout
     return {int(seed): tuple(values) for seed, values in json.loads(out).items()}
@@ -101,12 +105,19 @@ def main() -> None:
         print(f"--parallel {args.parallel} --seeds {args.seeds}: {par_seconds:7.1f} s")
     finally:
         shutil.rmtree(root, ignore_errors=True)
-    same = seq == par and len(seq) == n
+    same = {s: v[:2] for s, v in seq.items()} == {s: v[:2] for s, v in par.items()} and len(seq) == n
+    nan = (float("nan"),) * 3
     for seed in sorted(seq):
+        p = par.get(seed, nan)
         print(
-            f"  seed {seed}: success {seq[seed][0]:.3f} / {par.get(seed, (float('nan'),))[0]:.3f}, "
-            f"mean return {seq[seed][1]:.2f} / {par.get(seed, (0, float('nan')))[1]:.2f} (sequential / parallel)"
+            f"  seed {seed}: success {seq[seed][0]:.3f} / {p[0]:.3f}, mean return {seq[seed][1]:.2f} / {p[1]:.2f},"
+            f" the run's own time {seq[seed][2]:.1f} s / {p[2]:.1f} s (sequential / parallel)"
         )
+    seq_runs, par_runs = sum(v[2] for v in seq.values()), sum(v[2] for v in par.values())
+    print(
+        f"the runs' own time, summed: sequential {seq_runs:.1f} s (the rest of the command"
+        f" {seq_seconds - seq_runs:.1f} s); parallel {par_runs:.1f} s, {args.parallel} at once"
+    )
     print(f"load average after: {' '.join(f'{x:.2f}' for x in os.getloadavg())}")
     print(
         f"parallel_seeds seeds={n} steps={args.steps} sequential_seconds={seq_seconds:.1f}"
