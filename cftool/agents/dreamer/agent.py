@@ -7,7 +7,10 @@ where ``episode_start`` is true. :meth:`DreamerAgent.update` is one training upd
 then actor and critic on imagination started from the batch's posterior states).
 
 Checkpoints (:meth:`state_dict` / :meth:`load_state_dict`): networks, the three optimisers, the
-update counter; the replay is saved separately in chunks (:mod:`.replay`).
+update counter; the replay is saved separately in chunks (:mod:`.replay`). The optimisers take
+fused steps (:func:`~.networks.fused_optimizer`); the parameter names and the optimiser state are
+those of the former per-tensor optimisers, so older checkpoints load as they are, and loading keeps
+the fused step (:func:`_load_optimizer`).
 """
 
 from __future__ import annotations
@@ -32,7 +35,9 @@ class DreamerAgent:
     #: a loaded 2-core machine), so the trainer pins it here.
     threads: int | None = None
 
-    def __init__(self, config: DreamerConfig, obs_dim: int, action_dim: int, num_envs: int | None = None, seed: int | None = None):
+    def __init__(
+        self, config: DreamerConfig, obs_dim: int, action_dim: int, num_envs: int | None = None, seed: int | None = None
+    ):
         self.config = config
         self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
         if seed is not None:
@@ -45,7 +50,9 @@ class DreamerAgent:
 
     # --- acting (the Policy protocol) -------------------------------------------------------------
     @torch.no_grad()
-    def predict(self, observation, state: Any = None, episode_start=None, deterministic: bool = True, noise: float = 0.0):
+    def predict(
+        self, observation, state: Any = None, episode_start=None, deterministic: bool = True, noise: float = 0.0
+    ):
         self._pin_threads()
         obs = torch.as_tensor(np.asarray(observation, np.float32))
         k = obs.shape[0]
@@ -55,7 +62,11 @@ class DreamerAgent:
             first = torch.ones(k, dtype=torch.bool)
         else:
             latent, prev_action = state
-            first = torch.zeros(k, dtype=torch.bool) if episode_start is None else torch.as_tensor(np.asarray(episode_start, bool))
+            first = (
+                torch.zeros(k, dtype=torch.bool)
+                if episode_start is None
+                else torch.as_tensor(np.asarray(episode_start, bool))
+            )
         embed = self.wm.encoder(obs)
         post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=not deterministic)
         feat = rssm.feat(post)
@@ -78,6 +89,7 @@ class DreamerAgent:
     def update(self, batch: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
         """One update of world model, actor and critic; returns the metrics."""
         self._pin_threads()
+        keep_freed_memory()
         batch = self.sample_batch() if batch is None else batch
         post, metrics = self.wm.update(batch)
         start = {k: post[k].reshape(-1, post[k].shape[-1]) for k in ("deter", "stoch")}
@@ -108,12 +120,12 @@ class DreamerAgent:
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         self.wm.load_state_dict(state["world_model"])
-        self.wm.opt.load_state_dict(state["model_opt"])
+        _load_optimizer(self.wm.opt, state["model_opt"])
         self.ac.load_state_dict(state["actor_critic"])
-        self.ac.actor_opt.load_state_dict(state["actor_opt"])
-        self.ac.critic_opt.load_state_dict(state["critic_opt"])
+        _load_optimizer(self.ac.actor_opt, state["actor_opt"])
+        _load_optimizer(self.ac.critic_opt, state["critic_opt"])
         if self.ac.alpha_opt is not None and "alpha_opt" in state:
-            self.ac.alpha_opt.load_state_dict(state["alpha_opt"])
+            _load_optimizer(self.ac.alpha_opt, state["alpha_opt"])
         self.ac.updates = int(state["ac_updates"])
         self.updates = int(state["updates"])
         self.rng.bit_generator.state = state["rng"]
@@ -134,3 +146,48 @@ class DreamerAgent:
         agent = cls(config, state["obs_dim"], state["action_dim"])
         agent.load_state_dict(state)
         return agent
+
+
+#: Optimiser settings that say how a step runs, not what it computes: kept from the optimiser as
+#: built when a checkpoint is loaded (``load_state_dict`` would take the saved ones, so checkpoints
+#: of the former per-tensor Adam, ``fused=None``, would turn the fused step off again).
+_IMPLEMENTATION_FLAGS = ("fused", "foreach", "capturable", "differentiable")
+
+
+def _load_optimizer(opt: torch.optim.Optimizer, state: dict[str, Any]) -> None:
+    """``opt.load_state_dict(state)`` keeping ``opt``'s :data:`_IMPLEMENTATION_FLAGS`."""
+    kept = [{k: g[k] for k in _IMPLEMENTATION_FLAGS if k in g} for g in opt.param_groups]
+    opt.load_state_dict(state)
+    for group, flags in zip(opt.param_groups, kept):
+        group.update(flags)
+
+
+_MALLOC_TUNED = False
+
+
+def keep_freed_memory() -> None:
+    """Let glibc keep freed memory for reuse instead of returning it to the OS (once per process).
+
+    An update allocates and frees the same large temporaries every time (``[B·L, 808]`` decoder
+    tensors, ``[H·N, 256]`` head activations). By default glibc serves blocks above its mmap
+    threshold with ``mmap`` and trims the heap top on ``free``, so every update page-faults them back
+    in. Measured on the default 6p2z update (one thread): 1.7–2.2k minor page faults and ~7 ms of
+    system time per update by default, 0.1–0.4k and ≤ 1 ms with these settings; median update
+    208, 207, 220 ms against 227, 233, 216 ms in three alternating pairs of runs. No effect off glibc.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return
+    _MALLOC_TUNED = True
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):
+        return
+    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
+    mallopt(m_mmap_threshold, 32 << 20)  # glibc's maximum: blocks up to 32 MiB come from the heap
+    mallopt(m_trim_threshold, 1 << 30)
+    mallopt(m_top_pad, 256 << 20)

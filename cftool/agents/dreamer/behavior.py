@@ -10,7 +10,8 @@ with γ_t = ``discount`` (times the predicted continue probability when the term
 on), and r(s_{t+1}) less the control cost ``actor_action_cost · ‖a_t‖²`` when that is set: a screw
 pushed against its end stop changes nothing, so the model's gradient for pushing on is zero and
 nothing would pull the actor back from an end stop it reached; the cost makes a push that changes
-nothing worse than none. The actor maximises Σ_t w_t (R_t + η · H[π(·|s_t)] − c · Σ_i max(|μ_i| − b, 0)²), w_t = Π_{k<t} γ_k
+nothing worse than none. The actor maximises
+Σ_t w_t (R_t + η · H[π(·|s_t)] − c · Σ_i max(|μ_i| − b, 0)²), w_t = Π_{k<t} γ_k
 (the last term keeps the pre-squash means μ out of tanh's flat tails, see :func:`mean_penalty`;
 c = ``actor_mean_reg``, b = ``actor_mean_bound``), either by backpropagating
 through the learned dynamics (``actor_grad = "dynamics"``, DreamerV1/V2 continuous control) or by
@@ -39,12 +40,28 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cftool.agents.dreamer.networks import ScalarHead, mlp, symexp, symlog
+from cftool.agents.dreamer.networks import (
+    ScalarHead,
+    clip_grad_norm,
+    fused_optimizer,
+    mlp,
+    symexp,
+    symlog,
+)
 
 
 class Actor(nn.Module):
-    def __init__(self, feat_dim: int, action_dim: int, units: int, layers: int, init_std: float = 1.0,
-                 min_std: float = 0.05, max_std: float = 2.0, layer_norm: bool = True):  # fmt: skip
+    def __init__(
+        self,
+        feat_dim: int,
+        action_dim: int,
+        units: int,
+        layers: int,
+        init_std: float = 1.0,
+        min_std: float = 0.05,
+        max_std: float = 2.0,
+        layer_norm: bool = True,
+    ):
         super().__init__()
         self.net = mlp(feat_dim, units, layers, 2 * action_dim, layer_norm)
         self.min_std, self.max_std = min_std, max_std
@@ -69,10 +86,18 @@ class Actor(nn.Module):
         eps = torch.randn_like(std)
         u = mean + std * eps
         action = torch.tanh(u)
-        log_prob = (-0.5 * eps.detach() ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
-        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(std)).sum(-1)
+        log_prob, entropy = self.log_prob_entropy(std, eps, u)
         return action, log_prob, entropy, mean
+
+    @staticmethod
+    def log_prob_entropy(std: torch.Tensor, eps: torch.Tensor, u: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log π(a|s) with the tanh correction, pre-squash entropy) of ``a = tanh(u)``, ``u = μ + σ·ε``;
+        inputs ``[..., m]``, outputs ``[...]`` (elementwise, so a whole rollout goes in one call)."""
+        log_std = torch.log(std)
+        log_prob = (-0.5 * eps.detach() ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        entropy = (0.5 + 0.5 * math.log(2 * math.pi) + log_std).sum(-1)
+        return log_prob, entropy
 
     def log_prob(self, feat: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         mean, std = self.dist(feat)
@@ -153,40 +178,62 @@ class ActorCritic(nn.Module):
     def __init__(self, feat_dim: int, action_dim: int, cfg):
         super().__init__()
         self.cfg = cfg
-        self.actor = Actor(feat_dim, action_dim, cfg.actor_units, cfg.actor_layers, cfg.actor_init_std, cfg.actor_min_std,
-                           cfg.actor_max_std, cfg.layer_norm)  # fmt: skip
+        self.actor = Actor(
+            feat_dim,
+            action_dim,
+            cfg.actor_units,
+            cfg.actor_layers,
+            cfg.actor_init_std,
+            cfg.actor_min_std,
+            cfg.actor_max_std,
+            cfg.layer_norm,
+        )
         self.critic = Critic(feat_dim, cfg.actor_units, cfg.critic_layers, cfg.layer_norm, cfg.critic_symlog)
         self.slow_critic = copy.deepcopy(self.critic)
         for p in self.slow_critic.parameters():
             p.requires_grad_(False)
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.ac_eps)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
+        self.actor_opt = fused_optimizer(torch.optim.Adam, self.actor.parameters(), lr=cfg.actor_lr, eps=cfg.ac_eps)
+        self.critic_opt = fused_optimizer(torch.optim.Adam, self.critic.parameters(), lr=cfg.critic_lr, eps=cfg.ac_eps)
         self.log_alpha: nn.Parameter | None = None
         self.alpha_opt: torch.optim.Optimizer | None = None
         if cfg.actor_target_entropy is not None:  # SAC's automatic entropy coefficient
             self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.actor_alpha_init)))
-            self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+            self.alpha_opt = fused_optimizer(torch.optim.Adam, [self.log_alpha], lr=cfg.alpha_lr)
         self.updates = 0
 
     def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int) -> Imagined:
-        """An imagined rollout of ``horizon`` steps from ``start`` (see :class:`Imagined`)."""
+        """An imagined rollout of ``horizon`` steps from ``start`` (see :class:`Imagined`).
+
+        The loop holds only what the recurrence needs (actor mean and σ, the action, the RSSM prior
+        step); log-probabilities and entropies, elementwise in the stored ε and u, are one batched
+        pass over the rollout afterwards. Random draws keep :meth:`Actor.sample`'s order."""
         rssm = world_model.rssm
+        dynamics = self.cfg.actor_grad == "dynamics"
+        frozen = not any(t.requires_grad for t in (*rssm.parameters(), *start.values()))
+        if rssm.fused_loops and dynamics and not rssm.discrete and frozen:  # the update's case: a hand-written backward
+            from cftool.agents.dreamer.fused import imagine
+
+            feats, mean, std, u, action, eps = imagine(self.actor, rssm, start, horizon)
+            log_probs, entropies = self.actor.log_prob_entropy(std, eps, u)
+            return Imagined(feats, log_probs, entropies, action, mean)
         state = {"deter": start["deter"], "stoch": start["stoch"]}
         feats = [rssm.feat(state)]
-        log_probs, entropies, actions, means = [], [], [], []
+        stds, epss, us, actions, means = [], [], [], [], []
         for _ in range(horizon):
             feat = feats[-1]
-            inp = feat if self.cfg.actor_grad == "dynamics" else feat.detach()
-            action, log_prob, entropy, mean = self.actor.sample(inp)
-            if self.cfg.actor_grad != "dynamics":
+            mean, std = self.actor.dist(feat if dynamics else feat.detach())
+            eps = torch.randn_like(std)
+            u = mean + std * eps
+            action = torch.tanh(u)
+            if not dynamics:
                 action = action.detach()
             state = rssm.img_step(state, action)
             feats.append(rssm.feat(state))
-            log_probs.append(log_prob)
-            entropies.append(entropy)
-            actions.append(action)
-            means.append(mean)
-        return Imagined(*(torch.stack(x) for x in (feats, log_probs, entropies, actions, means)))
+            for seq, x in ((stds, std), (epss, eps), (us, u), (actions, action), (means, mean)):
+                seq.append(x)
+        std, eps, u, action, mean = (torch.stack(x) for x in (stds, epss, us, actions, means))
+        log_probs, entropies = self.actor.log_prob_entropy(std, eps, u)
+        return Imagined(torch.stack(feats), log_probs, entropies, action, mean)
 
     def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.cfg
@@ -214,7 +261,7 @@ class ActorCritic(nn.Module):
             actor_loss = -(weights * (objective + bonus - penalty)).mean()
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
-        actor_norm = nn.utils.clip_grad_norm_(self.actor.parameters(), cfg.ac_clip)
+        actor_norm = clip_grad_norm(self.actor.parameters(), cfg.ac_clip)
         self.actor_opt.step()
 
         metrics = {}
@@ -230,7 +277,7 @@ class ActorCritic(nn.Module):
         critic_loss = (weights * self.critic.loss(feats[:-1].detach(), returns.detach())).mean()
         self.critic_opt.zero_grad(set_to_none=True)
         critic_loss.backward()
-        nn.utils.clip_grad_norm_(self.critic.parameters(), cfg.ac_clip)
+        clip_grad_norm(self.critic.parameters(), cfg.ac_clip)
         self.critic_opt.step()
 
         self.updates += 1

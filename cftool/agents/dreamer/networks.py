@@ -70,9 +70,20 @@ def gaussian_nll(x: torch.Tensor, mean: torch.Tensor, std: torch.Tensor) -> torc
 class Decoder(nn.Module):
     """Latent features → Gaussian over the observation (mean, σ); see the module docstring."""
 
-    def __init__(self, feat_dim: int, obs_dim: int, units: int, layers: int, std: str | float = "learned",
-                 min_std: float = 1e-3, max_std: float = 1.0, init_std: float = 0.3, layer_norm: bool = True,
-                 beta: float = 0.0, std_detach: bool = False):  # fmt: skip
+    def __init__(
+        self,
+        feat_dim: int,
+        obs_dim: int,
+        units: int,
+        layers: int,
+        std: str | float = "learned",
+        min_std: float = 1e-3,
+        max_std: float = 1.0,
+        init_std: float = 0.3,
+        layer_norm: bool = True,
+        beta: float = 0.0,
+        std_detach: bool = False,
+    ):
         super().__init__()
         self.learned = std == "learned"
         self.beta = float(beta) if self.learned else 0.0
@@ -90,31 +101,85 @@ class Decoder(nn.Module):
             self.fixed_std = float(std)
 
     def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        mean, std, _ = self.dist(feat)
+        return mean, std
+
+    def dist(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | float]:
+        """(mean, σ, log σ): log σ as computed (learned) or a float (fixed), so the NLL needs no log."""
         h = self.trunk(feat)
         mean = self.mean(h)
         if self.learned:
             hs = h.detach() if self.std_detach else h
             log_std = self.log_min + (self.log_max - self.log_min) * torch.sigmoid(self.std_head(hs))
-            std = log_std.exp()
-        else:
-            std = torch.full_like(mean, self.fixed_std)
-        return mean, std
+            return mean, log_std.exp(), log_std
+        return mean, torch.full_like(mean, self.fixed_std), math.log(self.fixed_std)
 
     def nll(self, feat: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(NLL ``[...]`` summed over dims, mean, σ)."""
         mean, std = self(feat)
         return gaussian_nll(obs, mean, std), mean, std
 
-    def loss(self, feat: torch.Tensor, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    def loss(
+        self, feat: torch.Tensor, obs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
         """(training loss ``[...]``, NLL ``[...]``, mean, σ). The loss is the NLL itself for
         ``beta = 0``; else β-NLL (Seitzer et al., ICLR 2022): each dimension's NLL weighted by
         ``stop_grad(σ_d^{2β})``, so the mean's gradient is ``(μ−x)/σ^{2−2β}`` instead of ``(μ−x)/σ²``."""
-        mean, std = self(feat)
-        per_dim = 0.5 * ((obs - mean) / std) ** 2 + torch.log(std) + 0.5 * LOG_2PI
+        if self.learned:  # the same, in fewer passes over the [..., obs_dim] tensors (a hand-written backward)
+            h = self.trunk(feat)
+            mean = self.mean(h)
+            raw = self.std_head(h.detach() if self.std_detach else h)
+            loss, nll, std = _BetaNLL.apply(mean, raw, obs, self.log_min, self.log_max, self.beta)
+            return loss, nll, mean, std
+        mean, std, log_std = self.dist(feat)
+        z = (obs - mean) / std
+        offset = log_std + 0.5 * LOG_2PI  # ½ z² + log σ + ½ log 2π, with log σ a tensor (learned) or a float
+        per_dim = torch.addcmul(offset, z, z, value=0.5) if torch.is_tensor(offset) else 0.5 * z.square() + offset
         nll = per_dim.sum(-1)
         if self.beta > 0:
-            return (std.detach() ** (2 * self.beta) * per_dim).sum(-1), nll, mean, std
+            weight = std.detach() if self.beta == 0.5 else std.detach() ** (2 * self.beta)
+            return (weight * per_dim).sum(-1), nll, mean, std
         return nll, nll, mean, std
+
+
+class _BetaNLL(torch.autograd.Function):
+    """The learned-σ decoder's loss from its two heads' outputs: ``(Σ_d stop_grad(σ^{2β}) · nll_d, Σ_d nll_d, σ)``
+    with ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)`` and
+    ``nll_d = ½ z² + log σ + ½ log 2π``, ``z = (x − μ)/σ`` — :meth:`Decoder.loss`'s maths, with the
+    derivatives written out: per element ``w = g_loss · σ^{2β} + g_nll``, ``∂μ = −w z/σ``,
+    ``∂ log σ = w (1 − z²)``, then through the sigmoid. (σ is returned for the metrics; no gradient.)"""
+
+    @staticmethod
+    def forward(ctx, mean, raw, obs, log_min: float, log_max: float, beta: float):
+        scale = log_max - log_min
+        s = torch.sigmoid(raw)
+        log_std = s.mul(scale).add_(log_min)
+        inv_std = log_std.neg().exp_()
+        z = (obs - mean).mul_(inv_std)
+        per_dim = torch.addcmul(log_std.add(0.5 * LOG_2PI), z, z, value=0.5)
+        nll = per_dim.sum(-1)
+        std = inv_std.reciprocal()
+        weight = None if beta == 0 else std if beta == 0.5 else log_std.mul(2 * beta).exp_()
+        loss = nll if weight is None else torch.linalg.vecdot(weight, per_dim)
+        ctx.save_for_backward(s, inv_std, z, weight)
+        ctx.scale = scale
+        ctx.mark_non_differentiable(std)
+        return loss, nll, std
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_loss, g_nll, _g_std):
+        s, inv_std, z, weight = ctx.saved_tensors
+        g_nll = g_nll.unsqueeze(-1)
+        if weight is None:
+            w = (g_loss.unsqueeze(-1) + g_nll).expand_as(z)
+        else:
+            w = torch.addcmul(g_nll, weight, g_loss.unsqueeze(-1))
+        wz = w * z
+        g_mean = wz.mul(inv_std).neg_()
+        g_log_std = torch.addcmul(w, wz, z, value=-1.0)
+        g_raw = torch.ops.aten.sigmoid_backward(g_log_std.mul_(ctx.scale), s)
+        return g_mean, g_raw, None, None, None, None
 
 
 class ScalarHead(nn.Module):
@@ -139,10 +204,27 @@ class RewardHead(ScalarHead):
         self.use_symlog = use_symlog
 
     def loss(self, feat: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
+        return self.loss_and_prediction(feat, reward)[0]
+
+    def loss_and_prediction(self, feat: torch.Tensor, reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(½ (r̂ − target)² ``[...]``, the decoded reward prediction ``[...]``, detached) from one forward pass."""
         pred = super().forward(feat)
         target = symlog(reward) if self.use_symlog else reward
-        return 0.5 * (pred - target) ** 2
+        decoded = pred.detach()
+        return 0.5 * (pred - target) ** 2, symexp(decoded) if self.use_symlog else decoded
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
         pred = super().forward(feat)
         return symexp(pred) if self.use_symlog else pred
+
+
+def fused_optimizer(cls: type[torch.optim.Optimizer], params, **kwargs) -> torch.optim.Optimizer:
+    """``cls(params, fused=True, **kwargs)``: Adam/AdamW's single-kernel step over all parameters
+    (torch ≥ 2.4 on CPU) instead of a Python loop of small ops per tensor — the same update rule."""
+    return cls(params, fused=True, **kwargs)
+
+
+def clip_grad_norm(params, max_norm: float) -> torch.Tensor:
+    """:func:`torch.nn.utils.clip_grad_norm_` with the foreach kernels (one norm and one scale over all
+    gradients); returns the total norm before clipping."""
+    return nn.utils.clip_grad_norm_(params, max_norm, foreach=True)

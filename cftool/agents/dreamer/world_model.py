@@ -17,7 +17,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cftool.agents.dreamer.networks import Decoder, Encoder, RewardHead, ScalarHead
+from cftool.agents.dreamer.networks import (
+    Decoder,
+    Encoder,
+    RewardHead,
+    ScalarHead,
+    clip_grad_norm,
+    fused_optimizer,
+)
 from cftool.agents.dreamer.rssm import RSSM
 
 
@@ -26,18 +33,43 @@ class WorldModel(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = Encoder(obs_dim, cfg.units, cfg.encoder_layers, cfg.layer_norm, cfg.symlog_obs)
-        self.rssm = RSSM(self.encoder.out_dim, action_dim, cfg.deter, cfg.rssm_hidden, cfg.stoch, cfg.discrete, cfg.unimix,
-                         cfg.gaussian_min_std, cfg.layer_norm)  # fmt: skip
+        self.rssm = RSSM(
+            self.encoder.out_dim,
+            action_dim,
+            cfg.deter,
+            cfg.rssm_hidden,
+            cfg.stoch,
+            cfg.discrete,
+            cfg.unimix,
+            cfg.gaussian_min_std,
+            cfg.layer_norm,
+        )
         feat = self.rssm.feat_dim
-        self.decoder = Decoder(feat, obs_dim, cfg.units, cfg.decoder_layers, cfg.decoder_std, cfg.decoder_min_std,
-                               cfg.decoder_max_std, cfg.decoder_init_std, cfg.layer_norm, cfg.decoder_beta,
-                               cfg.decoder_std_detach)  # fmt: skip
+        self.decoder = Decoder(
+            feat,
+            obs_dim,
+            cfg.units,
+            cfg.decoder_layers,
+            cfg.decoder_std,
+            cfg.decoder_min_std,
+            cfg.decoder_max_std,
+            cfg.decoder_init_std,
+            cfg.layer_norm,
+            cfg.decoder_beta,
+            cfg.decoder_std_detach,
+        )
         self.reward_head = RewardHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, cfg.reward_symlog)
-        self.termination = ScalarHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, zero_init=False) if cfg.termination_head else None
+        self.termination = (
+            ScalarHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, zero_init=False)
+            if cfg.termination_head
+            else None
+        )
         if self.termination is not None:  # a continue logit, starting at "continue"
             nn.init.zeros_(self.termination.net[-1].weight)
             nn.init.constant_(self.termination.net[-1].bias, 5.0)
-        self.opt = torch.optim.AdamW(self.parameters(), lr=cfg.model_lr, eps=cfg.model_eps, weight_decay=cfg.weight_decay)
+        self.opt = fused_optimizer(
+            torch.optim.AdamW, self.parameters(), lr=cfg.model_lr, eps=cfg.model_eps, weight_decay=cfg.weight_decay
+        )
 
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
         return self.reward_head(feat)
@@ -52,7 +84,7 @@ class WorldModel(nn.Module):
         recon_loss, nll, mean, std = self.decoder.loss(feat, obs)
         recon = recon_loss.mean()
         mask = (~batch["is_first"]).to(obs.dtype)
-        reward_err = self.reward_head.loss(feat, batch["reward"])
+        reward_err, pred_r = self.reward_head.loss_and_prediction(feat, batch["reward"])
         reward_loss = (reward_err * mask).sum() / mask.sum().clamp(min=1)
         kl_loss, kl_value = self.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.kl_free)
         loss = recon + cfg.reward_loss_scale * reward_loss + cfg.kl_scale * kl_loss
@@ -63,22 +95,23 @@ class WorldModel(nn.Module):
             loss = loss + term_loss
             metrics["train/termination_loss"] = term_loss
         with torch.no_grad():
-            pred_r = self.reward_head(feat)
             mse_obs = ((mean - obs) ** 2).mean()
             reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
-        metrics.update({
-            "train/model_loss": loss,
-            "train/recon_nll": nll.mean(),
-            "train/recon_loss": recon,
-            "train/recon_mse": mse_obs,
-            "train/reward_loss": reward_loss,
-            "train/reward_mae": reward_mae,
-            "train/kl": kl_value,
-            "train/kl_loss": kl_loss,
-            "train/decoder_std_mean": std.mean(),
-            "train/decoder_std_min": std.min(),
-            "train/decoder_std_max": std.max(),
-        })  # fmt: skip
+        metrics.update(
+            {
+                "train/model_loss": loss,
+                "train/recon_nll": nll.mean(),
+                "train/recon_loss": recon,
+                "train/recon_mse": mse_obs,
+                "train/reward_loss": reward_loss,
+                "train/reward_mae": reward_mae,
+                "train/kl": kl_value,
+                "train/kl_loss": kl_loss,
+                "train/decoder_std_mean": std.mean(),
+                "train/decoder_std_min": std.min(),
+                "train/decoder_std_max": std.max(),
+            }
+        )
         return loss, post, metrics
 
     def update(self, batch: dict[str, torch.Tensor]):
@@ -86,7 +119,7 @@ class WorldModel(nn.Module):
         loss, post, metrics = self.loss(batch)
         self.opt.zero_grad(set_to_none=True)
         loss.backward()
-        norm = nn.utils.clip_grad_norm_(self.parameters(), self.cfg.model_clip)
+        norm = clip_grad_norm(self.parameters(), self.cfg.model_clip)
         self.opt.step()
         out = {k: float(v.detach()) for k, v in metrics.items()}
         out["train/model_grad_norm"] = float(norm)

@@ -1,0 +1,493 @@
+"""The faster Dreamer update computes what the former one computed.
+
+``reference_*`` below is the former formulation (commit c25ab37), kept verbatim apart from taking
+the modules as arguments: autograd through every step of the posterior loop and of the imagination,
+``torch.log(σ)`` in the decoder's NLL, a second reward-head pass for the metrics, per-tensor
+Adam/AdamW and norm clipping. The tests run it and the current code from the same seed on the same
+batch (with resets inside the sequences) and compare losses, metrics, every parameter's gradient
+(in float64, tightly) and the parameters after whole updates (in float32, the optimisers included).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cftool.agents.dreamer.agent import DreamerAgent
+from cftool.agents.dreamer.behavior import _FrozenParams, lambda_returns, mean_penalty
+from cftool.agents.dreamer.config import default_config, tiny_config
+from cftool.agents.dreamer.networks import LOG_2PI, symlog
+from cftool.agents.dreamer.rssm import RSSM
+
+OBS, ACT = 20, 3
+
+
+# --- the former formulation ------------------------------------------------------------------------
+def reference_img_step(rssm, prev, action, sample=True):
+    x = rssm.img_in(torch.cat([prev["stoch"], action], -1))
+    deter = rssm.gru(x, prev["deter"])
+    stats = rssm._stats(rssm.img_out(deter))
+    return {"deter": deter, "stoch": reference_sample(rssm, stats, sample), **stats}
+
+
+def reference_sample(rssm, stats, sample=True):
+    if rssm.discrete:
+        logits = stats["logits"]
+        probs = logits.softmax(-1)
+        if sample:
+            u = torch.rand(probs.shape[:-1] + (1,), dtype=probs.dtype, device=probs.device)
+            idx = (probs.detach().cumsum(-1) < u).sum(-1).clamp(max=rssm.discrete - 1)
+        else:
+            idx = probs.argmax(-1)
+        onehot = F.one_hot(idx, rssm.discrete).to(probs.dtype)
+        onehot = onehot + probs - probs.detach()
+        return onehot.reshape(*onehot.shape[:-2], rssm.stoch_dim)
+    if sample:
+        return stats["mean"] + stats["std"] * torch.randn_like(stats["std"])
+    return stats["mean"]
+
+
+def reference_obs_step(rssm, prev, action, embed, is_first=None, sample=True):
+    if is_first is not None:
+        keep = (~is_first).to(action.dtype).unsqueeze(-1)
+        prev = {"deter": prev["deter"] * keep, "stoch": prev["stoch"] * keep}
+        action = action * keep
+    prior = reference_img_step(rssm, prev, action, sample)
+    stats = rssm._stats(rssm.obs_out(torch.cat([prior["deter"], embed], -1)))
+    post = {"deter": prior["deter"], "stoch": reference_sample(rssm, stats, sample), **stats}
+    return post, prior
+
+
+def reference_observe(rssm, embed, action, is_first):
+    b, length = embed.shape[:2]
+    state = {
+        "deter": torch.zeros(b, rssm.deter_dim, dtype=embed.dtype),
+        "stoch": torch.zeros(b, rssm.stoch_dim, dtype=embed.dtype),
+    }
+    posts, priors = [], []
+    for t in range(length):
+        state, prior = reference_obs_step(rssm, state, action[:, t], embed[:, t], is_first[:, t])
+        posts.append(state)
+        priors.append(prior)
+    return tuple({k: torch.stack([s[k] for s in seq], 1) for k in seq[0]} for seq in (posts, priors))
+
+
+def reference_decoder_loss(dec, feat, obs):
+    mean, std = dec(feat)
+    per_dim = 0.5 * ((obs - mean) / std) ** 2 + torch.log(std) + 0.5 * LOG_2PI
+    nll = per_dim.sum(-1)
+    if dec.beta > 0:
+        return (std.detach() ** (2 * dec.beta) * per_dim).sum(-1), nll, mean, std
+    return nll, nll, mean, std
+
+
+def reference_wm_loss(wm, batch):
+    cfg = wm.cfg
+    obs = batch["obs"]
+    embed = wm.encoder(obs)
+    post, prior = reference_observe(wm.rssm, embed, batch["action"], batch["is_first"])
+    feat = wm.rssm.feat(post)
+    recon_loss, nll, mean, std = reference_decoder_loss(wm.decoder, feat, obs)
+    recon = recon_loss.mean()
+    mask = (~batch["is_first"]).to(obs.dtype)
+    head = wm.reward_head
+    pred = nn.Sequential.forward(head.net, feat).squeeze(-1)
+    reward_err = 0.5 * (pred - (symlog(batch["reward"]) if head.use_symlog else batch["reward"])) ** 2
+    reward_loss = (reward_err * mask).sum() / mask.sum().clamp(min=1)
+    kl_loss, kl_value = wm.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.kl_free)
+    loss = recon + cfg.reward_loss_scale * reward_loss + cfg.kl_scale * kl_loss
+    with torch.no_grad():
+        pred_r = wm.reward_head(feat)
+        mse_obs = ((mean - obs) ** 2).mean()
+        reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
+    metrics = {
+        "train/model_loss": loss,
+        "train/recon_nll": nll.mean(),
+        "train/recon_loss": recon,
+        "train/recon_mse": mse_obs,
+        "train/reward_loss": reward_loss,
+        "train/reward_mae": reward_mae,
+        "train/kl": kl_value,
+        "train/kl_loss": kl_loss,
+        "train/decoder_std_mean": std.mean(),
+        "train/decoder_std_min": std.min(),
+        "train/decoder_std_max": std.max(),
+    }
+    return loss, post, metrics
+
+
+def reference_actor_sample(actor, feat):
+    mean, std = actor.dist(feat)
+    eps = torch.randn_like(std)
+    u = mean + std * eps
+    action = torch.tanh(u)
+    log_prob = (-0.5 * eps.detach() ** 2 - torch.log(std) - 0.5 * math.log(2 * math.pi)).sum(-1)
+    log_prob = log_prob - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+    entropy = (0.5 + 0.5 * math.log(2 * math.pi) + torch.log(std)).sum(-1)
+    return action, log_prob, entropy, mean
+
+
+def reference_imagine(ac, wm, start, horizon):
+    rssm = wm.rssm
+    state = {"deter": start["deter"], "stoch": start["stoch"]}
+    feats = [rssm.feat(state)]
+    log_probs, entropies, actions, means = [], [], [], []
+    for _ in range(horizon):
+        feat = feats[-1]
+        inp = feat if ac.cfg.actor_grad == "dynamics" else feat.detach()
+        action, log_prob, entropy, mean = reference_actor_sample(ac.actor, inp)
+        if ac.cfg.actor_grad != "dynamics":
+            action = action.detach()
+        state = reference_img_step(rssm, state, action)
+        feats.append(rssm.feat(state))
+        log_probs.append(log_prob)
+        entropies.append(entropy)
+        actions.append(action)
+        means.append(mean)
+    return tuple(torch.stack(x) for x in (feats, log_probs, entropies, actions, means))
+
+
+def reference_actor_loss(ac, wm, start):
+    """(actor loss, the rollout and returns) as the former ActorCritic.update computed them."""
+    cfg = ac.cfg
+    with _FrozenParams(wm, ac.critic):
+        feats, log_probs, entropies, actions, means = reference_imagine(ac, wm, start, cfg.horizon)
+        reward = wm.reward(feats[1:])
+        if cfg.actor_action_cost:
+            reward = reward - cfg.actor_action_cost * actions.square().sum(-1)
+        discount = torch.full_like(reward, cfg.discount)
+        if wm.termination is not None:
+            discount = discount * torch.sigmoid(wm.termination(feats[1:]))
+        value = ac.slow_critic.value(feats[1:])
+        returns = lambda_returns(reward, value, discount, cfg.lambda_)
+        weights = torch.cat([torch.ones_like(discount[:1]), torch.cumprod(discount[:-1], 0)], 0).detach()
+        if cfg.actor_grad == "dynamics":
+            objective = returns
+        else:
+            baseline = ac.critic.value(feats[:-1])
+            objective = log_probs * (returns - baseline).detach()
+        penalty = cfg.actor_mean_reg * mean_penalty(means, cfg.actor_mean_bound) if cfg.actor_mean_reg else 0.0
+        if ac.log_alpha is None:
+            bonus = cfg.actor_entropy * entropies
+        else:
+            bonus = ac.log_alpha.detach().exp() * -log_probs
+        actor_loss = -(weights * (objective + bonus - penalty)).mean()
+    return actor_loss, (feats, log_probs, entropies, actions, means, reward, value, returns, weights)
+
+
+def reference_ac_update(ac, wm, start):
+    cfg = ac.cfg
+    actor_loss, (feats, log_probs, entropies, _, means, reward, value, returns, weights) = reference_actor_loss(
+        ac, wm, start
+    )
+    ac.actor_opt.zero_grad(set_to_none=True)
+    actor_loss.backward()
+    actor_norm = nn.utils.clip_grad_norm_(ac.actor.parameters(), cfg.ac_clip)
+    ac.actor_opt.step()
+    metrics = {}
+    if ac.log_alpha is not None:
+        target = cfg.actor_target_entropy * means.shape[-1]
+        alpha_loss = -(ac.log_alpha * (log_probs.detach() + target)).mean()
+        ac.alpha_opt.zero_grad(set_to_none=True)
+        alpha_loss.backward()
+        ac.alpha_opt.step()
+        metrics["train/actor_alpha"] = float(ac.log_alpha.detach().exp())
+        metrics["train/actor_log_prob"] = float(log_probs.detach().mean())
+    critic_loss = (weights * ac.critic.loss(feats[:-1].detach(), returns.detach())).mean()
+    ac.critic_opt.zero_grad(set_to_none=True)
+    critic_loss.backward()
+    nn.utils.clip_grad_norm_(ac.critic.parameters(), cfg.ac_clip)
+    ac.critic_opt.step()
+    ac.updates += 1
+    if ac.updates % cfg.slow_target_every == 0:
+        frac = cfg.slow_target_fraction
+        with torch.no_grad():
+            for s, p in zip(ac.slow_critic.parameters(), ac.critic.parameters()):
+                s.mul_(1 - frac).add_(frac * p)
+    return metrics | {
+        "train/actor_loss": float(actor_loss.detach()),
+        "train/critic_loss": float(critic_loss.detach()),
+        "train/actor_entropy": float(entropies.detach().mean()),
+        "train/actor_grad_norm": float(actor_norm),
+        "train/actor_mean_abs": float(means.detach().abs().mean()),
+        "train/actor_saturated": float((means.detach().abs() > 3.0).float().mean()),
+        "train/imag_return": float(returns.detach()[0].mean()),
+        "train/imag_reward": float(reward.detach().mean()),
+        "train/value_mean": float(value.detach().mean()),
+    }
+
+
+def reference_update(agent, batch):
+    """The former DreamerAgent.update (world model, then actor and critic), on ``agent``'s modules."""
+    wm = agent.wm
+    loss, post, metrics = reference_wm_loss(wm, batch)
+    wm.opt.zero_grad(set_to_none=True)
+    loss.backward()
+    norm = nn.utils.clip_grad_norm_(wm.parameters(), wm.cfg.model_clip)
+    wm.opt.step()
+    out = {k: float(v.detach()) for k, v in metrics.items()}
+    out["train/model_grad_norm"] = float(norm)
+    post = {k: v.detach() for k, v in post.items()}
+    start = {k: post[k].reshape(-1, post[k].shape[-1]) for k in ("deter", "stoch")}
+    n, m = start["deter"].shape[0], agent.config.model.imag_starts
+    if m is not None and m < n:
+        idx = torch.as_tensor(agent.rng.choice(n, size=m, replace=False))
+        start = {k: v[idx] for k, v in start.items()}
+    out.update(reference_ac_update(agent.ac, wm, start))
+    agent.updates += 1
+    return out
+
+
+def with_reference_optimizers(agent):
+    """A copy of ``agent`` with the former optimisers (per-tensor AdamW/Adam, fresh state)."""
+    ref = copy.deepcopy(agent)
+    m = agent.config.model
+    ref.wm.opt = torch.optim.AdamW(ref.wm.parameters(), lr=m.model_lr, eps=m.model_eps, weight_decay=m.weight_decay)
+    ref.ac.actor_opt = torch.optim.Adam(ref.ac.actor.parameters(), lr=m.actor_lr, eps=m.ac_eps)
+    ref.ac.critic_opt = torch.optim.Adam(ref.ac.critic.parameters(), lr=m.critic_lr, eps=m.ac_eps)
+    if ref.ac.log_alpha is not None:
+        ref.ac.alpha_opt = torch.optim.Adam([ref.ac.log_alpha], lr=m.alpha_lr)
+    return ref
+
+
+# --- fixtures ----------------------------------------------------------------------------------------
+def make_agent(obs_dim=OBS, action_dim=ACT, config=None, **overrides):
+    torch.set_num_threads(1)
+    # Gaussian latents as the defaults; no free nats, which would cut the KL gradient of a tiny model (its KL is small)
+    overrides = {
+        "discrete": 0,
+        "kl_free": 0.0,
+        "batch_size": 3,
+        "batch_length": 10,
+        "horizon": 4,
+        "imag_starts": 12,
+        **overrides,
+    }
+    cfg = config or tiny_config("6p2z", **overrides)
+    agent = DreamerAgent(cfg, obs_dim, action_dim, num_envs=1, seed=0)
+    with torch.no_grad():  # heads start at zero (DreamerV3); nudge them so every path carries a gradient
+        for head in (agent.wm.reward_head, agent.ac.critic, agent.ac.slow_critic):
+            head.net[-1].weight.normal_(0, 0.1)
+    return agent
+
+
+def seeded_batch(agent, dtype=torch.float32, seed=0):
+    """A [B, L] batch with episode starts at t = 0 of row 0 and in the middle of rows 1 and 2."""
+    b, length = agent.config.batch_size, agent.config.batch_length
+    g = torch.Generator().manual_seed(seed)
+    is_first = torch.zeros(b, length, dtype=torch.bool)
+    is_first[0, 0] = is_first[1, length // 2] = is_first[2, 3] = True
+    return {
+        "obs": torch.rand(b, length, agent.obs_dim, generator=g, dtype=dtype) * 2 - 1,
+        "action": torch.rand(b, length, agent.action_dim, generator=g, dtype=dtype) * 2 - 1,
+        "reward": -torch.rand(b, length, generator=g, dtype=dtype) * 5,
+        "is_first": is_first,
+        "is_last": torch.zeros(b, length, dtype=torch.bool),
+        "is_terminal": torch.zeros(b, length, dtype=torch.bool),
+    }
+
+
+def grads(module):
+    return {
+        name: (p.grad.clone() if p.grad is not None else torch.zeros_like(p)) for name, p in module.named_parameters()
+    }
+
+
+def assert_grads_close(new, ref, rtol, atol_frac):
+    assert new.keys() == ref.keys()
+    for name in ref:
+        scale = float(ref[name].abs().max())
+        assert scale > 0 or float(new[name].abs().max()) == 0, f"{name}: gradient where the reference has none"
+        torch.testing.assert_close(new[name], ref[name], rtol=rtol, atol=atol_frac * max(scale, 1e-30), msg=name)
+
+
+@pytest.fixture
+def torch_threads():
+    """``torch.set_num_threads`` for a test; the count before it is restored afterwards."""
+    before = torch.get_num_threads()
+    yield torch.set_num_threads
+    torch.set_num_threads(before)
+
+
+# --- tests ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        {},
+        {"layer_norm": False},
+        {"decoder_beta": 0.0, "decoder_std_detach": False},
+        {"decoder_beta": 1.0},
+        {"decoder_std": 1.0},
+        {"fused_loops": False},
+    ],
+    ids=str,
+)
+def test_world_model_loss_and_gradients_match_the_former_formulation(overrides, monkeypatch):
+    """float64: the posterior loop with its hand-written backward, the hoisted first-layer parts, the
+    batched prior and the decoder's NLL with its hand-written backward give the former losses, latent
+    samples and every parameter's gradient (defaults, no LayerNorm, plain NLL, β = 1, a fixed σ; and
+    the loop through autograd, ``RSSM.fused_loops = False``)."""
+    if overrides.pop("fused_loops", True) is False:
+        monkeypatch.setattr(RSSM, "fused_loops", False)
+    agent = make_agent(**overrides)
+    wm = agent.wm.double()
+    batch = {k: v.double() if v.is_floating_point() else v for k, v in seeded_batch(agent).items()}
+    torch.manual_seed(3)
+    ref_loss, ref_post, ref_metrics = reference_wm_loss(wm, batch)
+    wm.zero_grad(set_to_none=True)
+    ref_loss.backward()
+    ref_grads = grads(wm)
+    torch.manual_seed(3)
+    loss, post, metrics = wm.loss(batch)
+    wm.zero_grad(set_to_none=True)
+    loss.backward()
+    assert metrics.keys() == ref_metrics.keys()
+    for key in ref_metrics:
+        assert float(metrics[key].detach()) == pytest.approx(float(ref_metrics[key].detach()), rel=1e-10, abs=1e-12), (
+            key
+        )
+    for key in ("deter", "stoch", "mean", "std"):  # the same latent samples: the same random draws in the same order
+        torch.testing.assert_close(post[key], ref_post[key], rtol=1e-10, atol=1e-12)
+    assert_grads_close(grads(wm), ref_grads, rtol=1e-8, atol_frac=1e-10)
+    assert all(float(g.abs().max()) > 0 for name, g in ref_grads.items() if name.startswith("rssm.")), (
+        "a loop weight got no gradient"
+    )
+
+
+@pytest.mark.parametrize(
+    "layer_norm, threads, fused_loops", [(True, 1, True), (False, 1, True), (True, 2, True), (True, 1, False)]
+)
+def test_actor_loss_and_gradients_match_the_former_imagination(
+    layer_norm, threads, fused_loops, monkeypatch, torch_threads
+):
+    """float64: the imagination with its hand-written backward gives the former actor loss and the
+    actor's gradients (through the reward head, the slow critic, the dynamics and the policy terms);
+    with two threads its rows run as two blocks, one on a worker thread; and through autograd."""
+    from cftool.agents.dreamer import fused
+
+    monkeypatch.setattr(RSSM, "fused_loops", fused_loops)
+    agent = make_agent(layer_norm=layer_norm)
+    monkeypatch.setattr(fused, "SPLIT_MIN_ROWS", 2)
+    torch_threads(threads)
+    assert len(fused._blocks(12)) == threads
+    agent.wm.double()
+    agent.ac.double()
+    ac, wm = agent.ac, agent.wm
+    g = torch.Generator().manual_seed(1)
+    start = {
+        "deter": torch.randn(12, wm.rssm.deter_dim, generator=g, dtype=torch.float64),
+        "stoch": torch.randn(12, wm.rssm.stoch_dim, generator=g, dtype=torch.float64),
+    }
+    torch.manual_seed(5)
+    ref_loss, ref_roll = reference_actor_loss(ac, wm, start)
+    ac.zero_grad(set_to_none=True)
+    ref_loss.backward()
+    ref_grads = grads(ac.actor)
+    torch.manual_seed(5)
+    with _FrozenParams(wm, ac.critic):
+        feats, log_probs, entropies, actions, means = ac.imagine(wm, start, ac.cfg.horizon)
+        reward = wm.reward(feats[1:]) - ac.cfg.actor_action_cost * actions.square().sum(-1)
+        value = ac.slow_critic.value(feats[1:])
+        discount = torch.full_like(reward, ac.cfg.discount)
+        returns = lambda_returns(reward, value, discount, ac.cfg.lambda_)
+        weights = torch.cat([torch.ones_like(discount[:1]), torch.cumprod(discount[:-1], 0)], 0)
+        penalty = ac.cfg.actor_mean_reg * mean_penalty(means, ac.cfg.actor_mean_bound)
+        loss = -(weights * (returns + ac.log_alpha.detach().exp() * -log_probs - penalty)).mean()
+    ac.zero_grad(set_to_none=True)
+    loss.backward()
+    for new, ref in zip((feats, log_probs, entropies, actions, means), ref_roll[:5]):
+        torch.testing.assert_close(new, ref, rtol=1e-10, atol=1e-12)
+    assert float(loss.detach()) == pytest.approx(float(ref_loss.detach()), rel=1e-10)
+    assert_grads_close(grads(ac.actor), ref_grads, rtol=1e-8, atol_frac=1e-10)
+    assert all(p.grad is None for p in wm.parameters())  # the world model stays frozen
+
+
+def test_two_updates_match_the_former_update():
+    """float32, whole updates (fused Adam/AdamW, foreach clipping, a slow-critic refresh at update 2):
+    the metrics and every parameter afterwards agree with the former update within float tolerance."""
+    agent = make_agent()
+    ref = with_reference_optimizers(agent)
+    for step in range(2):
+        batch = seeded_batch(agent, seed=step)
+        torch.manual_seed(10 + step)
+        metrics = agent.update(batch)
+        torch.manual_seed(10 + step)
+        ref_metrics = reference_update(ref, batch)
+        assert metrics.keys() == ref_metrics.keys()
+        for key in ref_metrics:
+            assert metrics[key] == pytest.approx(ref_metrics[key], rel=1e-4, abs=1e-6), (step, key)
+    for (name, p), (_, q) in zip(agent.wm.named_parameters(), ref.wm.named_parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+    for part in ("actor", "critic", "slow_critic"):
+        for (name, p), (_, q) in zip(
+            getattr(agent.ac, part).named_parameters(), getattr(ref.ac, part).named_parameters()
+        ):
+            torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=f"{part}.{name}")
+    assert agent.ac.updates == ref.ac.updates == 2
+
+
+@pytest.mark.slow
+def test_default_6p2z_update_matches_the_former_update():
+    """The default 6p2z sizes (808 observations, 13 screws, batch 16 × 32, horizon 12 from 128 starts)."""
+    agent = make_agent(808, 13, config=default_config("6p2z"))
+    ref = with_reference_optimizers(agent)
+    batch = seeded_batch(agent)
+    torch.manual_seed(0)
+    metrics = agent.update(batch)
+    torch.manual_seed(0)
+    ref_metrics = reference_update(ref, batch)
+    for key in ref_metrics:
+        assert metrics[key] == pytest.approx(ref_metrics[key], rel=1e-3, abs=1e-5), key
+    for (name, p), (_, q) in zip(agent.wm.named_parameters(), ref.wm.named_parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-4, atol=1e-5, msg=name)
+
+
+def test_discrete_latents_and_reinforce_keep_the_autograd_path():
+    """Discrete latents and REINFORCE gradients run through autograd (no fused loop) and still match."""
+    for overrides in ({"discrete": 4}, {"actor_grad": "reinforce"}):
+        agent = make_agent(**overrides)
+        ref = with_reference_optimizers(agent)
+        batch = seeded_batch(agent)
+        torch.manual_seed(2)
+        metrics = agent.update(batch)
+        torch.manual_seed(2)
+        ref_metrics = reference_update(ref, batch)
+        for key in ref_metrics:
+            assert metrics[key] == pytest.approx(ref_metrics[key], rel=1e-4, abs=1e-6), (overrides, key)
+
+
+def test_checkpoints_of_the_former_optimisers_load_into_fused_ones(tmp_path):
+    """A checkpoint written with the former per-tensor optimisers (``fused: None`` in its param groups;
+    the parameter names are unchanged) loads: networks and optimiser moments as saved, the steps
+    fused again, and training continues exactly as with the former optimisers."""
+    old = with_reference_optimizers(make_agent())
+    torch.manual_seed(0)
+    reference_update(old, seeded_batch(old))
+    state = old.state_dict()
+    assert all(g["fused"] in (None, False) for g in state["model_opt"]["param_groups"])
+    torch.save(state, tmp_path / "agent.pt")
+    new = make_agent()
+    new.load_state_dict(torch.load(tmp_path / "agent.pt", weights_only=False))
+    for opt in (new.wm.opt, new.ac.actor_opt, new.ac.critic_opt, new.ac.alpha_opt):
+        assert all(g["fused"] is True for g in opt.param_groups)
+    assert new.wm.state_dict().keys() == old.wm.state_dict().keys()
+    for (name, p), (_, q) in zip(new.wm.named_parameters(), old.wm.named_parameters()):
+        assert torch.equal(p, q), name
+    moments_new = new.wm.opt.state_dict()["state"]
+    for i, s in old.wm.opt.state_dict()["state"].items():
+        assert torch.equal(moments_new[i]["exp_avg_sq"], s["exp_avg_sq"]) and float(moments_new[i]["step"]) == float(
+            s["step"]
+        )
+    batch = seeded_batch(new, seed=1)
+    torch.manual_seed(1)
+    metrics = new.update(batch)
+    torch.manual_seed(1)
+    ref_metrics = reference_update(old, batch)
+    assert metrics["train/model_loss"] == pytest.approx(ref_metrics["train/model_loss"], rel=1e-5)
+    for (name, p), (_, q) in zip(new.wm.named_parameters(), old.wm.named_parameters()):
+        torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
