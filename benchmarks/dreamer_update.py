@@ -23,7 +23,11 @@ and the wall-clock to the default total. Machine-readable lines::
 Run with nothing else running (other processes on the cores slow both sides, two threads most)::
 
     python benchmarks/dreamer_update.py [--threads 1 2] [--rounds 6] [--updates 3] [--steps 200]
-        [--filters 6p2z] [--old c25ab37 | --old-tree PATH]
+        [--profile K] [--filters 6p2z] [--old c25ab37 | --old-tree PATH]
+
+``--profile K`` adds a table of one update by section (encoder, posterior loop, decoder, KL, world
+model backward and step, imagination, actor backward and step, critic backward and step, clipping,
+the rest) for both sides, timed by wrapping the modules' methods.
 """
 
 from __future__ import annotations
@@ -90,6 +94,9 @@ def worker(root: str, data_file: str, filter_name: str) -> None:
                 times.append(time.perf_counter() - t)
                 cpu.append(time.process_time() - c)
             reply({"times": times, "cpu": cpu, "threads": torch.get_num_threads()})
+        elif cmd[0] == "profile":  # profile K THREADS: per-section times of K updates
+            torch.set_num_threads(int(cmd[2]))
+            reply({"sections": profile_sections(agent, int(cmd[1]))})
         elif cmd[0] == "act":  # act STEPS THREADS: policy + environment steps, one filter
             from cftool.envs.vector import CavityFilterVectorEnv
             from cftool.spec import resolve_spec
@@ -114,6 +121,95 @@ def worker(root: str, data_file: str, filter_name: str) -> None:
                     "total_steps": cfg.total_steps,
                 }
             )
+
+
+SECTIONS = (
+    "wm: encoder forward",
+    "wm: posterior loop forward",
+    "wm: decoder forward + loss",
+    "wm: KL",
+    "wm: backward",
+    "wm: optimiser step",
+    "ac: imagination forward",
+    "ac: actor backward",
+    "ac: actor optimiser step",
+    "ac: critic backward",
+    "ac: critic optimiser step",
+    "clip gradient norms",
+    "other (losses, heads' forward, returns, metrics)",
+)
+
+
+def profile_sections(agent, k: int) -> dict[str, float]:
+    """Seconds per update in each section, medians over ``k`` updates, timed by wrapping the modules'
+    methods (the same names in the old and the new code). The clock is the thread's CPU time with one
+    torch thread (robust to other processes), else the wall clock."""
+    import torch
+    from torch import nn
+
+    clock = time.thread_time if torch.get_num_threads() == 1 else time.perf_counter
+    spent: dict[str, float] = {}
+    saved = []
+
+    def wrap(obj, name, label):
+        fn = getattr(obj, name)
+
+        def timed(*args, **kwargs):
+            t = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[label] = spent.get(label, 0.0) + clock() - t
+
+        saved.append((obj, name, obj.__dict__.get(name)))
+        setattr(obj, name, timed)
+
+    wm, ac = agent.wm, agent.ac
+    wrap(wm.encoder, "forward", SECTIONS[0])
+    wrap(wm.rssm, "observe", SECTIONS[1])
+    wrap(wm.decoder, "loss", SECTIONS[2])
+    wrap(wm.rssm, "kl_loss", SECTIONS[3])
+    wrap(ac, "imagine", SECTIONS[6])
+    for opt, label in ((wm.opt, SECTIONS[5]), (ac.actor_opt, SECTIONS[8]), (ac.critic_opt, SECTIONS[10])):
+        wrap(opt, "step", label)
+    backward, clip = torch.Tensor.backward, nn.utils.clip_grad_norm_
+    order = iter(())
+
+    def timed_backward(self, *args, **kwargs):  # world model, actor, (α,) critic, in this order
+        label = next(order, None)
+        t = clock()
+        backward(self, *args, **kwargs)
+        if label:
+            spent[label] = spent.get(label, 0.0) + clock() - t
+
+    def timed_clip(*args, **kwargs):
+        t = clock()
+        out = clip(*args, **kwargs)
+        spent[SECTIONS[11]] = spent.get(SECTIONS[11], 0.0) + clock() - t
+        return out
+
+    torch.Tensor.backward, nn.utils.clip_grad_norm_ = timed_backward, timed_clip
+    per_update: dict[str, list[float]] = {name: [] for name in SECTIONS}
+    try:
+        for _ in range(k):
+            spent.clear()
+            alpha = [None] if ac.log_alpha is not None else []
+            order = iter([SECTIONS[4], SECTIONS[7], *alpha, SECTIONS[9]])
+            t = clock()
+            agent.update()
+            total = clock() - t
+            spent[SECTIONS[12]] = total - sum(spent.values())
+            for name in SECTIONS:
+                per_update[name].append(spent.get(name, 0.0))
+            per_update.setdefault("total", []).append(total)
+    finally:
+        torch.Tensor.backward, nn.utils.clip_grad_norm_ = backward, clip
+        for obj, name, before in saved:
+            if before is None:
+                delattr(obj, name)
+            else:
+                setattr(obj, name, before)
+    return {name: float(np.median(v)) for name, v in per_update.items()}
 
 
 # --- driver ----------------------------------------------------------------------------------------
@@ -180,6 +276,13 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--updates", type=int, default=3, help="timed updates per round")
     parser.add_argument("--steps", type=int, default=200, help="acting steps for the env-steps/s line (0: skip)")
+    parser.add_argument(
+        "--profile",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also time each section of K updates per side, one thread (0: skip)",
+    )
     parser.add_argument("--filters", nargs="+", default=["6p2z"])
     parser.add_argument("--old", default=OLD_COMMIT, help="the former commit (a temporary git worktree)")
     parser.add_argument("--old-tree", type=Path, default=None, help="an existing checkout of the former code instead")
@@ -190,6 +293,8 @@ def main() -> None:
         return worker(args.worker, args.data, args.filters[0])
     if min(args.threads) < 1 or args.rounds < 1 or args.updates < 1:
         parser.error("--threads, --rounds and --updates must be at least 1")
+    if args.profile < 0 or args.steps < 0:
+        parser.error("--profile and --steps must be >= 0")
 
     with tempfile.TemporaryDirectory(prefix="dreamer-update-") as tmp:
         old_tree = args.old_tree
@@ -263,6 +368,12 @@ def run(args, old_tree: Path, tmp: Path) -> None:
             for t in args.threads:
                 old, new = np.median(times["old", t]), np.median(times["new", t])
                 print(f"{name} threads={t} old_s={old:.4f} new_s={new:.4f} speedup={old / new:.2f}")
+            if args.profile > 0:
+                prof = {side: workers[side].ask(f"profile {args.profile} 1")["sections"] for side in workers}
+                print(f"  one update by section, ms (one thread, thread CPU time, median of {args.profile}):")
+                print(f"  {'section':<50} {'old':>7} {'new':>7}")
+                for sec in (*SECTIONS, "total"):
+                    print(f"  {sec:<50} {1e3 * prof['old'][sec]:>7.1f} {1e3 * prof['new'][sec]:>7.1f}")
             if args.steps > 0:
                 t = max(args.threads)
                 got = workers["new"].ask(f"act {args.steps} {t}")
