@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import signal
 
 import numpy as np
 import pytest
@@ -25,8 +26,13 @@ def _agent(**overrides) -> DreamerAgent:
     rng = np.random.default_rng(0)
     for _ in range(2):
         t = 20
-        agent.replay.add_episode(rng.uniform(-1, 1, (t + 1, OBS)), rng.uniform(-1, 1, (t, ACT)), -rng.uniform(0, 10, t),
-                                 np.r_[np.zeros(t - 1, bool), True], stream=0)  # fmt: skip
+        agent.replay.add_episode(
+            rng.uniform(-1, 1, (t + 1, OBS)),
+            rng.uniform(-1, 1, (t, ACT)),
+            -rng.uniform(0, 10, t),
+            np.r_[np.zeros(t - 1, bool), True],
+            stream=0,
+        )
     return agent
 
 
@@ -104,7 +110,9 @@ def test_learned_sigma_loss_is_the_closed_form_gaussian_nll():
     fixed = Decoder(3, dims, 4, 1, std=1.0)
     nll1, mean1, std1 = fixed.nll(torch.randn(2, 3), torch.zeros(2, dims))
     assert torch.all(std1 == 1.0)
-    np.testing.assert_allclose(nll1.detach().numpy(), (0.5 * mean1**2 + 0.5 * math.log(2 * math.pi)).sum(-1).detach().numpy(), rtol=1e-5)
+    np.testing.assert_allclose(
+        nll1.detach().numpy(), (0.5 * mean1**2 + 0.5 * math.log(2 * math.pi)).sum(-1).detach().numpy(), rtol=1e-5
+    )
 
 
 def test_sigma_stays_inside_its_bounds():
@@ -203,7 +211,11 @@ def test_automatic_entropy_coefficient_tracks_its_target():
 
 
 def test_parse_decoder_std_and_defaults():
-    assert parse_decoder_std("learned") == "learned" and parse_decoder_std("1.0") == 1.0 and parse_decoder_std(0.01) == 0.01
+    assert (
+        parse_decoder_std("learned") == "learned"
+        and parse_decoder_std("1.0") == 1.0
+        and parse_decoder_std(0.01) == 0.01
+    )
     with pytest.raises(ValueError):
         parse_decoder_std("wide")
     with pytest.raises(ValueError):
@@ -234,7 +246,9 @@ def test_replay_rows_windows_and_chunks():
     assert batch["obs"].shape == (8, 4, 3) and batch["is_first"].shape == (8, 4)
     chunk1 = replay.chunk_since([0, 0])
     sizes1 = replay.sizes()
-    replay.add_step(np.ones((2, 3), np.float32), np.ones((2, 2), np.float32), np.zeros(2), np.zeros(2, bool), np.zeros(2, bool))
+    replay.add_step(
+        np.ones((2, 3), np.float32), np.ones((2, 2), np.float32), np.zeros(2), np.zeros(2, bool), np.zeros(2, bool)
+    )
     chunk2 = replay.chunk_since(sizes1)
     rebuilt = SequenceReplay(3, 2, num_envs=2)
     rebuilt.load_chunks([chunk1, chunk2])
@@ -250,10 +264,23 @@ def _metric_steps(run, key):
 
 
 EVERY_METRIC = [
-    "train/recon_nll", "train/reward_loss", "train/kl", "train/actor_loss", "train/critic_loss", "train/decoder_std_mean",
-    "train/decoder_std_min", "train/decoder_std_max", "time/updates_per_second", "time/steps_per_second", "eval/success_rate",
-    "eval/success_ci_low", "eval/success_ci_high", "eval/mean_return", "eval/mean_steps", "train/imag_return",
-]  # fmt: skip
+    "train/recon_nll",
+    "train/reward_loss",
+    "train/kl",
+    "train/actor_loss",
+    "train/critic_loss",
+    "train/decoder_std_mean",
+    "train/decoder_std_min",
+    "train/decoder_std_max",
+    "time/updates_per_second",
+    "time/steps_per_second",
+    "eval/success_rate",
+    "eval/success_ci_low",
+    "eval/success_ci_high",
+    "eval/mean_return",
+    "eval/mean_steps",
+    "train/imag_return",
+]
 
 
 def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_path, monkeypatch):
@@ -292,7 +319,9 @@ def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_p
     assert steps == sorted(steps) and steps[-1] == 100 and 70 in steps
     assert run.tags[CHECKPOINT_STEP_TAG] == "100"
     state = json.loads(run.fetch("checkpoints/step-000000100/state.json").read_text())
-    assert state["step"] == 100 and state["segment"] == 1 and len(state["chunks"]) == 4  # a checkpoint at every evaluation
+    assert (
+        state["step"] == 100 and state["segment"] == 1 and len(state["chunks"]) == 4
+    )  # a checkpoint at every evaluation
     with pytest.raises(ValueError, match="already at step"):
         resume_dreamer(run.run_id, tracking_uri=uri, progress=False)
 
@@ -320,7 +349,7 @@ def test_ctrl_c_checkpoints_and_resume_continues(tmp_path, monkeypatch):
     def update_then_interrupt(self, batch=None):
         out = real_update(self, batch)
         if self.updates == 4:
-            dtrain.signal.raise_signal(dtrain.signal.SIGINT)  # as Ctrl-C: the handler asks to stop
+            signal.raise_signal(signal.SIGINT)  # as Ctrl-C: the handler asks to stop
         return out
 
     monkeypatch.setattr(DreamerAgent, "update", update_then_interrupt)
@@ -355,8 +384,8 @@ def test_cli_rejects_bad_options():
     runner = CliRunner()
     out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--decoder-std", "wide"])
     assert out.exit_code == 2 and "decoder-std" in out.output
-    out = runner.invoke(app, ["train-dreamer", "--resume", "x", "--seed", "1"])
-    assert out.exit_code == 2 and "--seed" in out.output
+    out = runner.invoke(app, ["train-dreamer", "--resume", "x", "--spec", "examples/custom_filter.yaml"])
+    assert out.exit_code == 2 and "drop --spec" in out.output
 
 
 def test_agent_pins_torch_threads_that_numba_resets():
