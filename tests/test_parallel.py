@@ -71,6 +71,14 @@ def eval_histories(run_id: str, uri: str) -> dict[str, list[tuple[int, float]]]:
     return {k: [(step, None if math.isnan(value) else value) for step, value in run.metric_history(k)] for k in keys}
 
 
+def _same_histories(got, want) -> None:
+    assert set(got) == set(want)
+    for key in want:
+        assert [s for s, _ in got[key]] == [s for s, _ in want[key]], key
+        for (_, a), (_, b) in zip(got[key], want[key]):
+            assert (a is None and b is None) or a == pytest.approx(b, rel=1e-9, abs=1e-12), key
+
+
 def parent_of(name: str, uri: str):
     from cftool import tracking
 
@@ -206,7 +214,10 @@ def test_two_seeds_in_parallel_through_the_server_equal_the_sequential_seeds(fol
         # The same training as the sequential seed: every eval/* number at every evaluation, the same params.
         histories = eval_histories(child.info.run_id, uri)
         assert [s for s, _ in histories["eval/success_rate"]] == [100, 200] and "eval/mean_return" in histories
-        assert histories == eval_histories(sequential[seed].info.run_id, sequential_uri)
+        # Equal to float rounding: numba's kernels differ in the last bits between a process that
+        # compiled them and one that loaded them from the cache (tests/test_kernels.py), as the
+        # sequential seeds (this process) and the Ray workers may on a fresh machine.
+        _same_histories(histories, eval_histories(sequential[seed].info.run_id, sequential_uri))
         assert child.data.params == sequential[seed].data.params
 
 
