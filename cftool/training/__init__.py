@@ -11,14 +11,15 @@
   evaluation, checkpoints), timing and the progress bar; an agent supplies its loop and its state
 
 An agent plugs in by subclassing :class:`~.trainer.Trainer` (its ``training_metrics``, ``policy`` and
-``write_checkpoint``) and calling :func:`~.lifecycle.start_run` / :func:`~.lifecycle.resume_run` and
+``write_checkpoint``) and giving :class:`~.lifecycle.EntryPoints` its trainer builders (new and
+resumed), which wrap :func:`~.lifecycle.start_run` / :func:`~.lifecycle.resume_run` and
 :func:`~.lifecycle.execute`; its losses stay with the agent. Nothing here imports torch, mlflow or SB3
 at import time.
 """
 
 from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG, CheckpointStore, step_dir
 from cftool.training.config import RunConfig
-from cftool.training.lifecycle import RunSession, StopFlag, TrainResult, execute, resume_run, start_run
+from cftool.training.lifecycle import EntryPoints, RunSession, StopFlag, TrainResult, execute, resume_run, start_run
 from cftool.training.schedule import Every, next_multiple
 from cftool.training.torch_setup import auto_threads, setup_torch
 from cftool.training.trainer import Trainer
@@ -27,6 +28,7 @@ __all__ = [
     "CHECKPOINT_STEP_TAG",
     "CHECKPOINT_TAG",
     "CheckpointStore",
+    "EntryPoints",
     "Every",
     "RunConfig",
     "RunSession",

@@ -321,3 +321,72 @@ def _learning_curve_quietly(run, console) -> None:
         write_learning_curve(run)
     except Exception as exc:  # noqa: BLE001 - a missing plot must not fail a finished training
         console.print(f"[yellow]Warning: no learning-curve plot ({type(exc).__name__}: {exc})[/yellow]")
+
+
+@dataclass(frozen=True)
+class EntryPoints:
+    """A kind's ``train`` and ``resume`` (the registry's ``AgentKind.training()`` module exposes them):
+    the shared lifecycle around the kind's own trainer builders, written once for every kind.
+
+    ``new_trainer(progress)`` and ``resumed_trainer(progress)`` return builders ``(RunSession) →
+    Trainer`` (for :func:`execute`); ``describe(config)`` gives the start line's (description,
+    details); ``check(config, spec_path)`` checks inputs of a new run beyond its config and spec (e.g.
+    a warm-start dataset) before the run exists."""
+
+    kind_name: str
+    new_trainer: Callable[[bool], Callable[[RunSession], Any]]
+    resumed_trainer: Callable[[bool], Callable[[RunSession], Any]]
+    describe: Callable[[Any], tuple[str, str]] = lambda config: ("", "")
+    check: Callable[[Any, Path], None] | None = None
+
+    def _kind(self):
+        from cftool.agents import registry
+
+        return registry.get(self.kind_name)
+
+    def train(
+        self,
+        config,
+        spec_path: str | Path,
+        tracking_uri: str | None = None,
+        progress: bool = True,
+        console=None,
+        on_run: Callable[[Any], None] | None = None,
+        extra_tags: Mapping[str, Any] | None = None,
+    ) -> TrainResult:
+        """Train from scratch into a new MLflow run. Inputs are checked before the run exists;
+        ``extra_tags`` are added to its tags (e.g. the parent link of a seed of ``--seeds``),
+        ``on_run`` sees the run once it exists."""
+        config.validate()
+        if self.check is not None:
+            self.check(config, Path(spec_path))
+        session = start_run(
+            self._kind(),
+            config,
+            spec_path,
+            tracking_uri=tracking_uri,
+            console=console,
+            extra_tags=extra_tags,
+            on_run=on_run,
+        )
+        session.description, session.details = self.describe(config)
+        return execute(session, self.new_trainer(progress), progress)
+
+    def resume(
+        self,
+        run_ref: str,
+        total_steps: int | None = None,
+        filter_name: str | None = None,
+        tracking_uri: str | None = None,
+        progress: bool = True,
+        console=None,
+        options: Mapping[str, tuple[str, Any]] | None = None,
+        settings: Sequence[str] | None = None,
+        threads: int | None = None,
+    ) -> TrainResult:
+        """Continue run ``run_ref`` from its newest checkpoint up to ``total_steps`` (default: the run's
+        own), in the same MLflow run with the same counters (:func:`resume_run` for the rules)."""
+        session = resume_run(
+            self._kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads
+        )
+        return execute(session, self.resumed_trainer(progress), progress)

@@ -31,7 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cftool.agents.dreamer.config import DreamerConfig
-from cftool.training import RunSession, Trainer, TrainResult, execute, resume_run, start_run
+from cftool.training import EntryPoints, RunSession, Trainer
 from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG  # noqa: F401 - re-exported
 
 AGENT_FILE = "agent.pt"
@@ -213,54 +213,26 @@ def _resumed_trainer(progress: bool) -> Callable[[RunSession], DreamerTrainer]:
     return build
 
 
-def _kind():
-    from cftool.agents import registry
-
-    return registry.get("dreamer")
-
-
-def train_dreamer(
-    config: DreamerConfig,
-    spec_path: str | Path,
-    tracking_uri: str | None = None,
-    progress: bool = True,
-    console=None,
-    on_run: Callable[[Any], None] | None = None,
-    extra_tags: dict[str, Any] | None = None,
-) -> TrainResult:
-    """Train Dreamer from scratch into a new MLflow run (see the module docstring). A warm-start
-    dataset is checked before the run is created. ``extra_tags`` are added to the run's tags (e.g.
-    ``mlflow.parentRunId`` for a seed of ``--seeds``)."""
-    config.validate()
+def _check_dataset(config: DreamerConfig, spec_path: Path) -> None:
+    """A warm-start dataset must fit the filter and hold no evaluation filters (before any run exists)."""
     if config.dataset:
         from cftool.spec import load_spec
         from cftool.training.datasets import check_training_dataset
 
         spec = load_spec(spec_path)
         check_training_dataset(config.dataset, config.dataset_root, spec.obs_dim, spec.n_screws)
-    session = start_run(
-        _kind(), config, spec_path, tracking_uri=tracking_uri, console=console, extra_tags=extra_tags, on_run=on_run
-    )
-    session.description = f"Dreamer (decoder σ {config.model.decoder_std})"
-    session.details = _details(config)
-    return execute(session, _new_trainer(progress), progress)
 
 
-def resume_dreamer(
-    run_ref: str,
-    total_steps: int | None = None,
-    filter_name: str | None = None,
-    tracking_uri: str | None = None,
-    progress: bool = True,
-    console=None,
-    options: dict[str, tuple[str, Any]] | None = None,
-    settings: list[str] | None = None,
-    threads: int | None = None,
-) -> TrainResult:
-    """Continue a run from its newest checkpoint up to ``total_steps`` (default: the run's own total),
-    in the same MLflow run with the same step and update counters."""
-    session = resume_run(_kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads)
-    return execute(session, _resumed_trainer(progress), progress)
+#: The registry's entry points (cftool.agents.registry.AgentKind.training): train and resume.
+ENTRY_POINTS = EntryPoints(
+    "dreamer",
+    _new_trainer,
+    _resumed_trainer,
+    describe=lambda config: (f"Dreamer (decoder σ {config.model.decoder_std})", _details(config)),
+    check=_check_dataset,
+)
+train = train_dreamer = ENTRY_POINTS.train
+resume = resume_dreamer = ENTRY_POINTS.resume
 
 
 def load_dreamer_policy(
@@ -307,8 +279,3 @@ def load_agent_file(path: Path, config: dict | None = None):
     agent = DreamerAgent(config_from_dict(DreamerConfig, config), state["obs_dim"], state["action_dim"], num_envs=1)
     agent.load_state_dict(state)
     return agent
-
-
-#: The registry's entry points (cftool.agents.registry.AgentKind.training).
-train = train_dreamer
-resume = resume_dreamer

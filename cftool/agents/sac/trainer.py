@@ -28,14 +28,12 @@ import io
 import pickle
 import random
 import warnings
-from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
-from cftool.agents.sac.config import SACConfig
 from cftool.spec import FilterSpec
-from cftool.training import CheckpointStore, RunSession, Trainer, TrainResult, execute, resume_run, start_run
+from cftool.training import CheckpointStore, EntryPoints, RunSession, Trainer
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 MODEL_FILE = "model.zip"
@@ -260,48 +258,7 @@ def _resumed_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
     return build
 
 
-def _kind():
-    from cftool.agents import registry
-
-    return registry.get("sac")
-
-
-def train_sac(
-    config: SACConfig,
-    spec_path: str | Path,
-    tracking_uri: str | None = None,
-    progress: bool = True,
-    console=None,
-    on_run: Callable[[Any], None] | None = None,
-    extra_tags: dict[str, Any] | None = None,
-) -> TrainResult:
-    """Train SAC from scratch into a new MLflow run. ``config.threads``: torch threads (None: the cores
-    other processes leave free). ``extra_tags`` are added to the run's tags (e.g. the parent link of
-    a seed of ``--seeds``)."""
-    session = start_run(
-        _kind(), config, spec_path, tracking_uri=tracking_uri, console=console, extra_tags=extra_tags, on_run=on_run
-    )
-    session.description = "SAC"
-    return execute(session, _new_trainer(progress), progress)
-
-
-def resume_sac(
-    run_ref: str,
-    total_steps: int | None = None,
-    filter_name: str | None = None,
-    tracking_uri: str | None = None,
-    progress: bool = True,
-    console=None,
-    options: dict[str, tuple[str, Any]] | None = None,
-    settings: list[str] | None = None,
-    threads: int | None = None,
-) -> TrainResult:
-    """Continue a SAC run from its newest checkpoint up to ``total_steps`` (default: the run's own), in
-    the same MLflow run with the same step counter (:func:`cftool.training.resume_run` for the rules)."""
-    session = resume_run(_kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads)
-    return execute(session, _resumed_trainer(progress), progress)
-
-
-#: The registry's entry points (cftool.agents.registry.AgentKind.training).
-train = train_sac
-resume = resume_sac
+#: The registry's entry points (cftool.agents.registry.AgentKind.training): train and resume.
+ENTRY_POINTS = EntryPoints("sac", _new_trainer, _resumed_trainer, describe=lambda config: ("SAC", ""))
+train = train_sac = ENTRY_POINTS.train
+resume = resume_sac = ENTRY_POINTS.resume
