@@ -689,20 +689,58 @@ def _train_command(
     _report_training(command, result, tracking_uri)
 
 
-def _steps_help(defaults: dict[str, int]) -> str:
-    per_filter = ", ".join(f"{v} for {k}" for k, v in defaults.items())
-    return f"The run's total environment steps (default: {per_filter}); with --resume, its new total."
+#: The arguments every training command passes on to :func:`_train_command` unchanged.
+SHARED_TRAIN_ARGS = (
+    "filter_name",
+    "spec_file",
+    "steps",
+    "eval_every",
+    "seed",
+    "seeds",
+    "resume",
+    "tracking_uri",
+    "threads",
+    "settings",
+    "progress",
+    "parallel",
+    "ray_address",
+)
 
 
-def _eval_every_help(defaults: dict[str, int]) -> str:
-    per_filter = ", ".join(f"{v} for {k}" for k, v in defaults.items())
-    return f"Evaluate and checkpoint every E env steps (default: {per_filter})."
+def _per_filter(defaults: dict[str, int]) -> str:
+    return ", ".join(f"{v} for {k}" for k, v in defaults.items())
+
+
+def steps_option(defaults: dict[str, int]):
+    """``--steps`` of a training command with its per-filter defaults."""
+    return typer.Option(
+        None,
+        "--steps",
+        min=1,
+        help=f"The run's total environment steps (default: {_per_filter(defaults)}); with --resume, its new total.",
+    )
+
+
+def eval_every_option(defaults: dict[str, int]):
+    """``--eval-every`` of a training command with its per-filter defaults."""
+    return typer.Option(
+        None,
+        "--eval-every",
+        min=1,
+        help=f"Evaluate and checkpoint every E env steps (default: {_per_filter(defaults)}).",
+    )
+
+
+def eval_n_option(default: int):
+    """``--eval-n`` of a training command with its default."""
+    return typer.Option(None, "--eval-n", min=1, help=f"Evaluation filters per evaluation (default {default}).")
 
 
 SEED_HELP = (
     "Training seed, 0–213 (default 0): networks, exploration and the training filters. Each seed owns"
     " 10 million training filters below the evaluation filters, which is where 213 comes from."
 )
+SeedOption = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP)
 SeedsOption = typer.Option(
     None,
     "--seeds",
@@ -770,14 +808,14 @@ MilestoneNOption = typer.Option(None, "--milestone-n", min=1, help="Evaluation f
 def train_dreamer(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    steps: Optional[int] = typer.Option(None, "--steps", min=1, help=_steps_help({"6p2z": 32_000, "8p4z": 100_000})),
+    steps: Optional[int] = steps_option({"6p2z": 32_000, "8p4z": 100_000}),
     decoder_std: Optional[str] = typer.Option(
         None,
         "--decoder-std",
         help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) "
         "or a fixed value (1.0: original Dreamer; 0.01).",
     ),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP),
+    seed: Optional[int] = SeedOption,
     seeds: Optional[str] = SeedsOption,
     parallel: Optional[str] = ParallelOption,
     ray_address: Optional[str] = RayAddressOption,
@@ -795,12 +833,8 @@ def train_dreamer(
         help="Replayed env steps per env step (DreamerV3's train ratio): "
         "updates of batch-size × batch-length steps; overrides --train-every.",
     ),
-    eval_every: Optional[int] = typer.Option(
-        None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 4_000, "8p4z": 10_000})
-    ),
-    eval_n: Optional[int] = typer.Option(
-        None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 250)."
-    ),
+    eval_every: Optional[int] = eval_every_option({"6p2z": 4_000, "8p4z": 10_000}),
+    eval_n: Optional[int] = eval_n_option(250),
     milestone_every: Optional[int] = MilestoneEveryOption,
     milestone_n: Optional[int] = MilestoneNOption,
     tracking_uri: Optional[str] = TrackingUriOption,
@@ -819,6 +853,7 @@ def train_dreamer(
     progress: bool = ProgressOption,
 ) -> None:
     """Train the Dreamer agent (learned-variance decoder), tracked in MLflow."""
+    shared = {name: value for name, value in locals().items() if name in SHARED_TRAIN_ARGS}
     from cftool.agents.dreamer import config as dcfg
 
     try:
@@ -837,43 +872,21 @@ def train_dreamer(
         "--dataset": ("dataset", dataset),
         "--dataset-root": ("dataset_root", None if dataset_root is None else str(dataset_root)),
     }
-    _train_command(
-        "train-dreamer",
-        "dreamer",
-        dcfg.default_config,
-        filter_name=filter_name,
-        spec_file=spec_file,
-        steps=steps,
-        eval_every=eval_every,
-        seed=seed,
-        seeds=seeds,
-        resume=resume,
-        tracking_uri=tracking_uri,
-        threads=threads,
-        settings=settings,
-        progress=progress,
-        options=options,
-        parallel=parallel,
-        ray_address=ray_address,
-    )
+    _train_command("train-dreamer", "dreamer", dcfg.default_config, options=options, **shared)
 
 
 @app.command("train-sac")
 def train_sac(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    steps: Optional[int] = typer.Option(None, "--steps", min=1, help=_steps_help({"6p2z": 100_000, "8p4z": 1_000_000})),
-    seed: Optional[int] = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP),
+    steps: Optional[int] = steps_option({"6p2z": 100_000, "8p4z": 1_000_000}),
+    seed: Optional[int] = SeedOption,
     seeds: Optional[str] = SeedsOption,
     parallel: Optional[str] = ParallelOption,
     ray_address: Optional[str] = RayAddressOption,
     num_envs: Optional[int] = NumEnvsOption,
-    eval_every: Optional[int] = typer.Option(
-        None, "--eval-every", min=1, help=_eval_every_help({"6p2z": 5_000, "8p4z": 25_000})
-    ),
-    eval_n: Optional[int] = typer.Option(
-        None, "--eval-n", min=1, help="Evaluation filters per evaluation (default 500)."
-    ),
+    eval_every: Optional[int] = eval_every_option({"6p2z": 5_000, "8p4z": 25_000}),
+    eval_n: Optional[int] = eval_n_option(500),
     milestone_every: Optional[int] = MilestoneEveryOption,
     milestone_n: Optional[int] = MilestoneNOption,
     tracking_uri: Optional[str] = TrackingUriOption,
@@ -899,6 +912,7 @@ def train_sac(
     progress: bool = ProgressOption,
 ) -> None:
     """Train the stable-baselines3 SAC baseline (SB3's defaults), tracked in MLflow."""
+    shared = {name: value for name, value in locals().items() if name in SHARED_TRAIN_ARGS}
     from cftool.agents import sac
 
     try:
@@ -914,25 +928,7 @@ def train_sac(
         "--learning-starts": ("sac.learning_starts", learning_starts),
         "--buffer-size": ("sac.buffer_size", buffer_size),
     }
-    _train_command(
-        "train-sac",
-        "sac",
-        sac.default_config,
-        filter_name=filter_name,
-        spec_file=spec_file,
-        steps=steps,
-        eval_every=eval_every,
-        seed=seed,
-        seeds=seeds,
-        resume=resume,
-        tracking_uri=tracking_uri,
-        threads=threads,
-        settings=settings,
-        progress=progress,
-        options=options,
-        parallel=parallel,
-        ray_address=ray_address,
-    )
+    _train_command("train-sac", "sac", sac.default_config, options=options, **shared)
 
 
 @app.command()
