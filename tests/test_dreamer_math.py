@@ -210,3 +210,38 @@ def test_world_model_uses_the_configured_balance_and_free_nats(monkeypatch):
     assert metrics["train/kl"] == pytest.approx(kl_value) and metrics["train/kl_loss"] == pytest.approx(kl_loss)
     others = metrics["train/recon_loss"] + cfg.model.reward_loss_scale * metrics["train/reward_loss"]
     assert float(loss.detach()) == pytest.approx(others + 2.0 * kl_loss, rel=1e-5)
+
+
+def test_reward_log_scale_learns_and_returns_the_log_domain_reward():
+    """With ``reward_log_scale`` k the head regresses symlog(k·r), behaviour learning gets that value,
+    and ``decode`` gives r back; with k = 0 the head returns r itself (symlog only inside)."""
+    from cftool.agents.dreamer.config import tiny_config
+    from cftool.agents.dreamer.networks import RewardHead, symlog
+    from cftool.agents.dreamer.world_model import WorldModel
+
+    torch.manual_seed(0)
+    rewards = torch.tensor([-3.0, -0.5, -0.04, -0.004, 0.0, 100.0])
+    feat = torch.eye(6)
+    heads = {k: RewardHead(6, 16, 1, layer_norm=False, log_scale=k) for k in (0.0, 100.0)}
+    for head in heads.values():
+        opt = torch.optim.Adam(head.parameters(), lr=1e-2)
+        for _ in range(1500):
+            opt.zero_grad()
+            head.loss(feat, rewards).mean().backward()
+            opt.step()
+    with torch.no_grad():
+        log_domain = heads[100.0](feat)
+        torch.testing.assert_close(log_domain, symlog(100.0 * rewards), atol=2e-3, rtol=0)
+        torch.testing.assert_close(heads[100.0].decode(log_domain), rewards, atol=2e-3, rtol=2e-3)
+        torch.testing.assert_close(heads[0.0](feat), rewards, atol=2e-2, rtol=2e-3)
+    # near-tuned violations are far apart in the log domain, tiny in the reward itself
+    gap = symlog(torch.tensor(-4.0)) - symlog(torch.tensor(-0.4))
+    assert float(gap) < -1.0
+
+    cfg = tiny_config("6p2z", reward_log_scale=100.0).model
+    model = WorldModel(40, 3, cfg)
+    assert model.reward_head.log_scale == 100.0
+    x = torch.randn(5, model.rssm.feat_dim)
+    torch.testing.assert_close(model.reward(x), model.reward_head.net(x).squeeze(-1))
+    with pytest.raises(ValueError, match="reward_log_scale"):
+        tiny_config("6p2z", reward_log_scale=-1.0).validate()

@@ -93,6 +93,7 @@ class ModelConfig:
     symlog_obs: bool = False  # symlog on encoder inputs (the observation lies in [-1, 1] already)
     reward_symlog: bool = True  # reward head regresses symlog(r) (the +100 bonus vs −1…−30 steps)
     reward_loss_scale: float = 1.0
+    reward_log_scale: float = 0.0  # k > 0: learn and maximise symlog(k·r), the log-domain reward (RewardHead)
     termination_head: bool = False  # the paper drops it: terminal states are goals
     kl_balance: float = 0.8
     kl_free: float = 1.0
@@ -182,6 +183,8 @@ class DreamerConfig(RunConfig):
             raise ValueError("actor_action_cost must be >= 0")
         if m.actor_mean_reg < 0 or m.actor_mean_bound <= 0:
             raise ValueError("actor_mean_reg must be >= 0 and actor_mean_bound > 0")
+        if m.reward_log_scale < 0:
+            raise ValueError("reward_log_scale must be >= 0 (0: the reward itself)")
         if not 0.0 <= m.kl_balance <= 1.0:
             raise ValueError("kl_balance must be in [0, 1]")
 

@@ -197,25 +197,50 @@ class ScalarHead(nn.Module):
 
 
 class RewardHead(ScalarHead):
-    """Reward predictor; with ``use_symlog`` it regresses ``symlog(r)`` (MSE) and decodes by symexp."""
+    """Reward predictor; with ``use_symlog`` it regresses ``symlog(r)`` (MSE) and decodes by symexp.
 
-    def __init__(self, feat_dim: int, units: int, layers: int, layer_norm: bool = True, use_symlog: bool = True):
+    With ``log_scale`` k > 0 it regresses ``symlog(k·r)`` and *returns* that (the reward in log domain,
+    which behaviour learning then maximises): a near-tuned filter's violations of 0.01–0.1 dB become
+    distinct values (k = 100: −0.5, −2.4) instead of differences far below the head's error, and the
+    success bonus stays the largest reward (symlog(100·100) = 9.2). ``decode`` maps back to r."""
+
+    def __init__(
+        self,
+        feat_dim: int,
+        units: int,
+        layers: int,
+        layer_norm: bool = True,
+        use_symlog: bool = True,
+        log_scale: float = 0.0,
+    ):
         super().__init__(feat_dim, units, layers, layer_norm)
         self.use_symlog = use_symlog
+        self.log_scale = float(log_scale)
+
+    def target(self, reward: torch.Tensor) -> torch.Tensor:
+        """What the head regresses (and, with ``log_scale``, what it returns)."""
+        if self.log_scale > 0:
+            return symlog(self.log_scale * reward)
+        return symlog(reward) if self.use_symlog else reward
+
+    def decode(self, pred: torch.Tensor) -> torch.Tensor:
+        """The reward r of a raw head output."""
+        if self.log_scale > 0:
+            return symexp(pred) / self.log_scale
+        return symexp(pred) if self.use_symlog else pred
 
     def loss(self, feat: torch.Tensor, reward: torch.Tensor) -> torch.Tensor:
         return self.loss_and_prediction(feat, reward)[0]
 
     def loss_and_prediction(self, feat: torch.Tensor, reward: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(½ (r̂ − target)² ``[...]``, the decoded reward prediction ``[...]``, detached) from one forward pass."""
+        """(½ (r̂ − target)² ``[...]``, the predicted reward r ``[...]``, detached) from one forward pass."""
         pred = super().forward(feat)
-        target = symlog(reward) if self.use_symlog else reward
-        decoded = pred.detach()
-        return 0.5 * (pred - target) ** 2, symexp(decoded) if self.use_symlog else decoded
+        return 0.5 * (pred - self.target(reward)) ** 2, self.decode(pred.detach())
 
     def forward(self, feat: torch.Tensor) -> torch.Tensor:
+        """The reward behaviour learning maximises: r, or symlog(k·r) with ``log_scale`` k."""
         pred = super().forward(feat)
-        return symexp(pred) if self.use_symlog else pred
+        return pred if self.log_scale > 0 else self.decode(pred)
 
 
 def fused_optimizer(cls: type[torch.optim.Optimizer], params, **kwargs) -> torch.optim.Optimizer:

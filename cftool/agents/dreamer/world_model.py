@@ -58,7 +58,9 @@ class WorldModel(nn.Module):
             cfg.decoder_beta,
             cfg.decoder_std_detach,
         )
-        self.reward_head = RewardHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, cfg.reward_symlog)
+        self.reward_head = RewardHead(
+            feat, cfg.units, cfg.head_layers, cfg.layer_norm, cfg.reward_symlog, cfg.reward_log_scale
+        )
         self.termination = (
             ScalarHead(feat, cfg.units, cfg.head_layers, cfg.layer_norm, zero_init=False)
             if cfg.termination_head
