@@ -19,6 +19,8 @@ import numpy as np
 import pytest
 
 GOLDEN = json.loads((Path(__file__).parent / "golden" / "training.json").read_text())
+#: The behaviour settings the golden Dreamer run was recorded with (the defaults changed since).
+GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5}
 
 
 def _same(history, expected, rel: float) -> None:
@@ -54,7 +56,9 @@ def _dreamer_run(uri: str):
     from cftool.agents.dreamer.train import train_dreamer
     from cftool.spec import SPEC_DIR
 
-    result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    result = train_dreamer(
+        tiny_config("6p2z", **GOLDEN_DREAMER_SETTINGS), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False
+    )
     return tracking.find_run(result.run_id, tracking_uri=uri)
 
 

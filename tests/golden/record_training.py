@@ -17,6 +17,9 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
+#: Dreamer behaviour settings of the recorded run (the defaults when it was recorded; they changed since).
+GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5}
+
 SAC_KEYS = (
     "train/actor_loss",
     "train/critic_loss",
@@ -62,7 +65,9 @@ def dreamer_run(uri: str):
     from cftool.agents.dreamer.train import train_dreamer
     from cftool.spec import SPEC_DIR
 
-    result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    result = train_dreamer(
+        tiny_config("6p2z", **GOLDEN_DREAMER_SETTINGS), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False
+    )
     return tracking.find_run(result.run_id, tracking_uri=uri)
 
 

@@ -43,6 +43,10 @@ at 8k) never tried such moves. With the slower rate α is 0.51 at 8k and 0.27 at
 policy stays broader, and at 32k (1000 filters) seeds 0–3 tune 28.6 %, 59.4 %, 54.8 % and 58.1 %
 (mean 50.2 %, against 19.4 % at 1.5e-3).
 
+Actor and critic learn at 3e-4 (DreamerV2: 8e-5): the policy follows the world model faster. On
+6p2z seeds 0–2 it tuned more filters at 16k on every seed and more at 32k on average, though not on
+every seed (the numbers are in the CHANGELOG).
+
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
 A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
@@ -106,8 +110,8 @@ class ModelConfig:
     actor_layers: int = 2
     critic_layers: int = 2
     actor_units: int = 256
-    actor_lr: float = 8e-5
-    critic_lr: float = 8e-5
+    actor_lr: float = 3e-4  # DreamerV2: 8e-5, measured slower on 6p2z (see the module docstring)
+    critic_lr: float = 3e-4
     ac_eps: float = 1e-5
     ac_clip: float = 100.0
     actor_grad: str = "dynamics"  # "dynamics" (backprop through the model) or "reinforce"
