@@ -104,6 +104,10 @@ class Decoder(nn.Module):
         mean, std, _ = self.dist(feat)
         return mean, std
 
+    def mean_of(self, feat: torch.Tensor) -> torch.Tensor:
+        """The mean observation ``[..., obs_dim]`` alone (no σ head)."""
+        return self.mean(self.trunk(feat))
+
     def dist(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | float]:
         """(mean, σ, log σ): log σ as computed (learned) or a float (fixed), so the NLL needs no log."""
         h = self.trunk(feat)

@@ -177,6 +177,10 @@ def _new_agent(session: RunSession):
     config = session.config
     torch.manual_seed(config.seed)
     agent = DreamerAgent(config, session.spec.obs_dim, session.spec.n_screws, seed=config.seed)
+    if config.model.reward_source == "masks":
+        from cftool.agents.dreamer.mask_reward import MaskReward
+
+        agent.wm.use_mask_reward(MaskReward(session.spec))
     agent.threads = session.threads
     return agent
 

@@ -5,6 +5,8 @@ Loss per update on a replay batch ``[B, L]`` (rows as in :mod:`cftool.agents.dre
     recon      Σ_d Gaussian NLL of the observation under the decoder (``decoder_std``; logged as
                ``train/recon_nll``), β-NLL-weighted with ``decoder_beta > 0`` (``train/recon_loss``)
     reward     ½ (r̂ − symlog r)² (or raw r) — rows that start an episode carry no reward and are masked
+               (with ``reward_source = "masks"`` behaviour learning reads the reward from the decoded
+               observation instead, :mod:`.mask_reward`; the head still trains and is logged)
     kl         KL balancing with free nats (:meth:`RSSM.kl_loss`)
     term       Bernoulli NLL of ``is_terminal`` (termination head only)
 
@@ -69,11 +71,28 @@ class WorldModel(nn.Module):
         if self.termination is not None:  # a continue logit, starting at "continue"
             nn.init.zeros_(self.termination.net[-1].weight)
             nn.init.constant_(self.termination.net[-1].bias, 5.0)
+        #: The environment's reward of the decoded observation (``reward_source = "masks"``; set with
+        #: :meth:`use_mask_reward`): behaviour learning reads it instead of the reward head.
+        self.mask_reward: nn.Module | None = None
         self.opt = fused_optimizer(
             torch.optim.AdamW, self.parameters(), lr=cfg.model_lr, eps=cfg.model_eps, weight_decay=cfg.weight_decay
         )
 
+    def use_mask_reward(self, mask_reward: nn.Module) -> None:
+        """Read imagined rewards through the filter's masks from the decoder's mean (:mod:`.mask_reward`)."""
+        if mask_reward.obs_dim != self.decoder.obs_dim:
+            raise ValueError(
+                f"mask reward for {mask_reward.obs_dim}-dim observations, model has {self.decoder.obs_dim}"
+            )
+        self.mask_reward = mask_reward
+
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
+        """The reward behaviour learning maximises for features ``[..., feat]``: the reward head's, or
+        with ``reward_source = "masks"`` the masks' reward of the decoded mean observation."""
+        if self.cfg.reward_source == "masks":
+            if self.mask_reward is None:
+                raise RuntimeError('reward_source = "masks" needs the filter\'s masks (WorldModel.use_mask_reward)')
+            return self.mask_reward(self.decoder.mean_of(feat))
         return self.reward_head(feat)
 
     def loss(self, batch: dict[str, torch.Tensor]):
@@ -99,6 +118,11 @@ class WorldModel(nn.Module):
         with torch.no_grad():
             mse_obs = ((mean - obs) ** 2).mean()
             reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
+            if self.mask_reward is not None:  # the masks' reward of the decoded posterior, against the true one
+                mask_r = self.mask_reward(mean)
+                metrics["train/mask_reward_mae"] = ((mask_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(
+                    min=1
+                )
         metrics.update(
             {
                 "train/model_loss": loss,

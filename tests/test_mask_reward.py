@@ -1,0 +1,113 @@
+"""``model.reward_source = "masks"``: the environment's reward computed in torch from an observation
+(:mod:`cftool.agents.dreamer.mask_reward`) — equal to the environment's own reward, differentiable
+towards the masks, and used by the world model for imagined rewards."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cftool.agents.dreamer.config import tiny_config
+from cftool.agents.dreamer.mask_reward import MaskReward
+from cftool.agents.dreamer.world_model import WorldModel
+from cftool.envs.core import TuningCore
+from cftool.spec import resolve_spec
+
+
+def _rollout(spec, k: int = 16, seed: int = 100):
+    """Two random steps, then two steps back towards θ* (some 6p2z instances end tuned): per step the
+    measured response in the observation layout (float64, unclipped), the observation and the reward."""
+    core = TuningCore(spec, num_envs=k)
+    for i in range(k):
+        core.seed(i, seed + i)
+    core.reset()
+    rng = np.random.default_rng(0)
+    out = []
+    for t in range(4):
+        action = rng.uniform(-1, 1, (k, spec.n_screws)) if t < 2 else np.clip(-core.offsets, -1, 1)
+        result = core.step(action)
+        measured = np.ascontiguousarray(result.measured.stacked()).view(np.float64).reshape(k, -1)
+        out.append((measured, result.obs, result.reward, result.terminated))
+    return out
+
+
+@pytest.mark.parametrize("name", ["6p2z", "8p4z"])
+def test_mask_reward_is_the_environments_reward(name):
+    spec = resolve_spec(name)
+    reward_of = MaskReward(spec)
+    tuned = 0
+    for measured, obs, reward, terminated in _rollout(spec):
+        np.testing.assert_allclose(reward_of(torch.as_tensor(measured)).numpy(), reward, rtol=1e-9, atol=1e-9)
+        # the float32, clipped observation the agent sees gives the same reward to float precision
+        np.testing.assert_allclose(reward_of(torch.as_tensor(obs)).numpy(), reward, rtol=1e-4, atol=1e-5)
+        tuned += int(terminated.sum())
+        assert np.all(reward[terminated] == spec.episode.success_bonus)
+    if name == "6p2z":
+        assert tuned > 0  # the bonus branch was exercised
+
+
+def test_mask_reward_gradient_moves_violating_points_towards_their_levels():
+    spec = resolve_spec("6p2z")
+    reward_of = MaskReward(spec)
+    measured, *_ = _rollout(spec, k=4)[0]
+    obs = torch.as_tensor(measured).requires_grad_(True)
+    violation = reward_of.violation_db(obs)
+    reward_of(obs).sum().backward()
+    grad = obs.grad
+    real, imag = reward_of.real_index, reward_of.imag_index
+    # d reward / d|S|² through the real and imaginary parts: (g_re·re + g_im·im) / 2 = g_|S|²·|S|²
+    d_power = (grad[:, real] * obs.detach()[:, real] + grad[:, imag] * obs.detach()[:, imag]) / 2
+    violating = violation > 0
+    assert violating.any() and (~violating).any()
+    upper = reward_of.sign > 0
+    # above an upper level the reward rises as |S| falls, below a lower level as it rises; met points: no pull
+    assert torch.all(d_power[violating & upper] < 0) and torch.all(d_power[violating & ~upper] > 0)
+    only_met = ~(violating.any(0))  # points that meet their level in every row, no other point at their index
+    shared = torch.zeros(obs.shape[1], dtype=torch.bool)
+    shared[real[~only_met]] = True
+    free = only_met & ~shared[real]
+    assert free.any() and torch.all(grad[:, real[free]] == 0)
+    # one step along the gradient lowers the violation
+    with torch.no_grad():
+        stepped = obs + 1e-4 * grad / grad.norm(dim=1, keepdim=True)
+    assert torch.all(reward_of.violation_db(stepped).sum(-1) < violation.sum(-1).detach())
+
+
+def test_world_model_reads_imagined_rewards_through_the_masks():
+    spec = resolve_spec("6p2z")
+    cfg = tiny_config("6p2z", reward_source="masks")
+    cfg.validate()
+    model = WorldModel(spec.obs_dim, spec.n_screws, cfg.model)
+    feat = torch.randn(5, model.rssm.feat_dim)
+    with pytest.raises(RuntimeError, match="masks"):
+        model.reward(feat)
+    model.use_mask_reward(MaskReward(spec))
+    with torch.no_grad():
+        expected = MaskReward(spec)(model.decoder(feat)[0])
+    torch.testing.assert_close(model.reward(feat), expected)
+    assert "real_index" not in model.state_dict() and not any("mask_reward" in k for k in model.state_dict())
+    with pytest.raises(ValueError, match="dim"):
+        WorldModel(40, 3, cfg.model).use_mask_reward(MaskReward(spec))
+    with pytest.raises(ValueError, match="reward_source"):
+        tiny_config("6p2z", reward_source="decoder").validate()
+    with pytest.raises(ValueError, match="reward_log_scale"):
+        tiny_config("6p2z", reward_source="masks", reward_log_scale=10.0).validate()
+
+
+def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(tmp_path, monkeypatch):
+    from cftool import tracking
+    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+    from cftool.spec import SPEC_DIR
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    cfg = tiny_config("6p2z", reward_source="masks")
+    result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    run = tracking.find_run(result.run_id, tracking_uri=uri)
+    assert run.params["model.reward_source"] == "masks"
+    maes = [v for _, v in run.metric_history("train/mask_reward_mae")]
+    assert maes and all(np.isfinite(maes)) and all(v > 0 for v in maes)
+    assert all(np.isfinite([v for _, v in run.metric_history("train/imag_return")]))
+    resumed = resume_dreamer(run.run_id, total_steps=80, tracking_uri=uri, progress=False)
+    assert resumed.steps == 80 and resumed.updates == 2 + (80 - 20) // 5
