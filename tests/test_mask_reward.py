@@ -78,36 +78,99 @@ def test_world_model_reads_imagined_rewards_through_the_masks():
     spec = resolve_spec("6p2z")
     cfg = tiny_config("6p2z", reward_source="masks")
     cfg.validate()
-    model = WorldModel(spec.obs_dim, spec.n_screws, cfg.model)
+    with pytest.raises(ValueError, match="masks"):
+        WorldModel(spec.obs_dim, spec.n_screws, cfg.model)
+    with pytest.raises(ValueError, match="dim"):
+        WorldModel(40, 3, cfg.model, MaskReward(spec))
+    model = WorldModel(spec.obs_dim, spec.n_screws, cfg.model, MaskReward(spec))
     feat = torch.randn(5, model.rssm.feat_dim)
-    with pytest.raises(RuntimeError, match="masks"):
-        model.reward(feat)
-    model.use_mask_reward(MaskReward(spec))
     with torch.no_grad():
         expected = MaskReward(spec)(model.decoder(feat)[0])
     torch.testing.assert_close(model.reward(feat), expected)
-    assert "real_index" not in model.state_dict() and not any("mask_reward" in k for k in model.state_dict())
-    with pytest.raises(ValueError, match="dim"):
-        WorldModel(40, 3, cfg.model).use_mask_reward(MaskReward(spec))
+    assert not any("index" in k or "level" in k for k in model.state_dict())  # checkpoints are unchanged
+    assert set(model.state_dict()) == set(
+        WorldModel(spec.obs_dim, spec.n_screws, tiny_config("6p2z").model).state_dict()
+    )
     with pytest.raises(ValueError, match="reward_source"):
         tiny_config("6p2z", reward_source="decoder").validate()
     with pytest.raises(ValueError, match="reward_log_scale"):
         tiny_config("6p2z", reward_source="masks", reward_log_scale=10.0).validate()
+    with pytest.raises(ValueError, match="excess_loss_scale"):
+        tiny_config("6p2z", reward_source="margins", excess_loss_scale=-1.0).validate()
 
 
-def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(tmp_path, monkeypatch):
+def _sequence_batch(spec, b: int = 2, length: int = 8) -> dict[str, torch.Tensor]:
+    """A replay-shaped batch ``[b, length]`` of real transitions (random actions)."""
+    core = TuningCore(spec, num_envs=b)
+    for i in range(b):
+        core.seed(i, 40 + i)
+    obs0, _ = core.reset()
+    rng = np.random.default_rng(1)
+    obs, actions, rewards = [obs0], [np.zeros((b, spec.n_screws))], [np.zeros(b)]
+    for _ in range(length - 1):
+        a = rng.uniform(-0.3, 0.3, (b, spec.n_screws))
+        result = core.step(a)
+        obs.append(result.obs), actions.append(a), rewards.append(result.reward)
+    first = np.zeros((b, length), bool)
+    first[:, 0] = True
+    as_t = lambda x: torch.as_tensor(np.stack(x, 1), dtype=torch.float32)  # noqa: E731
+    return {
+        "obs": as_t(obs),
+        "action": as_t(actions),
+        "reward": as_t(rewards),
+        "is_first": torch.as_tensor(first),
+        "is_terminal": torch.zeros(b, length, dtype=torch.bool),
+    }
+
+
+def test_margins_head_learns_the_excesses_and_gives_the_reward():
+    """``reward_source = "margins"``: the world model's loss trains a head on each mask point's excess
+    (10 dB units) and imagined rewards are the masks' reward of its prediction."""
+    from cftool.agents.dreamer.world_model import EXCESS_UNIT_DB
+
+    spec = resolve_spec("6p2z")
+    reward_of = MaskReward(spec)
+    torch.manual_seed(0)
+    cfg = tiny_config("6p2z", reward_source="margins").model
+    model = WorldModel(spec.obs_dim, spec.n_screws, cfg, reward_of)
+    assert any(k.startswith("excess_head.") for k in model.state_dict())
+    batch = _sequence_batch(spec)
+    losses, maes = [], []
+    for _ in range(150):
+        _, metrics = model.update(batch)
+        losses.append(metrics["train/excess_loss"])
+        maes.append(metrics["train/mask_reward_mae"])
+    assert losses[-1] < losses[0] / 5 and maes[-1] < maes[0] / 2
+    feat = torch.randn(3, model.rssm.feat_dim)
+    with torch.no_grad():
+        expected = reward_of.reward_of_excess(EXCESS_UNIT_DB * model.excess_head(feat))
+        torch.testing.assert_close(model.reward(feat), expected)
+    # the tuned branch: predicted excesses all ≤ 0 give the success bonus
+    assert float(reward_of.reward_of_excess(-torch.ones(reward_of.n_points))) == spec.episode.success_bonus
+
+
+@pytest.mark.parametrize("source", ["masks", "margins"])
+def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, tmp_path, monkeypatch):
     from cftool import tracking
     from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
     from cftool.spec import SPEC_DIR
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cfg = tiny_config("6p2z", reward_source="masks")
+    cfg = tiny_config("6p2z", reward_source=source)
     result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     run = tracking.find_run(result.run_id, tracking_uri=uri)
-    assert run.params["model.reward_source"] == "masks"
+    assert run.params["model.reward_source"] == source
+    from cftool.agents.dreamer.train import ENTRY_POINTS
+
+    assert ("masks" if source == "masks" else "mask margins") in ENTRY_POINTS.describe(cfg)[0]
+    assert "masks" not in ENTRY_POINTS.describe(tiny_config("6p2z"))[0]
     maes = [v for _, v in run.metric_history("train/mask_reward_mae")]
     assert maes and all(np.isfinite(maes)) and all(v > 0 for v in maes)
     assert all(np.isfinite([v for _, v in run.metric_history("train/imag_return")]))
     resumed = resume_dreamer(run.run_id, total_steps=80, tracking_uri=uri, progress=False)
     assert resumed.steps == 80 and resumed.updates == 2 + (80 - 20) // 5
+    from cftool.agents.dreamer.train import load_dreamer_policy
+
+    policy = load_dreamer_policy(run.run_id, tracking_uri=uri)  # an evaluation load, the masks from the config
+    assert policy.wm.mask_reward is not None and policy.updates == resumed.updates

@@ -36,13 +36,29 @@ class DreamerAgent:
     threads: int | None = None
 
     def __init__(
-        self, config: DreamerConfig, obs_dim: int, action_dim: int, num_envs: int | None = None, seed: int | None = None
+        self,
+        config: DreamerConfig,
+        obs_dim: int,
+        action_dim: int,
+        num_envs: int | None = None,
+        seed: int | None = None,
+        spec=None,
     ):
+        """``spec``: the filter's :class:`~cftool.spec.FilterSpec`, for ``model.reward_source`` "masks" /
+        "margins" (default: the one ``config.filter`` / ``config.spec_file`` names)."""
         self.config = config
         self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
         if seed is not None:
             torch.manual_seed(seed)
-        self.wm = WorldModel(self.obs_dim, self.action_dim, config.model)
+        mask_reward = None
+        if config.model.reward_source != "head":
+            from cftool.agents.dreamer.mask_reward import MaskReward
+            from cftool.spec import resolve_spec
+
+            if spec is None:
+                spec = resolve_spec(None, config.spec_file) if config.spec_file else resolve_spec(config.filter)
+            mask_reward = MaskReward(spec)
+        self.wm = WorldModel(self.obs_dim, self.action_dim, config.model, mask_reward)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, self.action_dim, config.model)
         self.replay = SequenceReplay(self.obs_dim, self.action_dim, num_envs or config.num_envs)
         self.rng = np.random.default_rng(seed)

@@ -98,7 +98,8 @@ class ModelConfig:
     reward_symlog: bool = True  # reward head regresses symlog(r) (the +100 bonus vs −1…−30 steps)
     reward_loss_scale: float = 1.0
     reward_log_scale: float = 0.0  # k > 0: learn and maximise symlog(k·r), the log-domain reward (RewardHead)
-    reward_source: str = "head"  # imagined rewards: "head" (learned) or "masks" (the env's reward of the decoded obs)
+    reward_source: str = "head"  # imagined rewards: "head", "masks" (of the decoded obs) or "margins" (mask_reward.py)
+    excess_loss_scale: float = 1.0  # weight of the mask-point excess head's loss (reward_source "margins")
     termination_head: bool = False  # the paper drops it: terminal states are goals
     kl_balance: float = 0.8
     kl_free: float = 1.0
@@ -190,10 +191,17 @@ class DreamerConfig(RunConfig):
             raise ValueError("actor_mean_reg must be >= 0 and actor_mean_bound > 0")
         if m.reward_log_scale < 0:
             raise ValueError("reward_log_scale must be >= 0 (0: the reward itself)")
-        if m.reward_source not in ("head", "masks"):
-            raise ValueError("reward_source must be 'head' (the reward head) or 'masks' (the decoded observation's)")
-        if m.reward_source == "masks" and m.reward_log_scale > 0:
-            raise ValueError("reward_log_scale applies to the reward head; with reward_source 'masks' leave it 0")
+        if m.reward_source not in ("head", "masks", "margins"):
+            raise ValueError(
+                "reward_source must be 'head' (the reward head), 'masks' (the decoded observation's) or 'margins'"
+                " (a head of the mask points' excesses)"
+            )
+        if m.reward_source != "head" and m.reward_log_scale > 0:
+            raise ValueError(
+                f"reward_log_scale applies to the reward head; with reward_source {m.reward_source!r} leave it 0"
+            )
+        if m.excess_loss_scale < 0:
+            raise ValueError("excess_loss_scale must be >= 0")
         if not 0.0 <= m.kl_balance <= 1.0:
             raise ValueError("kl_balance must be in [0, 1]")
 

@@ -8,6 +8,11 @@ cannot resolve it: a filter just outside its masks earns about −0.04 a step wh
 observation instead, so imagined rewards are as precise as the decoded response (σ down to the
 measurement-noise floor, 1e-3) and their gradient points every violating point towards its level.
 
+``reward_source = "margins"`` learns the per-point excesses instead (:meth:`MaskReward.excess_db`, a
+head of the world model regressing them in units of 10 dB) and reads the reward from those: dense,
+dB-scaled supervision of exactly the quantities the reward is made of, where an error in the decoded
+real and imaginary parts is amplified at the small |S| of the return-loss and rejection masks.
+
 It evaluates the spec's masks exactly as :func:`cftool.sim.measurement._mask_row` does (per point
 ``10·log10 |S|²`` against the mask level, summed over the violating points), in torch, elementwise:
 no state, no parameters, so checkpoints are unchanged.
@@ -51,12 +56,25 @@ class MaskReward(nn.Module):
         self.reward_scale = float(spec.episode.reward_scale or 1.0 / evaluator.n_points)
         self.success_bonus = float(spec.episode.success_bonus)
 
-    def violation_db(self, obs: torch.Tensor) -> torch.Tensor:
-        """``[..., P]``: each mask point's distance (dB) to the wrong side of its level, 0 where met."""
+    @property
+    def n_points(self) -> int:
+        return int(self.level_db.shape[0])
+
+    def excess_db(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[..., P]``: each mask point's signed distance (dB) past its level — positive where it
+        violates the mask, negative where it meets it with that margin."""
         power = obs[..., self.real_index].square() + obs[..., self.imag_index].square()
         db = 10.0 * torch.log10(power.clamp(min=POWER_FLOOR))
-        return torch.relu(self.sign * (db - self.level_db))
+        return self.sign * (db - self.level_db)
+
+    def violation_db(self, obs: torch.Tensor) -> torch.Tensor:
+        """``[..., P]``: each mask point's distance (dB) to the wrong side of its level, 0 where met."""
+        return torch.relu(self.excess_db(obs))
+
+    def reward_of_excess(self, excess_db: torch.Tensor) -> torch.Tensor:
+        """The reward ``[...]`` of per-point excesses ``[..., P]`` (:meth:`excess_db`'s, or predicted ones)."""
+        total = torch.relu(excess_db).sum(-1)
+        return torch.where(total > 0, -self.reward_scale * total, torch.full_like(total, self.success_bonus))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        total = self.violation_db(obs).sum(-1)
-        return torch.where(total > 0, -self.reward_scale * total, torch.full_like(total, self.success_bonus))
+        return self.reward_of_excess(self.excess_db(obs))

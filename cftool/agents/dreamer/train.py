@@ -164,6 +164,14 @@ class DreamerTrainer(Trainer):
         return {"updates": int(self.agent.updates), "replay_sizes": [int(s) for s in sizes], "chunks": self.chunks}
 
 
+def _description(config: DreamerConfig) -> str:
+    source = config.model.reward_source
+    masks = {"masks": ", rewards read through the masks", "margins": ", rewards from learned mask margins"}.get(
+        source, ""
+    )
+    return f"Dreamer (decoder σ {config.model.decoder_std}{masks})"
+
+
 def _details(config: DreamerConfig) -> str:
     every = "" if config.train_ratio is not None else f": one update every {config.train_every} steps"
     return f", prefill {config.prefill:,d}, train ratio {config.replay_ratio:g} (replayed steps per env step{every})"
@@ -176,11 +184,7 @@ def _new_agent(session: RunSession):
 
     config = session.config
     torch.manual_seed(config.seed)
-    agent = DreamerAgent(config, session.spec.obs_dim, session.spec.n_screws, seed=config.seed)
-    if config.model.reward_source == "masks":
-        from cftool.agents.dreamer.mask_reward import MaskReward
-
-        agent.wm.use_mask_reward(MaskReward(session.spec))
+    agent = DreamerAgent(config, session.spec.obs_dim, session.spec.n_screws, seed=config.seed, spec=session.spec)
     agent.threads = session.threads
     return agent
 
@@ -232,7 +236,7 @@ ENTRY_POINTS = EntryPoints(
     "dreamer",
     _new_trainer,
     _resumed_trainer,
-    describe=lambda config: (f"Dreamer (decoder σ {config.model.decoder_std})", _details(config)),
+    describe=lambda config: (_description(config), _details(config)),
     check=_check_dataset,
 )
 train = train_dreamer = ENTRY_POINTS.train

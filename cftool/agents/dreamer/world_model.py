@@ -5,12 +5,14 @@ Loss per update on a replay batch ``[B, L]`` (rows as in :mod:`cftool.agents.dre
     recon      Σ_d Gaussian NLL of the observation under the decoder (``decoder_std``; logged as
                ``train/recon_nll``), β-NLL-weighted with ``decoder_beta > 0`` (``train/recon_loss``)
     reward     ½ (r̂ − symlog r)² (or raw r) — rows that start an episode carry no reward and are masked
-               (with ``reward_source = "masks"`` behaviour learning reads the reward from the decoded
-               observation instead, :mod:`.mask_reward`; the head still trains and is logged)
+               (with ``reward_source`` "masks" / "margins" behaviour learning reads the reward through
+               the masks instead, :mod:`.mask_reward`; the head still trains and is logged)
+    excess     ``reward_source = "margins"`` only: ½ Σ_points (ê − e)² of the mask points' excesses
+               over their levels (e in units of 10 dB), weighted by ``excess_loss_scale``
     kl         KL balancing with free nats (:meth:`RSSM.kl_loss`)
     term       Bernoulli NLL of ``is_terminal`` (termination head only)
 
-    loss = recon + reward_loss_scale · reward + kl_scale · kl + term
+    loss = recon + reward_loss_scale · reward + kl_scale · kl + term (+ excess_loss_scale · excess)
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from torch import nn
 
 from cftool.agents.dreamer.networks import (
     Decoder,
+    mlp,
     Encoder,
     RewardHead,
     ScalarHead,
@@ -30,8 +33,16 @@ from cftool.agents.dreamer.networks import (
 from cftool.agents.dreamer.rssm import RSSM
 
 
+#: The excess head's unit (dB): it regresses ``excess_db / EXCESS_UNIT_DB``, values of order one.
+EXCESS_UNIT_DB = 10.0
+
+
 class WorldModel(nn.Module):
-    def __init__(self, obs_dim: int, action_dim: int, cfg):
+    """``mask_reward``: the filter's :class:`~.mask_reward.MaskReward`, needed for ``reward_source``
+    ``"masks"`` (imagined rewards from the decoded observation) and ``"margins"`` (from a head that
+    regresses each mask point's excess over its level, trained on the replay's observations)."""
+
+    def __init__(self, obs_dim: int, action_dim: int, cfg, mask_reward: nn.Module | None = None):
         super().__init__()
         self.cfg = cfg
         self.encoder = Encoder(obs_dim, cfg.units, cfg.encoder_layers, cfg.layer_norm, cfg.symlog_obs)
@@ -71,27 +82,28 @@ class WorldModel(nn.Module):
         if self.termination is not None:  # a continue logit, starting at "continue"
             nn.init.zeros_(self.termination.net[-1].weight)
             nn.init.constant_(self.termination.net[-1].bias, 5.0)
-        #: The environment's reward of the decoded observation (``reward_source = "masks"``; set with
-        #: :meth:`use_mask_reward`): behaviour learning reads it instead of the reward head.
-        self.mask_reward: nn.Module | None = None
+        if cfg.reward_source != "head":
+            if mask_reward is None:
+                raise ValueError(f"reward_source {cfg.reward_source!r} needs the filter's masks (mask_reward)")
+            if mask_reward.obs_dim != obs_dim:
+                raise ValueError(f"mask reward for {mask_reward.obs_dim}-dim observations, model has {obs_dim}")
+        self.mask_reward = mask_reward if cfg.reward_source != "head" else None
+        self.excess_head = (
+            mlp(feat, cfg.units, cfg.head_layers, mask_reward.n_points, cfg.layer_norm)
+            if cfg.reward_source == "margins"
+            else None
+        )
         self.opt = fused_optimizer(
             torch.optim.AdamW, self.parameters(), lr=cfg.model_lr, eps=cfg.model_eps, weight_decay=cfg.weight_decay
         )
 
-    def use_mask_reward(self, mask_reward: nn.Module) -> None:
-        """Read imagined rewards through the filter's masks from the decoder's mean (:mod:`.mask_reward`)."""
-        if mask_reward.obs_dim != self.decoder.obs_dim:
-            raise ValueError(
-                f"mask reward for {mask_reward.obs_dim}-dim observations, model has {self.decoder.obs_dim}"
-            )
-        self.mask_reward = mask_reward
-
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
-        """The reward behaviour learning maximises for features ``[..., feat]``: the reward head's, or
-        with ``reward_source = "masks"`` the masks' reward of the decoded mean observation."""
-        if self.cfg.reward_source == "masks":
-            if self.mask_reward is None:
-                raise RuntimeError('reward_source = "masks" needs the filter\'s masks (WorldModel.use_mask_reward)')
+        """The reward behaviour learning maximises for features ``[..., feat]``: the reward head's
+        (``reward_source = "head"``), the masks' reward of the decoded mean observation (``"masks"``)
+        or of the excess head's per-point excesses (``"margins"``)."""
+        if self.excess_head is not None:
+            return self.mask_reward.reward_of_excess(EXCESS_UNIT_DB * self.excess_head(feat))
+        if self.mask_reward is not None:
             return self.mask_reward(self.decoder.mean_of(feat))
         return self.reward_head(feat)
 
@@ -110,6 +122,12 @@ class WorldModel(nn.Module):
         kl_loss, kl_value = self.rssm.kl_loss(post, prior, cfg.kl_balance, cfg.kl_free)
         loss = recon + cfg.reward_loss_scale * reward_loss + cfg.kl_scale * kl_loss
         metrics = {}
+        if self.excess_head is not None:  # ½ Σ_points (ê − e)², e = excess_db(obs) / 10 dB
+            excess = self.excess_head(feat)
+            target = self.mask_reward.excess_db(obs) / EXCESS_UNIT_DB
+            excess_loss = 0.5 * (excess - target).square().sum(-1).mean()
+            loss = loss + cfg.excess_loss_scale * excess_loss
+            metrics["train/excess_loss"] = excess_loss
         if self.termination is not None:
             cont_logit = self.termination(feat)
             term_loss = F.binary_cross_entropy_with_logits(cont_logit, (~batch["is_terminal"]).to(obs.dtype))
@@ -118,8 +136,14 @@ class WorldModel(nn.Module):
         with torch.no_grad():
             mse_obs = ((mean - obs) ** 2).mean()
             reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
-            if self.mask_reward is not None:  # the masks' reward of the decoded posterior, against the true one
-                mask_r = self.mask_reward(mean)
+            if (
+                self.mask_reward is not None
+            ):  # the reward behaviour learning reads, of the posterior, against the true one
+                mask_r = (
+                    self.mask_reward.reward_of_excess(EXCESS_UNIT_DB * excess)
+                    if self.excess_head is not None
+                    else self.mask_reward(mean)
+                )
                 metrics["train/mask_reward_mae"] = ((mask_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(
                     min=1
                 )
