@@ -401,3 +401,47 @@ def test_agent_pins_torch_threads_that_numba_resets():
         assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(before)
+
+
+def test_per_filter_mode_actions_for_collection():
+    """``predict(deterministic=mask)``: the policy's mode where the mask is true, a sample elsewhere,
+    from the same sampled latents as a plain stochastic call."""
+    agent = DreamerAgent(tiny_config("6p2z"), 808, 13, seed=0)
+    obs = np.random.default_rng(0).uniform(-1, 1, (3, 808)).astype(np.float32)
+    torch.manual_seed(5)
+    sampled, _ = agent.predict(obs, deterministic=False)
+    torch.manual_seed(5)
+    mixed, (post, _) = agent.predict(obs, deterministic=np.array([True, False, True]))
+    with torch.no_grad():
+        mode = agent.ac.actor(agent.wm.rssm.feat(post), deterministic=True).numpy()
+    np.testing.assert_allclose(mixed[[0, 2]], mode[[0, 2]], rtol=1e-6)
+    np.testing.assert_allclose(mixed[1], sampled[1], rtol=1e-6)
+    assert not np.allclose(mixed[0], sampled[0])
+
+
+def test_collect_mode_fraction_acts_with_the_mode_in_that_share_of_episodes(tmp_path, monkeypatch):
+    from cftool import tracking
+    from cftool.agents.dreamer.train import train_dreamer
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    calls = []
+    real = DreamerAgent.predict
+
+    def spy(self, obs, state=None, episode_start=None, deterministic=True, noise=0.0):
+        calls.append(deterministic)
+        return real(self, obs, state, episode_start, deterministic, noise)
+
+    monkeypatch.setattr(DreamerAgent, "predict", spy)
+    cfg = tiny_config("6p2z", collect_mode_fraction=1.0, total_steps=220, eval_every=220)  # an episode each
+    result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    collected = [d for d in calls if not isinstance(d, bool)]  # the evaluation passes a plain bool
+    assert collected and all(np.all(d) for d in collected)
+    run = tracking.find_run(result.run_id, tracking_uri=uri)
+    (_, modal), (_, episodes) = (
+        run.metric_history("rollout/mode_episodes")[-1],
+        run.metric_history("rollout/episodes")[-1],
+    )
+    assert modal == episodes > 0
+    with pytest.raises(ValueError, match="collect_mode_fraction"):
+        tiny_config("6p2z", collect_mode_fraction=1.5).validate()

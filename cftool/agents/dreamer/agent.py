@@ -67,8 +67,11 @@ class DreamerAgent:
     # --- acting (the Policy protocol) -------------------------------------------------------------
     @torch.no_grad()
     def predict(
-        self, observation, state: Any = None, episode_start=None, deterministic: bool = True, noise: float = 0.0
+        self, observation, state: Any = None, episode_start=None, deterministic: Any = True, noise: float = 0.0
     ):
+        """Actions ``[K, m]`` and the new state. ``deterministic``: a bool (mode actions and latents, or
+        samples), or a bool array ``[K]`` choosing the mode action per filter (training collection with
+        ``collect_mode_fraction``; latents are sampled)."""
         self._pin_threads()
         obs = torch.as_tensor(np.asarray(observation, np.float32))
         k = obs.shape[0]
@@ -84,9 +87,15 @@ class DreamerAgent:
                 else torch.as_tensor(np.asarray(episode_start, bool))
             )
         embed = self.wm.encoder(obs)
-        post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=not deterministic)
-        feat = rssm.feat(post)
-        action = self.ac.actor(feat, deterministic=deterministic)
+        if isinstance(deterministic, (bool, np.bool_)):
+            post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=not deterministic)
+            feat = rssm.feat(post)
+            action = self.ac.actor(feat, deterministic=bool(deterministic))
+        else:  # per filter: the mode where true, a sample elsewhere (latents sampled for all)
+            post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=True)
+            feat = rssm.feat(post)
+            mode = torch.as_tensor(np.asarray(deterministic, bool)).unsqueeze(-1)
+            action = torch.where(mode, self.ac.actor(feat, deterministic=True), self.ac.actor(feat))
         if noise > 0:
             action = (action + noise * torch.randn_like(action)).clamp(-1, 1)
         new_state = ({"deter": post["deter"], "stoch": post["stoch"]}, action)

@@ -148,6 +148,7 @@ class DreamerConfig(RunConfig):
     batch_size: int = 16
     batch_length: int = 32
     expl_noise: float = 0.0  # extra Gaussian noise on the collected actions
+    collect_mode_fraction: float = 0.0  # share of collected episodes that act with the policy's mode (no sampling)
     log_every: int = 500  # training losses and throughput
     dataset: str | None = None  # warm-start the replay from this HDF5 (Minari layout) dataset id
     dataset_root: str | None = None
@@ -173,6 +174,8 @@ class DreamerConfig(RunConfig):
                 raise ValueError(f"{name} must be at least 1")
         if self.prefill < 0 or self.pretrain < 0:
             raise ValueError("prefill and pretrain must be >= 0")
+        if not 0.0 <= self.collect_mode_fraction <= 1.0:
+            raise ValueError("collect_mode_fraction must be in [0, 1]")
         if self.train_ratio is not None and not self.train_ratio > 0:
             raise ValueError("train_ratio must be positive (replayed env steps per env step)")
         self.model.decoder_std = parse_decoder_std(self.model.decoder_std)

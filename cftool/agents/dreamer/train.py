@@ -81,7 +81,7 @@ class DreamerTrainer(Trainer):
         self.env = CavityFilterVectorEnv(num_envs=config.num_envs, spec=session.spec)
         self._sums: dict[str, float] = {}
         self._count = 0
-        self._episodes: list[tuple[float, bool, int]] = []
+        self._episodes: list[tuple[float, bool, int, bool]] = []  # (return, success, length, mode actions)
         super().__init__(session, progress)
 
     @property
@@ -104,18 +104,22 @@ class DreamerTrainer(Trainer):
         episode_start = np.ones(k, dtype=bool)
         returns = np.zeros(k)
         lengths = np.zeros(k, dtype=int)
+        mode = np.zeros(k, dtype=bool)  # sub-envs whose episode acts with the policy's mode
         while self._step < c.total_steps and not self.stop.requested:
+            if c.collect_mode_fraction > 0 and episode_start.any():  # drawn per episode (no draws when off)
+                mode[episode_start] = self.rng.random(int(episode_start.sum())) < c.collect_mode_fraction
             if self._step < c.prefill:
                 actions = self.rng.uniform(-1.0, 1.0, (k, agent.action_dim)).astype(np.float32)
             else:
-                actions, state = agent.predict(obs, state, episode_start, deterministic=False, noise=c.expl_noise)
+                explore = mode if c.collect_mode_fraction > 0 else False
+                actions, state = agent.predict(obs, state, episode_start, deterministic=explore, noise=c.expl_noise)
             obs, reward, term, trunc, infos = env.step(actions)
             done = term | trunc
             agent.replay.add_step(obs, actions, reward, term, trunc, infos.get("final_obs") if done.any() else None)
             returns += reward
             lengths += 1
             for i in np.flatnonzero(done):
-                self._episodes.append((float(returns[i]), bool(term[i]), int(lengths[i])))
+                self._episodes.append((float(returns[i]), bool(term[i]), int(lengths[i]), bool(mode[i])))
             returns[done], lengths[done] = 0.0, 0
             episode_start = done
             self._step += k
@@ -138,6 +142,11 @@ class DreamerTrainer(Trainer):
             metrics["rollout/success_rate"] = float(np.mean([e[1] for e in self._episodes]))
             metrics["rollout/ep_len_mean"] = float(np.mean([e[2] for e in self._episodes]))
             metrics["rollout/episodes"] = len(self._episodes)
+            if self.config.collect_mode_fraction > 0:
+                modal = [e[1] for e in self._episodes if e[3]]
+                metrics["rollout/mode_episodes"] = len(modal)
+                if modal:
+                    metrics["rollout/mode_success_rate"] = float(np.mean(modal))
         self._sums, self._count, self._episodes = {}, 0, []
         return metrics
 
