@@ -97,6 +97,8 @@ def test_world_model_reads_imagined_rewards_through_the_masks():
         tiny_config("6p2z", reward_source="masks", reward_log_scale=10.0).validate()
     with pytest.raises(ValueError, match="excess_loss_scale"):
         tiny_config("6p2z", reward_source="margins", excess_loss_scale=-1.0).validate()
+    with pytest.raises(ValueError, match="excess_floor_db"):
+        tiny_config("6p2z", reward_source="margins", excess_floor_db=0.0).validate()
 
 
 def _sequence_batch(spec, b: int = 2, length: int = 8) -> dict[str, torch.Tensor]:
@@ -145,6 +147,22 @@ def test_margins_head_learns_the_excesses_and_gives_the_reward():
     with torch.no_grad():
         expected = reward_of.reward_of_excess(EXCESS_UNIT_DB * model.excess_head(feat))
         torch.testing.assert_close(model.reward(feat), expected)
+    # the loss is zero for the floored excesses (in 10 dB units), not for the raw ones
+    excess = reward_of.excess_db(batch["obs"])
+    assert float(excess.min()) < -cfg.excess_floor_db - 1  # some points lie far inside their masks
+
+    class Fixed(torch.nn.Module):
+        def __init__(self, value):
+            super().__init__()
+            self.value = value
+
+        def forward(self, feat):
+            return self.value
+
+    for value, zero in ((excess.clamp(min=-cfg.excess_floor_db), True), (excess, False)):
+        model.excess_head = Fixed(value / EXCESS_UNIT_DB)
+        loss = float(model.loss(batch)[2]["train/excess_loss"])
+        assert (loss < 1e-9) == zero, (loss, zero)
     # the tuned branch: predicted excesses all ≤ 0 give the success bonus
     assert float(reward_of.reward_of_excess(-torch.ones(reward_of.n_points))) == spec.episode.success_bonus
 

@@ -100,6 +100,9 @@ class ModelConfig:
     reward_log_scale: float = 0.0  # k > 0: learn and maximise symlog(k·r), the log-domain reward (RewardHead)
     reward_source: str = "head"  # imagined rewards: "head", "masks" (of the decoded obs) or "margins" (mask_reward.py)
     excess_loss_scale: float = 1.0  # weight of the mask-point excess head's loss (reward_source "margins")
+    excess_floor_db: float = (
+        3.0  # its targets stop at −floor dB: margins past that (noise-floor rejection) need no precision
+    )
     termination_head: bool = False  # the paper drops it: terminal states are goals
     kl_balance: float = 0.8
     kl_free: float = 1.0
@@ -203,8 +206,8 @@ class DreamerConfig(RunConfig):
             raise ValueError(
                 f"reward_log_scale applies to the reward head; with reward_source {m.reward_source!r} leave it 0"
             )
-        if m.excess_loss_scale < 0:
-            raise ValueError("excess_loss_scale must be >= 0")
+        if m.excess_loss_scale < 0 or not m.excess_floor_db > 0:
+            raise ValueError("excess_loss_scale must be >= 0 and excess_floor_db > 0")
         if not 0.0 <= m.kl_balance <= 1.0:
             raise ValueError("kl_balance must be in [0, 1]")
 

@@ -8,7 +8,8 @@ Loss per update on a replay batch ``[B, L]`` (rows as in :mod:`cftool.agents.dre
                (with ``reward_source`` "masks" / "margins" behaviour learning reads the reward through
                the masks instead, :mod:`.mask_reward`; the head still trains and is logged)
     excess     ``reward_source = "margins"`` only: ½ Σ_points (ê − e)² of the mask points' excesses
-               over their levels (e in units of 10 dB), weighted by ``excess_loss_scale``
+               over their levels (e in units of 10 dB, floored at −``excess_floor_db``: a point far inside
+               its mask, e.g. rejection at the noise floor, needs no precision), weighted by ``excess_loss_scale``
     kl         KL balancing with free nats (:meth:`RSSM.kl_loss`)
     term       Bernoulli NLL of ``is_terminal`` (termination head only)
 
@@ -124,7 +125,7 @@ class WorldModel(nn.Module):
         metrics = {}
         if self.excess_head is not None:  # ½ Σ_points (ê − e)², e = excess_db(obs) / 10 dB
             excess = self.excess_head(feat)
-            target = self.mask_reward.excess_db(obs) / EXCESS_UNIT_DB
+            target = self.mask_reward.excess_db(obs).clamp(min=-cfg.excess_floor_db) / EXCESS_UNIT_DB
             excess_loss = 0.5 * (excess - target).square().sum(-1).mean()
             loss = loss + cfg.excess_loss_scale * excess_loss
             metrics["train/excess_loss"] = excess_loss
