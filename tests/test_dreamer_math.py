@@ -182,7 +182,7 @@ def test_world_model_uses_the_configured_balance_and_free_nats(monkeypatch):
     from cftool.agents.dreamer.config import tiny_config
 
     torch.set_num_threads(1)
-    cfg = tiny_config("6p2z", kl_balance=0.65, kl_free=0.25, kl_scale=2.0)
+    cfg = tiny_config("6p2z", kl_balance=0.65, kl_free=0.25, kl_scale=2.0, reward_source="head")
     agent = DreamerAgent(cfg, 20, 3, num_envs=1, seed=0)
     rng = np.random.default_rng(0)
     agent.replay.add_episode(
@@ -238,7 +238,7 @@ def test_reward_log_scale_learns_and_returns_the_log_domain_reward():
     gap = symlog(torch.tensor(-4.0)) - symlog(torch.tensor(-0.4))
     assert float(gap) < -1.0
 
-    cfg = tiny_config("6p2z", reward_log_scale=100.0).model
+    cfg = tiny_config("6p2z", reward_log_scale=100.0, reward_source="head").model
     model = WorldModel(40, 3, cfg)
     assert model.reward_head.log_scale == 100.0
     x = torch.randn(5, model.rssm.feat_dim)

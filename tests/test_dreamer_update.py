@@ -266,6 +266,7 @@ def make_agent(obs_dim=OBS, action_dim=ACT, config=None, **overrides):
         "batch_length": 10,
         "horizon": 4,
         "imag_starts": 12,
+        "reward_source": "head",  # synthetic observations: no filter masks to read rewards through
         **overrides,
     }
     cfg = config or tiny_config("6p2z", **overrides)

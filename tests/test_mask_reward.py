@@ -89,7 +89,7 @@ def test_world_model_reads_imagined_rewards_through_the_masks():
     torch.testing.assert_close(model.reward(feat), expected)
     assert not any("index" in k or "level" in k for k in model.state_dict())  # checkpoints are unchanged
     assert set(model.state_dict()) == set(
-        WorldModel(spec.obs_dim, spec.n_screws, tiny_config("6p2z").model).state_dict()
+        WorldModel(spec.obs_dim, spec.n_screws, tiny_config("6p2z", reward_source="head").model).state_dict()
     )
     with pytest.raises(ValueError, match="reward_source"):
         tiny_config("6p2z", reward_source="decoder").validate()
@@ -182,7 +182,7 @@ def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, tmp_path, mo
     from cftool.agents.dreamer.train import ENTRY_POINTS
 
     assert ("masks" if source == "masks" else "mask margins") in ENTRY_POINTS.describe(cfg)[0]
-    assert "masks" not in ENTRY_POINTS.describe(tiny_config("6p2z"))[0]
+    assert "mask" not in ENTRY_POINTS.describe(tiny_config("6p2z", reward_source="head"))[0]
     maes = [v for _, v in run.metric_history("train/mask_reward_mae")]
     assert maes and all(np.isfinite(maes)) and all(v > 0 for v in maes)
     assert all(np.isfinite([v for _, v in run.metric_history("train/imag_return")]))
@@ -190,5 +190,58 @@ def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, tmp_path, mo
     assert resumed.steps == 80 and resumed.updates == 2 + (80 - 20) // 5
     from cftool.agents.dreamer.train import load_dreamer_policy
 
-    policy = load_dreamer_policy(run.run_id, tracking_uri=uri)  # an evaluation load, the masks from the config
+    policy = load_dreamer_policy(run.run_id, tracking_uri=uri)  # an evaluation load: the masks of the run's spec
     assert policy.wm.mask_reward is not None and policy.updates == resumed.updates
+    from cftool.agents.dreamer.train import CHECKPOINT_TAG, load_agent_file
+
+    checkpoint = run.fetch(f"{run.tags[CHECKPOINT_TAG]}/agent.pt")  # a bare agent.pt: the spec beside its config
+    from_file = load_agent_file(checkpoint)
+    assert from_file.wm.mask_reward.n_points == policy.wm.mask_reward.n_points and from_file.updates == policy.updates
+
+
+def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monkeypatch):
+    """With ``success_terminates`` the λ-returns get γ = 0 after every imagined state the masks read as
+    tuned (the environment ends the episode there), γ elsewhere; without it γ everywhere."""
+    from cftool.agents.dreamer import behavior
+    from cftool.agents.dreamer.agent import DreamerAgent
+
+    spec = resolve_spec("6p2z")
+    seen = {}
+    real = behavior.lambda_returns
+
+    def spy(reward, value, discount, lam):
+        seen["discount"] = discount.detach().clone()
+        return real(reward, value, discount, lam)
+
+    monkeypatch.setattr(behavior, "lambda_returns", spy)
+    for terminates in (True, False):
+        cfg = tiny_config("6p2z", reward_source="margins", success_terminates=terminates)
+        cfg.validate()
+        agent = DreamerAgent(cfg, spec.obs_dim, spec.n_screws, seed=0)
+        pattern = {}
+
+        def tuned(feat, pattern=pattern):
+            pattern["mask"] = torch.rand(feat.shape[:-1]) < 0.3
+            return pattern["mask"]
+
+        monkeypatch.setattr(agent.wm, "tuned", tuned)
+        batch = _sequence_batch(spec, b=2, length=cfg.batch_length)
+        agent.update(batch)
+        gamma = cfg.model.discount
+        expected = gamma * (~pattern["mask"]).float() if terminates else torch.full_like(seen["discount"], gamma)
+        if not terminates:
+            assert "mask" not in pattern  # the masks are not even asked
+        torch.testing.assert_close(seen["discount"], expected)
+    with pytest.raises(ValueError, match="success_terminates"):
+        tiny_config("6p2z", success_terminates=True).validate()
+    # the real reading: all predicted excesses ≤ 0 is tuned, one point past its level is not
+    model = WorldModel(
+        spec.obs_dim, spec.n_screws, tiny_config("6p2z", reward_source="margins").model, MaskReward(spec)
+    )
+    feat = torch.randn(4, model.rssm.feat_dim)
+    with torch.no_grad():
+        model.excess_head[-1].weight.zero_()
+        model.excess_head[-1].bias.fill_(-0.1)
+        assert bool(model.tuned(feat).all())
+        model.excess_head[-1].bias[5] = 0.1
+        assert not bool(model.tuned(feat).any())

@@ -20,7 +20,7 @@ import pytest
 
 GOLDEN = json.loads((Path(__file__).parent / "golden" / "training.json").read_text())
 #: The behaviour settings the golden Dreamer run was recorded with (the defaults changed since).
-GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5}
+GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5, "reward_source": "head"}
 
 
 def _same(history, expected, rel: float) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 #: Dreamer behaviour settings of the recorded run (the defaults when it was recorded; they changed since).
-GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5}
+GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5, "reward_source": "head"}
 
 SAC_KEYS = (
     "train/actor_loss",

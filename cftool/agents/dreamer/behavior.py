@@ -7,7 +7,8 @@ From ``N`` start states (posterior states of a replay batch, detached) the actor
     R_H = v(s_H),   R_t = r(s_{t+1}) + γ_{t+1} · ((1 − λ) · v(s_{t+1}) + λ · R_{t+1})
 
 with γ_t = ``discount`` (times the predicted continue probability when the termination head is
-on), and r(s_{t+1}) less the control cost ``actor_action_cost · ‖a_t‖²`` when that is set: a screw
+on, and 0 after a state read as tuned with ``success_terminates``), and r(s_{t+1}) less the control
+cost ``actor_action_cost · ‖a_t‖²`` when that is set: a screw
 pushed against its end stop changes nothing, so the model's gradient for pushing on is zero and
 nothing would pull the actor back from an end stop it reached; the cost makes a push that changes
 nothing worse than none. The actor maximises
@@ -245,6 +246,8 @@ class ActorCritic(nn.Module):
             discount = torch.full_like(reward, cfg.discount)
             if world_model.termination is not None:
                 discount = discount * torch.sigmoid(world_model.termination(feats[1:]))
+            if cfg.success_terminates:  # as in the environment: the bonus once, then the episode ends
+                discount = discount * (~world_model.tuned(feats[1:])).to(discount.dtype)
             value = self.slow_critic.value(feats[1:])
             returns = lambda_returns(reward, value, discount, cfg.lambda_)  # [H, N]
             weights = torch.cat([torch.ones_like(discount[:1]), torch.cumprod(discount[:-1], 0)], 0).detach()

@@ -98,11 +98,11 @@ class ModelConfig:
     reward_symlog: bool = True  # reward head regresses symlog(r) (the +100 bonus vs −1…−30 steps)
     reward_loss_scale: float = 1.0
     reward_log_scale: float = 0.0  # k > 0: learn and maximise symlog(k·r), the log-domain reward (RewardHead)
-    reward_source: str = "head"  # imagined rewards: "head", "masks" (of the decoded obs) or "margins" (mask_reward.py)
+    # imagined rewards: "head" (the reward head), "margins" or "masks" (read through the filter's masks, mask_reward.py)
+    reward_source: str = "head"
     excess_loss_scale: float = 1.0  # weight of the mask-point excess head's loss (reward_source "margins")
-    excess_floor_db: float = (
-        3.0  # its targets stop at −floor dB: margins past that (noise-floor rejection) need no precision
-    )
+    excess_floor_db: float = 3.0  # excess targets stop at −floor dB: points far inside their masks need no precision
+    success_terminates: bool = False  # margins/masks: an imagined state read as tuned ends its rollout (as the env)
     termination_head: bool = False  # the paper drops it: terminal states are goals
     kl_balance: float = 0.8
     kl_free: float = 1.0
@@ -204,7 +204,11 @@ class DreamerConfig(RunConfig):
             )
         if m.reward_source != "head" and m.reward_log_scale > 0:
             raise ValueError(
-                f"reward_log_scale applies to the reward head; with reward_source {m.reward_source!r} leave it 0"
+                f"reward_log_scale applies to the reward head (reward_source 'head'), not to {m.reward_source!r}"
+            )
+        if m.success_terminates and m.reward_source == "head":
+            raise ValueError(
+                "success_terminates needs reward_source 'margins' or 'masks' (they say when a state is tuned)"
             )
         if m.excess_loss_scale < 0 or not m.excess_floor_db > 0:
             raise ValueError("excess_loss_scale must be >= 0 and excess_floor_db > 0")

@@ -265,7 +265,7 @@ def load_dreamer_policy(
     path = Path(ref)
     if path.is_dir():
         path = path / AGENT_FILE
-    config = None
+    config = spec_file = None
     if not path.is_file():
         run = tracking.find_run(str(ref), filter_name, tracking_uri)
         folder = step_dir(step) if step is not None else run.tags.get(CHECKPOINT_TAG)
@@ -273,26 +273,37 @@ def load_dreamer_policy(
             raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
         config = json.loads(run.fetch("config.json").read_text())
         path = run.fetch(f"{folder}/{AGENT_FILE}")
-    return load_agent_file(Path(path), config)
+        spec_file = run.fetch(run.tags.get("spec_artifact") or f"spec/{config['filter']}.yaml")
+    return load_agent_file(Path(path), config, spec_file)
 
 
-def load_agent_file(path: Path, config: dict | None = None):
+def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | None = None):
     """A :class:`DreamerAgent` from an ``agent.pt``; ``config``: the run's ``config.json`` as a dict
-    (default: the one of the run whose artifact folder holds the checkpoint)."""
+    (default: the one of the run whose artifact folder holds the checkpoint); ``spec_file``: the run's
+    spec snapshot, which rewards read through the masks are built from (default: the one in that
+    artifact folder, else the spec the config names)."""
     import json
 
     import torch
 
     from cftool.agents.dreamer.agent import DreamerAgent
     from cftool.config import config_from_dict
+    from cftool.spec import load_spec
 
+    artifacts = path.parent.parent.parent
     if config is None:
-        cfg_file = path.parent.parent.parent / "config.json"
+        cfg_file = artifacts / "config.json"
         if not cfg_file.is_file():
             raise ValueError(f"{path}: cannot find the run's config.json next to the checkpoint")
         config = json.loads(cfg_file.read_text())
+    if spec_file is None:
+        snapshots = sorted((artifacts / "spec").glob("*.yaml"))
+        spec_file = snapshots[0] if len(snapshots) == 1 else None
+    spec = load_spec(spec_file) if spec_file is not None else None
     saved = torch.load(path, map_location="cpu", weights_only=False)
     state = saved["agent"]
-    agent = DreamerAgent(config_from_dict(DreamerConfig, config), state["obs_dim"], state["action_dim"], num_envs=1)
+    agent = DreamerAgent(
+        config_from_dict(DreamerConfig, config), state["obs_dim"], state["action_dim"], num_envs=1, spec=spec
+    )
     agent.load_state_dict(state)
     return agent

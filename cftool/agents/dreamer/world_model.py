@@ -98,6 +98,16 @@ class WorldModel(nn.Module):
             torch.optim.AdamW, self.parameters(), lr=cfg.model_lr, eps=cfg.model_eps, weight_decay=cfg.weight_decay
         )
 
+    def tuned(self, feat: torch.Tensor) -> torch.Tensor | None:
+        """``[...]`` bool: the states whose read-through-the-masks reward says every mask is met (None
+        with the reward head, which does not say)."""
+        if self.mask_reward is None:
+            return None
+        excess = EXCESS_UNIT_DB * self.excess_head(feat) if self.excess_head is not None else None
+        if excess is None:
+            excess = self.mask_reward.excess_db(self.decoder.mean_of(feat))
+        return ~(excess > 0).any(-1)
+
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
         """The reward behaviour learning maximises for features ``[..., feat]``: the reward head's
         (``reward_source = "head"``), the masks' reward of the decoded mean observation (``"masks"``)
