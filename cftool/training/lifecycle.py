@@ -183,6 +183,12 @@ def start_run(
     return RunSession(run, config, spec, kind, console, threads)
 
 
+def run_spec_file(run, filter_name: str) -> Path:
+    """The local path of the spec snapshot a run trained on (its ``spec_artifact`` tag, or the
+    ``spec/<filter>.yaml`` of runs that predate the tag)."""
+    return run.fetch(run.tags.get("spec_artifact") or f"spec/{filter_name}.yaml")
+
+
 def resume_run(
     kind,
     run_ref: str,
@@ -239,7 +245,7 @@ def resume_run(
     if threads is not None:
         config.threads = threads
     config.validate()
-    spec = load_spec(run.fetch(tags.get("spec_artifact") or f"spec/{config.filter}.yaml"))
+    spec = load_spec(run_spec_file(run, config.filter))
     if run.get().info.status == "RUNNING":
         console.print(
             f"[yellow]Warning: {who} is marked RUNNING (a crashed process, or one still training it).[/yellow]"

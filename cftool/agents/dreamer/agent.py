@@ -87,15 +87,14 @@ class DreamerAgent:
                 else torch.as_tensor(np.asarray(episode_start, bool))
             )
         embed = self.wm.encoder(obs)
-        if isinstance(deterministic, (bool, np.bool_)):
-            post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=not deterministic)
-            feat = rssm.feat(post)
-            action = self.ac.actor(feat, deterministic=bool(deterministic))
-        else:  # per filter: the mode where true, a sample elsewhere (latents sampled for all)
-            post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=True)
-            feat = rssm.feat(post)
+        per_filter = not isinstance(deterministic, (bool, np.bool_))  # latents are sampled for all filters then
+        post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=per_filter or not deterministic)
+        feat = rssm.feat(post)
+        if per_filter:  # the mode where true, a sample elsewhere
             mode = torch.as_tensor(np.asarray(deterministic, bool)).unsqueeze(-1)
             action = torch.where(mode, self.ac.actor(feat, deterministic=True), self.ac.actor(feat))
+        else:
+            action = self.ac.actor(feat, deterministic=bool(deterministic))
         if noise > 0:
             action = (action + noise * torch.randn_like(action)).clamp(-1, 1)
         new_state = ({"deter": post["deter"], "stoch": post["stoch"]}, action)

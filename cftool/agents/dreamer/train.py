@@ -273,8 +273,16 @@ def load_dreamer_policy(
             raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
         config = json.loads(run.fetch("config.json").read_text())
         path = run.fetch(f"{folder}/{AGENT_FILE}")
-        spec_file = run.fetch(run.tags.get("spec_artifact") or f"spec/{config['filter']}.yaml")
+        if _reads_masks(config):
+            from cftool.training.lifecycle import run_spec_file
+
+            spec_file = run_spec_file(run, config["filter"])
     return load_agent_file(Path(path), config, spec_file)
+
+
+def _reads_masks(config: dict) -> bool:
+    """Whether a run's ``config.json`` reads rewards through the filter's masks (its agent needs the spec)."""
+    return config.get("model", {}).get("reward_source", "head") != "head"
 
 
 def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | None = None):
@@ -296,7 +304,7 @@ def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | No
         if not cfg_file.is_file():
             raise ValueError(f"{path}: cannot find the run's config.json next to the checkpoint")
         config = json.loads(cfg_file.read_text())
-    if spec_file is None:
+    if spec_file is None and _reads_masks(config):  # only rewards read through the masks need the spec
         snapshots = sorted((artifacts / "spec").glob("*.yaml"))
         spec_file = snapshots[0] if len(snapshots) == 1 else None
     spec = load_spec(spec_file) if spec_file is not None else None
