@@ -220,17 +220,17 @@ def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monke
         agent = DreamerAgent(cfg, spec.obs_dim, spec.n_screws, seed=0)
         pattern = {}
 
-        def tuned(feat, pattern=pattern):
-            pattern["mask"] = torch.rand(feat.shape[:-1]) < 0.3
-            return pattern["mask"]
+        real_reading = agent.wm.reward_and_tuned
 
-        monkeypatch.setattr(agent.wm, "tuned", tuned)
+        def reward_and_tuned(feat, pattern=pattern, real_reading=real_reading):
+            pattern["mask"] = torch.rand(feat.shape[:-1]) < 0.3
+            return real_reading(feat)[0], pattern["mask"]
+
+        monkeypatch.setattr(agent.wm, "reward_and_tuned", reward_and_tuned)
         batch = _sequence_batch(spec, b=2, length=cfg.batch_length)
         agent.update(batch)
         gamma = cfg.model.discount
         expected = gamma * (~pattern["mask"]).float() if terminates else torch.full_like(seen["discount"], gamma)
-        if not terminates:
-            assert "mask" not in pattern  # the masks are not even asked
         torch.testing.assert_close(seen["discount"], expected)
     with pytest.raises(ValueError, match="success_terminates"):
         tiny_config("6p2z", success_terminates=True).validate()

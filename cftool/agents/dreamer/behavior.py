@@ -240,14 +240,14 @@ class ActorCritic(nn.Module):
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):
             feats, log_probs, entropies, actions, means = self.imagine(world_model, start, cfg.horizon)
-            reward = world_model.reward(feats[1:])  # [H, N]
+            reward, tuned = world_model.reward_and_tuned(feats[1:])  # [H, N]
             if cfg.actor_action_cost:  # a control cost c·‖a_t‖² on the step that earns r(s_{t+1})
                 reward = reward - cfg.actor_action_cost * actions.square().sum(-1)
             discount = torch.full_like(reward, cfg.discount)
             if world_model.termination is not None:
                 discount = discount * torch.sigmoid(world_model.termination(feats[1:]))
             if cfg.success_terminates:  # as in the environment: the bonus once, then the episode ends
-                discount = discount * (~world_model.tuned(feats[1:])).to(discount.dtype)
+                discount = discount * (~tuned).to(discount.dtype)
             value = self.slow_critic.value(feats[1:])
             returns = lambda_returns(reward, value, discount, cfg.lambda_)  # [H, N]
             weights = torch.cat([torch.ones_like(discount[:1]), torch.cumprod(discount[:-1], 0)], 0).detach()

@@ -101,22 +101,24 @@ class WorldModel(nn.Module):
     def tuned(self, feat: torch.Tensor) -> torch.Tensor | None:
         """``[...]`` bool: the states whose read-through-the-masks reward says every mask is met (None
         with the reward head, which does not say)."""
-        if self.mask_reward is None:
-            return None
-        excess = EXCESS_UNIT_DB * self.excess_head(feat) if self.excess_head is not None else None
-        if excess is None:
-            excess = self.mask_reward.excess_db(self.decoder.mean_of(feat))
-        return ~(excess > 0).any(-1)
+        return self.reward_and_tuned(feat)[1]
 
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
         """The reward behaviour learning maximises for features ``[..., feat]``: the reward head's
         (``reward_source = "head"``), the masks' reward of the decoded mean observation (``"masks"``)
         or of the excess head's per-point excesses (``"margins"``)."""
+        return self.reward_and_tuned(feat)[0]
+
+    def reward_and_tuned(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """``reward(feat)`` and ``tuned(feat)`` from one pass of the excess head or decoder (the
+        imagination asks for both when ``success_terminates``)."""
+        if self.mask_reward is None:
+            return self.reward_head(feat), None
         if self.excess_head is not None:
-            return self.mask_reward.reward_of_excess(EXCESS_UNIT_DB * self.excess_head(feat))
-        if self.mask_reward is not None:
-            return self.mask_reward(self.decoder.mean_of(feat))
-        return self.reward_head(feat)
+            excess = EXCESS_UNIT_DB * self.excess_head(feat)
+        else:
+            excess = self.mask_reward.excess_db(self.decoder.mean_of(feat))
+        return self.mask_reward.reward_of_excess(excess), ~(excess.detach() > 0).any(-1)
 
     def loss(self, batch: dict[str, torch.Tensor]):
         """(total loss, posterior states ``[B, L, ...]``, metrics)."""
