@@ -10,6 +10,7 @@ import torch
 
 from cftool.agents.dreamer.config import tiny_config
 from cftool.agents.dreamer.mask_reward import MaskReward
+from cftool.agents.dreamer.networks import symlog
 from cftool.agents.dreamer.world_model import WorldModel
 from cftool.envs.core import TuningCore
 from cftool.spec import resolve_spec
@@ -167,24 +168,30 @@ def test_margins_head_learns_the_excesses_and_gives_the_reward():
     assert float(reward_of.reward_of_excess(-torch.ones(reward_of.n_points))) == spec.episode.success_bonus
 
 
-@pytest.mark.parametrize("source", ["masks", "margins"])
-def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, tmp_path, monkeypatch):
+@pytest.mark.parametrize("source, terminates", [("masks", False), ("margins", False), ("head", True)])
+def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, terminates, tmp_path, monkeypatch):
     from cftool import tracking
     from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
     from cftool.spec import SPEC_DIR
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    cfg = tiny_config("6p2z", reward_source=source)
+    cfg = tiny_config("6p2z", reward_source=source, success_terminates=terminates)
     result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     run = tracking.find_run(result.run_id, tracking_uri=uri)
     assert run.params["model.reward_source"] == source
+    assert run.params["model.success_terminates"] == str(terminates).lower()
     from cftool.agents.dreamer.train import ENTRY_POINTS
 
-    assert ("masks" if source == "masks" else "mask margins") in ENTRY_POINTS.describe(cfg)[0]
+    description = ENTRY_POINTS.describe(cfg)[0]
+    assert {"masks": "masks", "margins": "mask margins", "head": "Dreamer (decoder σ learned,"}[source] in description
+    assert ("imagination ends at tuned states" in description) == terminates
     assert "mask" not in ENTRY_POINTS.describe(tiny_config("6p2z", reward_source="head"))[0]
     maes = [v for _, v in run.metric_history("train/mask_reward_mae")]
-    assert maes and all(np.isfinite(maes)) and all(v > 0 for v in maes)
+    if source == "head":  # the head's reward is logged as train/reward_mae; no second reading
+        assert not maes
+    else:
+        assert maes and all(np.isfinite(maes)) and all(v > 0 for v in maes)
     assert all(np.isfinite([v for _, v in run.metric_history("train/imag_return")]))
     resumed = resume_dreamer(run.run_id, total_steps=80, tracking_uri=uri, progress=False)
     assert resumed.steps == 80 and resumed.updates == 2 + (80 - 20) // 5
@@ -200,8 +207,9 @@ def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, tmp_path, mo
 
 
 def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monkeypatch):
-    """With ``success_terminates`` the λ-returns get γ = 0 after every imagined state the masks read as
-    tuned (the environment ends the episode there), γ elsewhere; without it γ everywhere."""
+    """With ``success_terminates`` the λ-returns get γ = 0 after every imagined state read as tuned
+    (the environment ends the episode there), γ elsewhere; without it γ everywhere — for rewards read
+    through the masks and for the reward head."""
     from cftool.agents.dreamer import behavior
     from cftool.agents.dreamer.agent import DreamerAgent
 
@@ -214,8 +222,8 @@ def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monke
         return real(reward, value, discount, lam)
 
     monkeypatch.setattr(behavior, "lambda_returns", spy)
-    for terminates in (True, False):
-        cfg = tiny_config("6p2z", reward_source="margins", success_terminates=terminates)
+    for source, terminates in (("margins", True), ("margins", False), ("head", True)):
+        cfg = tiny_config("6p2z", reward_source=source, success_terminates=terminates)
         cfg.validate()
         agent = DreamerAgent(cfg, spec.obs_dim, spec.n_screws, seed=0)
         pattern = {}
@@ -232,8 +240,6 @@ def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monke
         gamma = cfg.model.discount
         expected = gamma * (~pattern["mask"]).float() if terminates else torch.full_like(seen["discount"], gamma)
         torch.testing.assert_close(seen["discount"], expected)
-    with pytest.raises(ValueError, match="success_terminates"):
-        tiny_config("6p2z", success_terminates=True).validate()
     # the real reading: all predicted excesses ≤ 0 is tuned, one point past its level is not
     model = WorldModel(
         spec.obs_dim, spec.n_screws, tiny_config("6p2z", reward_source="margins").model, MaskReward(spec)
@@ -245,3 +251,14 @@ def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monke
         assert bool(model.tuned(feat).all())
         model.excess_head[-1].bias[5] = 0.1
         assert not bool(model.tuned(feat).any())
+    # the reward head's reading: a predicted reward above half the success bonus (100) is tuned
+    cfg = tiny_config("6p2z", success_terminates=True).model
+    assert cfg.needs_masks and not tiny_config("6p2z").model.needs_masks
+    model = WorldModel(spec.obs_dim, spec.n_screws, cfg, MaskReward(spec))
+    assert model.excess_head is None and model.tuned(feat) is not None
+    assert WorldModel(spec.obs_dim, spec.n_screws, tiny_config("6p2z").model).tuned(feat) is None
+    with torch.no_grad():
+        for reward, tuned in ((60.0, True), (40.0, False), (-0.01, False)):
+            model.reward_head.net[-1].bias.fill_(float(symlog(torch.tensor(reward))))
+            torch.testing.assert_close(model.reward(feat), torch.full((4,), reward))
+            assert bool(model.tuned(feat).all()) is tuned and bool(model.tuned(feat).any()) is tuned

@@ -45,13 +45,14 @@ class DreamerAgent:
         spec=None,
     ):
         """``spec``: the filter's :class:`~cftool.spec.FilterSpec`, for ``model.reward_source`` "masks" /
-        "margins" (default: the one ``config.filter`` / ``config.spec_file`` names)."""
+        "margins" and ``model.success_terminates`` (default: the one ``config.filter`` /
+        ``config.spec_file`` names)."""
         self.config = config
         self.obs_dim, self.action_dim = int(obs_dim), int(action_dim)
         if seed is not None:
             torch.manual_seed(seed)
         mask_reward = None
-        if config.model.reward_source != "head":
+        if config.model.needs_masks:
             from cftool.agents.dreamer.mask_reward import MaskReward
             from cftool.spec import resolve_spec
 

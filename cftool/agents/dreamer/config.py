@@ -102,7 +102,9 @@ class ModelConfig:
     reward_source: str = "head"
     excess_loss_scale: float = 1.0  # weight of the mask-point excess head's loss (reward_source "margins")
     excess_floor_db: float = 3.0  # excess targets stop at −floor dB: points far inside their masks need no precision
-    success_terminates: bool = False  # margins/masks: an imagined state read as tuned ends its rollout (as the env)
+    # an imagined state read as tuned ends its rollout, as the env ends the episode (WorldModel.tuned: the
+    # masks' reading of the margins / decoded observation, or the reward head above half the success bonus)
+    success_terminates: bool = False
     termination_head: bool = False  # the paper drops it: terminal states are goals
     kl_balance: float = 0.8
     kl_free: float = 1.0
@@ -137,6 +139,12 @@ class ModelConfig:
     discount: float = 0.9  # DreamerV2: 0.99 (see the module docstring)
     lambda_: float = 0.95
     imag_starts: int | None = 128  # posterior states the imagination starts from (None: all B·L)
+
+    @property
+    def needs_masks(self) -> bool:
+        """Whether the world model needs the filter's masks (:class:`~.mask_reward.MaskReward`): to read
+        rewards through them, or the success bonus that says when a reward-head state is tuned."""
+        return self.reward_source != "head" or self.success_terminates
 
 
 @dataclass
@@ -205,10 +213,6 @@ class DreamerConfig(RunConfig):
         if m.reward_source != "head" and m.reward_log_scale > 0:
             raise ValueError(
                 f"reward_log_scale applies to the reward head (reward_source 'head'), not to {m.reward_source!r}"
-            )
-        if m.success_terminates and m.reward_source == "head":
-            raise ValueError(
-                "success_terminates needs reward_source 'margins' or 'masks' (they say when a state is tuned)"
             )
         if m.excess_loss_scale < 0 or not m.excess_floor_db > 0:
             raise ValueError("excess_loss_scale must be >= 0 and excess_floor_db > 0")

@@ -178,7 +178,8 @@ def _description(config: DreamerConfig) -> str:
     masks = {"masks": ", rewards read through the masks", "margins": ", rewards from learned mask margins"}.get(
         source, ""
     )
-    return f"Dreamer (decoder σ {config.model.decoder_std}{masks})"
+    ends = ", imagination ends at tuned states" if config.model.success_terminates else ""
+    return f"Dreamer (decoder σ {config.model.decoder_std}{masks}{ends})"
 
 
 def _details(config: DreamerConfig) -> str:
@@ -273,16 +274,18 @@ def load_dreamer_policy(
             raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
         config = json.loads(run.fetch("config.json").read_text())
         path = run.fetch(f"{folder}/{AGENT_FILE}")
-        if _reads_masks(config):
+        if _needs_masks(config):
             from cftool.training.lifecycle import run_spec_file
 
             spec_file = run_spec_file(run, config["filter"])
     return load_agent_file(Path(path), config, spec_file)
 
 
-def _reads_masks(config: dict) -> bool:
-    """Whether a run's ``config.json`` reads rewards through the filter's masks (its agent needs the spec)."""
-    return config.get("model", {}).get("reward_source", "head") != "head"
+def _needs_masks(config: dict) -> bool:
+    """Whether a run's ``config.json`` needs the filter's masks (``ModelConfig.needs_masks``: its agent
+    is built with the spec)."""
+    model = config.get("model", {})
+    return model.get("reward_source", "head") != "head" or bool(model.get("success_terminates", False))
 
 
 def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | None = None):
@@ -304,7 +307,7 @@ def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | No
         if not cfg_file.is_file():
             raise ValueError(f"{path}: cannot find the run's config.json next to the checkpoint")
         config = json.loads(cfg_file.read_text())
-    if spec_file is None and _reads_masks(config):  # only rewards read through the masks need the spec
+    if spec_file is None and _needs_masks(config):  # only mask rewards and success_terminates need the spec
         snapshots = sorted((artifacts / "spec").glob("*.yaml"))
         spec_file = snapshots[0] if len(snapshots) == 1 else None
     spec = load_spec(spec_file) if spec_file is not None else None

@@ -83,12 +83,14 @@ class WorldModel(nn.Module):
         if self.termination is not None:  # a continue logit, starting at "continue"
             nn.init.zeros_(self.termination.net[-1].weight)
             nn.init.constant_(self.termination.net[-1].bias, 5.0)
-        if cfg.reward_source != "head":
+        if cfg.needs_masks:
             if mask_reward is None:
-                raise ValueError(f"reward_source {cfg.reward_source!r} needs the filter's masks (mask_reward)")
+                raise ValueError(
+                    f"reward_source {cfg.reward_source!r} / success_terminates needs the filter's masks (mask_reward)"
+                )
             if mask_reward.obs_dim != obs_dim:
                 raise ValueError(f"mask reward for {mask_reward.obs_dim}-dim observations, model has {obs_dim}")
-        self.mask_reward = mask_reward if cfg.reward_source != "head" else None
+        self.mask_reward = mask_reward if cfg.needs_masks else None
         self.excess_head = (
             mlp(feat, cfg.units, cfg.head_layers, mask_reward.n_points, cfg.layer_norm)
             if cfg.reward_source == "margins"
@@ -99,8 +101,10 @@ class WorldModel(nn.Module):
         )
 
     def tuned(self, feat: torch.Tensor) -> torch.Tensor | None:
-        """``[...]`` bool: the states whose read-through-the-masks reward says every mask is met (None
-        with the reward head, which does not say)."""
+        """``[...]`` bool: the states read as tuned — every mask met by the excesses the masks read
+        (``reward_source`` "masks" / "margins"), or a predicted reward above half the success bonus
+        (the reward head: the environment's reward is positive only for a tuned filter) — None
+        without the filter's masks."""
         return self.reward_and_tuned(feat)[1]
 
     def reward(self, feat: torch.Tensor) -> torch.Tensor:
@@ -110,10 +114,14 @@ class WorldModel(nn.Module):
         return self.reward_and_tuned(feat)[0]
 
     def reward_and_tuned(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """``reward(feat)`` and ``tuned(feat)`` from one pass of the excess head or decoder (the
-        imagination asks for both when ``success_terminates``)."""
-        if self.mask_reward is None:
-            return self.reward_head(feat), None
+        """``reward(feat)`` and ``tuned(feat)`` from one pass of the head they read (the imagination
+        asks for both when ``success_terminates``)."""
+        if self.cfg.reward_source == "head":
+            reward = self.reward_head(feat)
+            if self.mask_reward is None:
+                return reward, None
+            r = self.reward_head.decode(reward) if self.reward_head.log_scale > 0 else reward
+            return reward, r.detach() > 0.5 * self.mask_reward.success_bonus
         if self.excess_head is not None:
             excess = EXCESS_UNIT_DB * self.excess_head(feat)
         else:
@@ -150,7 +158,7 @@ class WorldModel(nn.Module):
             mse_obs = ((mean - obs) ** 2).mean()
             reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
             if (
-                self.mask_reward is not None
+                cfg.reward_source != "head"
             ):  # the reward behaviour learning reads, of the posterior, against the true one
                 mask_r = (
                     self.mask_reward.reward_of_excess(EXCESS_UNIT_DB * excess)
