@@ -157,9 +157,8 @@ class WorldModel(nn.Module):
         with torch.no_grad():
             mse_obs = ((mean - obs) ** 2).mean()
             reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
-            if (
-                cfg.reward_source != "head"
-            ):  # the reward behaviour learning reads, of the posterior, against the true one
+            # the reward behaviour learning reads, of the posterior, against the true one
+            if cfg.reward_source != "head":
                 mask_r = (
                     self.mask_reward.reward_of_excess(EXCESS_UNIT_DB * excess)
                     if self.excess_head is not None
