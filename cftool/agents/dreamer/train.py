@@ -284,8 +284,9 @@ def load_dreamer_policy(
 def _needs_masks(config: dict) -> bool:
     """Whether a run's ``config.json`` needs the filter's masks (``ModelConfig.needs_masks``: its agent
     is built with the spec)."""
-    model = config.get("model", {})
-    return model.get("reward_source", "head") != "head" or bool(model.get("success_terminates", False))
+    from cftool.config import config_from_dict
+
+    return config_from_dict(DreamerConfig, config).model.needs_masks
 
 
 def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | None = None):
