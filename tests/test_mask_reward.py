@@ -262,3 +262,54 @@ def test_success_terminates_ends_imagined_rollouts_at_states_read_as_tuned(monke
             model.reward_head.net[-1].bias.fill_(float(symlog(torch.tensor(reward))))
             torch.testing.assert_close(model.reward(feat), torch.full((4,), reward))
             assert bool(model.tuned(feat).all()) is tuned and bool(model.tuned(feat).any()) is tuned
+
+
+def test_mask_margin_tightens_the_imagined_masks():
+    """``mask_margin_db = m``: a state reads as tuned, and earns the bonus, only with every predicted
+    excess ≤ −m dB; a point inside its level by less than m is charged as a violation of the difference."""
+    spec = resolve_spec("6p2z")
+    mask_reward = MaskReward(spec)
+    for margin, tuned in ((0.0, True), (0.5, True), (1.5, False)):
+        cfg = tiny_config("6p2z", reward_source="margins", mask_margin_db=margin).model
+        model = WorldModel(spec.obs_dim, spec.n_screws, cfg, mask_reward)
+        feat = torch.randn(4, model.rssm.feat_dim)
+        with torch.no_grad():
+            model.excess_head[-1].weight.zero_()
+            model.excess_head[-1].bias.fill_(-0.1)  # every point 1 dB inside its level
+            reward, read = model.reward_and_tuned(feat)
+        assert bool(read.all()) is tuned and bool(read.any()) is tuned
+        expected = mask_reward.success_bonus if tuned else -mask_reward.reward_scale * mask_reward.n_points * 0.5
+        torch.testing.assert_close(reward, torch.full((4,), expected))
+    with pytest.raises(ValueError, match="mask_margin_db must be >= 0"):
+        tiny_config("6p2z", reward_source="margins", mask_margin_db=-1.0).validate()
+    with pytest.raises(ValueError, match="reward_source 'margins'"):
+        tiny_config("6p2z", mask_margin_db=1.0).validate()
+    with pytest.raises(ValueError, match="below excess_floor_db"):
+        tiny_config("6p2z", reward_source="margins", mask_margin_db=3.0).validate()
+    tiny_config("6p2z", reward_source="masks", mask_margin_db=3.0).validate()  # no floor on the decoded reading
+
+
+@pytest.mark.parametrize("source, terminates", [("margins", False), ("head", True)])
+def test_world_model_logs_its_tuned_reading_against_the_envs_success(source, terminates):
+    """``train/tuned_false_rate`` / ``train/tuned_missed_rate``: the share of replay rows the model
+    reads as tuned that the environment did not reward as tuned, and the reverse."""
+    spec = resolve_spec("6p2z")
+    cfg = tiny_config("6p2z", reward_source=source, success_terminates=terminates).model
+    model = WorldModel(spec.obs_dim, spec.n_screws, cfg, MaskReward(spec))
+    batch = _sequence_batch(spec, b=2, length=8)
+    batch["reward"][0, 3:] = spec.episode.success_bonus  # rows 3… of sequence 0: tuned, 5 of the 14 scored rows
+    with torch.no_grad():
+        if source == "margins":  # everything read as tuned
+            model.excess_head[-1].weight.zero_()
+            model.excess_head[-1].bias.fill_(-0.1)
+        else:  # nothing read as tuned
+            model.reward_head.net[-1].weight.zero_()
+            model.reward_head.net[-1].bias.fill_(float(symlog(torch.tensor(-1.0))))
+        metrics = model.loss(batch)[2]
+    false, missed = float(metrics["train/tuned_false_rate"]), float(metrics["train/tuned_missed_rate"])
+    if source == "margins":
+        assert (false, missed) == pytest.approx((9 / 14, 0.0))
+    else:
+        assert (false, missed) == pytest.approx((0.0, 5 / 14))
+    plain = WorldModel(spec.obs_dim, spec.n_screws, tiny_config("6p2z").model)
+    assert "train/tuned_false_rate" not in plain.loss(batch)[2]

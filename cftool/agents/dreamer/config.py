@@ -102,6 +102,9 @@ class ModelConfig:
     reward_source: str = "head"
     excess_loss_scale: float = 1.0  # weight of the mask-point excess head's loss (reward_source "margins")
     excess_floor_db: float = 3.0  # excess targets stop at −floor dB: points far inside their masks need no precision
+    # imagination reads the masks this many dB tighter ("margins" / "masks"): the bonus and the tuned reading need
+    # every predicted excess ≤ −margin, so a model error below the margin cannot grant them (the env's masks unchanged)
+    mask_margin_db: float = 0.0
     # an imagined state read as tuned ends its rollout, as the env ends the episode (WorldModel.tuned: the
     # masks' reading of the margins / decoded observation, or the reward head above half the success bonus)
     success_terminates: bool = False
@@ -216,6 +219,17 @@ class DreamerConfig(RunConfig):
             )
         if m.excess_loss_scale < 0 or not m.excess_floor_db > 0:
             raise ValueError("excess_loss_scale must be >= 0 and excess_floor_db > 0")
+        if m.mask_margin_db < 0:
+            raise ValueError("mask_margin_db must be >= 0 (dB the imagined masks are tighter than the spec's)")
+        if m.mask_margin_db > 0 and m.reward_source == "head":
+            raise ValueError(
+                "mask_margin_db applies to rewards read through the masks (reward_source 'margins' / 'masks')"
+            )
+        if m.reward_source == "margins" and not m.mask_margin_db < m.excess_floor_db:
+            raise ValueError(
+                f"mask_margin_db {m.mask_margin_db:g} must be below excess_floor_db {m.excess_floor_db:g}:"
+                " the excess head never predicts a point further inside its mask than the floor"
+            )
         if not 0.0 <= m.kl_balance <= 1.0:
             raise ValueError("kl_balance must be in [0, 1]")
 

@@ -126,7 +126,14 @@ class WorldModel(nn.Module):
             excess = EXCESS_UNIT_DB * self.excess_head(feat)
         else:
             excess = self.mask_reward.excess_db(self.decoder.mean_of(feat))
-        return self.mask_reward.reward_of_excess(excess), ~(excess.detach() > 0).any(-1)
+        return self._read_excess(excess)
+
+    def _read_excess(self, excess_db: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(reward, tuned) of per-point excesses ``[..., P]`` (dB) through the masks, tightened by
+        ``mask_margin_db``: a point counts as met only ``margin`` dB inside its level."""
+        if self.cfg.mask_margin_db > 0:
+            excess_db = excess_db + self.cfg.mask_margin_db
+        return self.mask_reward.reward_of_excess(excess_db), ~(excess_db.detach() > 0).any(-1)
 
     def loss(self, batch: dict[str, torch.Tensor]):
         """(total loss, posterior states ``[B, L, ...]``, metrics)."""
@@ -158,15 +165,20 @@ class WorldModel(nn.Module):
             mse_obs = ((mean - obs) ** 2).mean()
             reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
             # the reward behaviour learning reads, of the posterior, against the true one
+            rows = mask.sum().clamp(min=1)
             if cfg.reward_source != "head":
-                mask_r = (
-                    self.mask_reward.reward_of_excess(EXCESS_UNIT_DB * excess)
-                    if self.excess_head is not None
-                    else self.mask_reward(mean)
+                excess_db = (
+                    EXCESS_UNIT_DB * excess if self.excess_head is not None else self.mask_reward.excess_db(mean)
                 )
-                metrics["train/mask_reward_mae"] = ((mask_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(
-                    min=1
-                )
+                mask_r = self.mask_reward.reward_of_excess(excess_db)  # the spec's masks: the reading's accuracy
+                metrics["train/mask_reward_mae"] = ((mask_r - batch["reward"]).abs() * mask).sum() / rows
+                read_tuned = self._read_excess(excess_db)[1]
+            elif self.mask_reward is not None:
+                read_tuned = pred_r > 0.5 * self.mask_reward.success_bonus
+            if self.mask_reward is not None:  # the tuned reading of the posterior against the env's success
+                tuned = batch["reward"] > 0  # the env's reward is positive only for a tuned filter
+                metrics["train/tuned_false_rate"] = ((read_tuned & ~tuned).to(obs.dtype) * mask).sum() / rows
+                metrics["train/tuned_missed_rate"] = ((~read_tuned & tuned).to(obs.dtype) * mask).sum() / rows
         metrics.update(
             {
                 "train/model_loss": loss,
