@@ -19,8 +19,9 @@ import numpy as np
 import pytest
 
 GOLDEN = json.loads((Path(__file__).parent / "golden" / "training.json").read_text())
-#: The behaviour settings the golden Dreamer run was recorded with (the defaults changed since).
-GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5, "reward_source": "head"}
+#: The behaviour settings the golden Dreamer run was recorded with (the defaults changed since),
+#: stored with the values by the recorder.
+GOLDEN_DREAMER_SETTINGS = GOLDEN["dreamer_settings"]
 
 
 def _same(history, expected, rel: float) -> None:

@@ -17,7 +17,8 @@ from pathlib import Path
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-#: Dreamer behaviour settings of the recorded run (the defaults when it was recorded; they changed since).
+#: Dreamer behaviour settings of the recorded run (the defaults when it was recorded; they changed since),
+#: written into training.json beside the values, where the golden test reads them.
 GOLDEN_DREAMER_SETTINGS = {"actor_lr": 8e-5, "critic_lr": 8e-5, "reward_source": "head"}
 
 SAC_KEYS = (
@@ -75,7 +76,11 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         os.chdir(tmp)
         uri = f"sqlite:///{tmp}/mlflow.db"
-        golden = {"sac": histories(sac_run(uri), SAC_KEYS), "dreamer": histories(dreamer_run(uri), DREAMER_KEYS)}
+        golden = {
+            "sac": histories(sac_run(uri), SAC_KEYS),
+            "dreamer": histories(dreamer_run(uri), DREAMER_KEYS),
+            "dreamer_settings": GOLDEN_DREAMER_SETTINGS,
+        }
     OUT.write_text(json.dumps(golden, indent=1) + "\n")
     print(f"wrote {OUT}", file=sys.stderr)
 
