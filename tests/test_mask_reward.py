@@ -287,6 +287,10 @@ def test_mask_margin_tightens_the_imagined_masks():
     with pytest.raises(ValueError, match="below excess_floor_db"):
         tiny_config("6p2z", reward_source="margins", mask_margin_db=3.0).validate()
     tiny_config("6p2z", reward_source="masks", mask_margin_db=3.0).validate()  # no floor on the decoded reading
+    from cftool.agents.dreamer.train import ENTRY_POINTS
+
+    described = ENTRY_POINTS.describe(tiny_config("6p2z", reward_source="margins", mask_margin_db=1.5))[0]
+    assert "rewards from learned mask margins 1.5 dB inside their levels" in described
 
 
 @pytest.mark.parametrize("source, terminates", [("margins", False), ("head", True)])

@@ -178,6 +178,8 @@ def _description(config: DreamerConfig) -> str:
     masks = {"masks": ", rewards read through the masks", "margins": ", rewards from learned mask margins"}.get(
         source, ""
     )
+    if config.model.mask_margin_db > 0:
+        masks += f" {config.model.mask_margin_db:g} dB inside their levels"
     ends = ", imagination ends at tuned states" if config.model.success_terminates else ""
     return f"Dreamer (decoder σ {config.model.decoder_std}{masks}{ends})"
 
