@@ -824,7 +824,10 @@ def train_dreamer(
         None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."
     ),
     train_every: Optional[int] = typer.Option(
-        None, "--train-every", min=1, help="Env steps per update, when no --train-ratio is given (default 5)."
+        None,
+        "--train-every",
+        min=1,
+        help="Env steps per update, when no --train-ratio is given (default 2 for 6p2z, 5 otherwise).",
     ),
     train_ratio: Optional[float] = typer.Option(
         None,

@@ -435,7 +435,9 @@ def test_two_updates_match_the_former_update():
 @pytest.mark.slow
 def test_default_6p2z_update_matches_the_former_update():
     """The default 6p2z sizes (808 observations, 13 screws, batch 16 × 32, horizon 12 from 128 starts)."""
-    agent = make_agent(808, 13, config=default_config("6p2z"))
+    config = default_config("6p2z")  # the default sizes, with the reward head the reference update implements
+    config.model.reward_source, config.model.mask_margin_db, config.model.success_terminates = "head", 0.0, False
+    agent = make_agent(808, 13, config=config)
     ref = with_reference_optimizers(agent)
     batch = seeded_batch(agent)
     torch.manual_seed(0)

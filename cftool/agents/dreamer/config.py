@@ -47,6 +47,16 @@ Actor and critic learn at 3e-4 (DreamerV2: 8e-5): the policy follows the world m
 6p2z seeds 0–2 it tuned more filters at 16k on every seed and more at 32k on average, though not on
 every seed (the numbers are in the CHANGELOG).
 
+The filter presets (:data:`FILTER_PRESETS`) end imagined rollouts at states read as tuned
+(``success_terminates``): with the reward head, imagination went on past success and a state read as
+tuned earned the +100 bonus on every further step, so the critic's value grew to several times the
+largest possible return, and 8p4z seed 2 lost its policy after 99.6 % at 80k (0.0 % at 100k; with
+the rollouts ending there, 100.0 %). On 6p2z the imagined reward is read through the masks from a
+head of the per-point excesses (``reward_source = "margins"``), masks tightened by 1 dB
+(``mask_margin_db``), at a replay ratio of 256: without the margin the high ratio learned fast and then
+collapsed (seeds 0–2: 0.4–20.8 % at 16k after up to 95.2 % at 12k); with it, seeds 0–2 tuned 92.8 %,
+100 % and 100 % at 16k and none lost it.
+
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
 A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
@@ -70,6 +80,19 @@ DEFAULT_EVAL_EVERY = {"6p2z": 4_000, "8p4z": 10_000}
 #: Large evaluations (``milestone_n`` filters) at these multiples, e.g. the paper's 16k and 32k.
 DEFAULT_MILESTONE_EVERY = {"6p2z": 16_000, "8p4z": 50_000}
 FALLBACK_STEPS = 32_000
+#: Per-filter settings on top of the dataclass defaults, as DreamerV3 keeps per-domain configs: each
+#: is what measured best on that filter (module docstring; numbers in the CHANGELOG). Other filters
+#: (``--spec``) get :data:`FALLBACK_PRESET`. A ``--set`` or command-line option overrides them.
+FILTER_PRESETS: dict[str, dict[str, Any]] = {
+    "6p2z": {
+        "train_every": 2,  # a replay ratio of 256 with 16 × 32 sequences
+        "model.reward_source": "margins",
+        "model.mask_margin_db": 1.0,
+        "model.success_terminates": True,
+    },
+    "8p4z": {"model.success_terminates": True},
+}
+FALLBACK_PRESET: dict[str, Any] = {"model.success_terminates": True}
 
 
 @dataclass
@@ -252,13 +275,23 @@ def parse_decoder_std(value: Any) -> str | float:
 
 
 def default_config(filter_name: str, **overrides: Any) -> DreamerConfig:
-    """Paper-sized defaults (6p2z: 32k steps, eval every 4k, 1000 filters at 16k and 32k; 8p4z: 100k)."""
+    """Paper-sized defaults (6p2z: 32k steps, eval every 4k, 1000 filters at 16k and 32k; 8p4z: 100k)
+    with the filter's :data:`FILTER_PRESETS`."""
     steps = overrides.pop("total_steps", None) or DEFAULT_STEPS.get(filter_name, FALLBACK_STEPS)
     eval_every = overrides.pop("eval_every", None) or DEFAULT_EVAL_EVERY.get(filter_name, max(1, steps // 8))
     if "milestone_every" not in overrides:
         overrides["milestone_every"] = DEFAULT_MILESTONE_EVERY.get(filter_name, steps // 2 or None)
-    model = overrides.pop("model", None) or ModelConfig()
-    return DreamerConfig(filter=filter_name, total_steps=steps, eval_every=eval_every, model=model, **overrides)
+    model = overrides.pop("model", None)
+    preset = FILTER_PRESETS.get(filter_name, FALLBACK_PRESET)
+    top = {k: v for k, v in preset.items() if "." not in k and k not in overrides}
+    config = DreamerConfig(
+        filter=filter_name, total_steps=steps, eval_every=eval_every, model=model or ModelConfig(), **top, **overrides
+    )
+    if model is None:  # a ModelConfig passed in is taken as it is
+        for key, value in preset.items():
+            if key.startswith("model."):
+                setattr(config.model, key.removeprefix("model."), value)
+    return config
 
 
 def tiny_config(filter_name: str = "6p2z", **overrides: Any) -> DreamerConfig:
