@@ -121,12 +121,17 @@ class WorldModel(nn.Module):
             if self.mask_reward is None:
                 return reward, None
             r = self.reward_head.decode(reward) if self.reward_head.log_scale > 0 else reward
-            return reward, r.detach() > 0.5 * self.mask_reward.success_bonus
+            return reward, self._reads_tuned(r.detach())
         if self.excess_head is not None:
             excess = EXCESS_UNIT_DB * self.excess_head(feat)
         else:
             excess = self.mask_reward.excess_db(self.decoder.mean_of(feat))
         return self._read_excess(excess)
+
+    def _reads_tuned(self, reward: torch.Tensor) -> torch.Tensor:
+        """The reward head's tuned reading of predicted rewards (reward units): above half the success
+        bonus — the environment's reward is positive only for a tuned filter."""
+        return reward > 0.5 * self.mask_reward.success_bonus
 
     def _read_excess(self, excess_db: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(reward, tuned) of per-point excesses ``[..., P]`` (dB) through the masks, tightened by
@@ -163,9 +168,9 @@ class WorldModel(nn.Module):
             metrics["train/termination_loss"] = term_loss
         with torch.no_grad():
             mse_obs = ((mean - obs) ** 2).mean()
-            reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / mask.sum().clamp(min=1)
-            # the reward behaviour learning reads, of the posterior, against the true one
             rows = mask.sum().clamp(min=1)
+            reward_mae = ((pred_r - batch["reward"]).abs() * mask).sum() / rows
+            # the reward behaviour learning reads, of the posterior, against the true one
             if cfg.reward_source != "head":
                 excess_db = (
                     EXCESS_UNIT_DB * excess if self.excess_head is not None else self.mask_reward.excess_db(mean)
@@ -174,7 +179,7 @@ class WorldModel(nn.Module):
                 metrics["train/mask_reward_mae"] = ((mask_r - batch["reward"]).abs() * mask).sum() / rows
                 read_tuned = self._read_excess(excess_db)[1]
             elif self.mask_reward is not None:
-                read_tuned = pred_r > 0.5 * self.mask_reward.success_bonus
+                read_tuned = self._reads_tuned(pred_r)
             if self.mask_reward is not None:  # the tuned reading of the posterior against the env's success
                 tuned = batch["reward"] > 0  # the env's reward is positive only for a tuned filter
                 metrics["train/tuned_false_rate"] = ((read_tuned & ~tuned).to(obs.dtype) * mask).sum() / rows
