@@ -660,7 +660,8 @@ def _train_command(
             if config.variant_suffix is None and any(key not in RUN_ONLY_FIELDS for key in changed):
                 typer.echo(
                     f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
-                    f"'cftool compare' will pool this run with the '{kind.variant_of(config)}' runs.",
+                    f"this run joins the '{kind.variant_of(config)}' runs, and 'cftool compare' compares "
+                    "only those trained with the settings of the variant's newest run.",
                     err=True,
                 )
             config.validate()
@@ -1082,6 +1083,12 @@ def compare(
         help="Pool runs of every version of the filter's spec file "
         "(default: only runs of the current file, by its SHA-256).",
     ),
+    pool_settings: bool = typer.Option(
+        False,
+        "--pool-settings",
+        help="Pool every run of a variant whatever its settings (default: only the runs trained with the "
+        "settings of the variant's newest run; the others are listed as notes).",
+    ),
 ) -> None:
     """Sample-complexity tables and learning curves from the tracked runs."""
     from cftool import compare as cmp
@@ -1114,7 +1121,7 @@ def compare(
 
     uri = check_tracking_store(tracking_uri)
     try:
-        data = cmp.load_store(filter_name, uri, spec_sha256=spec_sha256)
+        data = cmp.load_store(filter_name, uri, spec_sha256=spec_sha256, pool_settings=pool_settings)
         comparison = cmp.compare(data, target_values)
     except cmp.CompareError as exc:
         fail(f"{exc} in {tracking.describe_uri(uri)}", code=1)

@@ -10,6 +10,10 @@ What is read (the run contract of :mod:`cftool.tracking`)
     learning curve of one seed. When several training runs share a group and a seed (a rerun), the
     newest finished one that has evaluated is used, else the newest one that has evaluated; the
     others are listed as notes. Runs that have not evaluated yet are left out (a note says so).
+    Within a group, only the runs trained with the settings of its newest evaluated run are used
+    (their params, less those of how a run is evaluated, logged and named): a variant name made under
+    a former default would otherwise pool two configurations into one curve; a note names each run
+    left out and the settings that differ (``pool_settings`` / ``--pool-settings`` keeps them all).
     *Evaluation runs* (``run_kind`` evaluation) with a ``training_run_id`` give the final success
     rate of that training run: the evaluation at the highest training step evaluated (among
     evaluations of the same step the largest, most filters, then the newest), with its ``eval/n``
@@ -97,7 +101,7 @@ REFERENCE_VARIANTS = ("sb3-default", "default")
 OUTPUT_FILES = ("summary.csv", "summary.md", "curves.csv", "curves.png", "profiles.csv", "profiles.png")
 _EPS = 1e-12
 
-RUN_COLUMNS = ["run_id", "algorithm", "variant", "seed", "status", "start_time", "eval_n"]
+RUN_COLUMNS = ["run_id", "algorithm", "variant", "seed", "status", "start_time", "eval_n", "settings"]
 CURVE_COLUMNS = ["run_id", "step", "success_rate", "ci_low", "ci_high", "n"]
 EVAL_COLUMNS = ["run_id", "training_run_id", "algorithm", "variant", "seed", "step", "n", "success_rate", "start_time"]
 #: Per-seed final success of the training groups (:attr:`Comparison.finals`).
@@ -116,9 +120,10 @@ class CompareData:
     """What a comparison reads, as plain tables.
 
     ``runs``: the training runs, one row each (:data:`RUN_COLUMNS`; ``seed`` a string, ``eval_n``
-    the run's param or NaN). ``curves``: their in-training evaluations (:data:`CURVE_COLUMNS`, one
-    row per run and step; ``ci_low``/``ci_high``/``n`` NaN where not logged). ``evaluations``: the
-    evaluation runs (:data:`EVAL_COLUMNS`; ``training_run_id`` empty for baselines).
+    the run's param or NaN, ``settings`` its :func:`training_settings`, None where unknown).
+    ``curves``: their in-training evaluations (:data:`CURVE_COLUMNS`, one row per run and step;
+    ``ci_low``/``ci_high``/``n`` NaN where not logged). ``evaluations``: the evaluation runs
+    (:data:`EVAL_COLUMNS`; ``training_run_id`` empty for baselines).
     """
 
     filter_name: str
@@ -220,6 +225,54 @@ def select_training_runs(runs: "pd.DataFrame", evaluated: set[str] | None = None
         keep.assign(_key=keep["seed"].map(_seed_key)).sort_values(["algorithm", "variant", "_key"]).drop(columns="_key")
     )
     return keep.reset_index(drop=True), notes
+
+
+def training_settings(params: dict[str, str]) -> tuple[tuple[str, str], ...]:
+    """The params that say what a run trains, sorted: all but those of how it is evaluated, logged,
+    computed or named (:data:`cftool.training.config.RUN_ONLY_FIELDS`) and where its filter and
+    data come from (the spec file is checked by its hash instead)."""
+    from cftool.training.config import RUN_ONLY_FIELDS
+
+    ignored = RUN_ONLY_FIELDS | {"filter", "spec_file", "dataset_root"}
+    return tuple(sorted((k, str(v)) for k, v in params.items() if k not in ignored))
+
+
+def setting_differences(a: Sequence[tuple[str, str]], b: Sequence[tuple[str, str]]) -> list[tuple[str, str, str]]:
+    """``(key, value in a, value in b)`` for every key both have with different values. A key only one
+    of them has is no difference: a later version logs settings an earlier one did not have."""
+    left, right = dict(a), dict(b)
+    return [(k, left[k], right[k]) for k in sorted(left.keys() & right.keys()) if left[k] != right[k]]
+
+
+def keep_newest_settings(runs: "pd.DataFrame", evaluated: set[str]) -> tuple["pd.DataFrame", list[str]]:
+    """Per group (algorithm, variant), only the runs trained with the settings of the group's newest
+    evaluated run; a note per run left out names the settings that differ. A variant's name is a
+    label, so runs made under a former default share it with the current ones; pooled, they would
+    make one curve of two configurations. Runs whose settings are unknown (None) are kept."""
+    if runs.empty or "settings" not in runs:
+        return runs, []
+    notes: list[str] = []
+    drop = []
+    for (algorithm, variant), members in runs.groupby(["algorithm", "variant"], sort=False):
+        has_settings = members["settings"].map(lambda x: isinstance(x, tuple))
+        known = members[members["run_id"].isin(evaluated) & has_settings]
+        if known.empty:
+            continue
+        newest = known.sort_values("start_time", ascending=False).iloc[0]
+        for row in known.itertuples():  # a run that has not evaluated is left out anyway, with its own note
+            if row.run_id == newest.run_id:
+                continue
+            diff = setting_differences(row.settings, newest.settings)
+            if not diff:
+                continue
+            drop.append(row.Index)
+            shown = ", ".join(f"{k}={mine} (not {theirs})" for k, mine, theirs in diff[:3])
+            more = f" and {len(diff) - 3} more" if len(diff) > 3 else ""
+            notes.append(
+                f"{group_label(algorithm, variant)} seed {row.seed}: run {row.run_id} left out: trained with "
+                f"{shown}{more}, unlike the group's newest run {newest.run_id}; --pool-settings keeps it"
+            )
+    return runs.drop(index=drop), notes
 
 
 # --- statistics ----------------------------------------------------------------------------------
@@ -1137,14 +1190,20 @@ def _float_or_nan(value: Any) -> float:
 
 
 def load_store(
-    filter_name: str, tracking_uri: str | None = None, spec_sha256: str | set[str] | None = None
+    filter_name: str,
+    tracking_uri: str | None = None,
+    spec_sha256: str | set[str] | None = None,
+    pool_settings: bool = False,
 ) -> CompareData:
     """Read the filter's training and evaluation runs from the store (see the module docstring).
 
     ``spec_sha256``: keep only runs of that version of the spec (their ``spec_sha256`` tag is this
     value or one of this set, see :func:`cftool.tracking.spec_hashes`;
     an evaluation run without the tag follows its training run): a recalibrated spec is another
-    task, and its runs must not pool with the old ones. None keeps every run."""
+    task, and its runs must not pool with the old ones. None keeps every run.
+
+    ``pool_settings``: keep every run of a group, whatever its settings (default: only those of the
+    group's newest evaluated run, :func:`keep_newest_settings`)."""
     import pandas as pd
 
     from cftool import tracking
@@ -1171,8 +1230,14 @@ def load_store(
             "start_time": run.info.start_time or 0,
         }
         if kind == tracking.RUN_KIND_TRAINING:
+            params = run.data.params
             train_rows.append(
-                {**base, "status": run.info.status, "eval_n": _float_or_nan(run.data.params.get("eval_n"))}
+                {
+                    **base,
+                    "status": run.info.status,
+                    "eval_n": _float_or_nan(params.get("eval_n")),
+                    "settings": training_settings(params),
+                }
             )
         elif kind == tracking.RUN_KIND_EVALUATION and run.info.status == "FINISHED":
             eval_rows.append((base, tags.get(tracking.TRAINING_RUN_TAG, ""), run))
@@ -1201,6 +1266,12 @@ def load_store(
         curve_frames.append(frame[CURVE_COLUMNS])
     curves = pd.concat(curve_frames, ignore_index=True) if curve_frames else pd.DataFrame(columns=CURVE_COLUMNS)
     notes = []
+    if not pool_settings:
+        kept, notes = keep_newest_settings(runs, set(curves["run_id"]))
+        left_out = set(runs["run_id"]) - set(kept["run_id"])
+        runs = kept.reset_index(drop=True)
+        curves = curves[~curves["run_id"].isin(left_out)].reset_index(drop=True)
+        eval_rows = [row for row in eval_rows if row[1] not in left_out]
     if other_spec["training"] or other_spec["evaluation"]:
         notes.append(
             f"left out {other_spec['training']} training and {other_spec['evaluation']} evaluation run(s) "

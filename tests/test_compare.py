@@ -88,6 +88,7 @@ def _training_run(
     kind: bool = True,
     spec_sha: str = SPEC_SHA,
     filter_name: str = FILTER,
+    params: dict | None = None,
 ):
     tags = tracking.standard_tags(
         algorithm, filter_name, int(seed), variant=variant, extra={tracking.SPEC_HASH_TAG: spec_sha}
@@ -95,7 +96,7 @@ def _training_run(
     if not kind:
         del tags[tracking.RUN_KIND_TAG]  # an older store: no run_kind tag
     run = tracking.start_run(filter_name, tracking.run_name(algorithm, int(seed), variant), tags=tags)
-    run.log_params({"eval_n": 500 if n is None else n})
+    run.log_params({"eval_n": 500 if n is None else n, **(params or {})})
     for step, rate in zip(steps, rates):
         metrics = {"eval/success_rate": rate, "eval/mean_return": 10 * rate}
         if n is not None:
@@ -665,6 +666,46 @@ def test_runs_of_other_spec_versions_are_left_out_unless_asked_for(in_store, tmp
         ["compare", "--filter", FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "b"), "--no-log", "--all-specs"],
     )
     assert everything.exit_code == 0 and "ppo" in everything.stdout, everything.output
+
+
+def test_runs_of_a_former_default_are_left_out_of_the_variant_unless_pooled(tmp_path, monkeypatch):
+    """Runs that share a variant name but were trained with other settings (a former default) are not
+    pooled with the newest run's settings: the note names the differing settings; run-only settings
+    (threads, eval_n, seed, total_steps) and a setting only the newer run logs are no difference."""
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv(tracking.TRACKING_URI_ENV, uri)
+    monkeypatch.setattr(cmp, "RLIABLE_RESAMPLES", FAST_RESAMPLES)
+    steps = [10_000, 20_000, 30_000]
+    former = {"train_every": 5, "model.reward_source": "head", "threads": 2, "total_steps": 30_000}
+    current = {"train_every": 2, "model.reward_source": "margins", "threads": 1, "total_steps": 100_000}
+    made = {}
+    for seed, curve in (("0", [0.0, 0.5, 0.95]), ("1", [0.0, 0.2, 0.91]), ("2", [0.0, 0.0, 0.1])):
+        made[f"former{seed}"] = _training_run("dreamer", "learned", seed, steps, curve, 250, params=former)
+    for seed, extra in (("0", {}), ("1", {"model.mask_margin_db": 1.0})):  # a setting the former code did not log
+        made[f"current{seed}"] = _training_run(
+            "dreamer", "learned", seed, steps, [0.92, 1.0, 1.0], 1000, params={**current, **extra}
+        )
+    data = cmp.load_store(FILTER, uri)
+    kept = set(data.runs["run_id"])
+    assert kept == {made["current0"].run_id, made["current1"].run_id}
+    assert set(data.curves["run_id"]) == kept
+    left_out = [n for n in data.notes if "left out: trained with" in n]
+    assert len(left_out) == 3, data.notes
+    assert all("model.reward_source=head (not margins), train_every=5 (not 2)" in n for n in left_out)
+    assert any(n.startswith("dreamer/learned seed 2: run " + made["former2"].run_id) for n in left_out)
+    row = _row(cmp.compare(data, (0.9,)), "dreamer/learned")
+    assert row["seeds"] == 2 and row["steps_to_90_per_seed"] == "10000;10000"
+    pooled = cmp.compare(cmp.load_store(FILTER, uri, pool_settings=True), (0.9,))
+    row = _row(pooled, "dreamer/learned")  # the newest run per seed, and seed 2 of the former settings
+    assert row["seeds"] == 3 and row["steps_to_90_per_seed"].startswith("10000;10000;")
+    monkeypatch.delenv(tracking.TRACKING_URI_ENV)
+    cli = runner.invoke(app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--no-log", "--out", "a"])
+    assert cli.exit_code == 0 and "train_every=5 (not 2)" in cli.stderr, cli.output
+    cli = runner.invoke(
+        app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--no-log", "--out", "b", "--pool-settings"]
+    )
+    assert cli.exit_code == 0 and "left out: trained with" not in cli.stderr, cli.output
 
 
 def test_cli_default_out_folder_and_no_log(in_store):

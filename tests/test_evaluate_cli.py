@@ -547,6 +547,6 @@ def test_train_dreamer_set_changes_config_fields_and_logs_them(uri, monkeypatch)
     params = run.get().data.params
     assert params["model.discount"] == "0.5" and params["batch_length"] == "6" and run.tags["variant"] == "learned-g05"
     result = runner.invoke(app, [*args, "--set", "model.horizon=2"])
-    assert result.exit_code == 0 and "will pool this run with the 'learned' runs" in result.stderr
+    assert result.exit_code == 0 and "this run joins the 'learned' runs" in result.stderr
     result = runner.invoke(app, [*args, "--set", "model.horizon=two"])
     assert result.exit_code == 2 and "--set model.horizon=two: expected int" in result.stderr
