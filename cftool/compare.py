@@ -1231,10 +1231,13 @@ def load_store(
         }
         if kind == tracking.RUN_KIND_TRAINING:
             params = run.data.params
+            status = run.info.status
+            if status == "RUNNING" and tracking.process_state(tags.get(tracking.PROCESS_TAG)) == "gone":
+                status = "RUNNING (its process is gone)"
             train_rows.append(
                 {
                     **base,
-                    "status": run.info.status,
+                    "status": status,
                     "eval_n": _float_or_nan(params.get("eval_n")),
                     "settings": training_settings(params),
                 }

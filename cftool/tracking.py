@@ -20,7 +20,8 @@ What a run holds
     (:func:`cftool.config.flatten_config`). Tags (:func:`standard_tags`): ``algorithm``,
     ``variant``, ``filter``, ``seed``, ``cftool_version``, ``run_kind`` (training, evaluation, parent
     of a multi-seed training, comparison), ``git_commit`` (when the package runs from a git
-    checkout; ``git_dirty`` says whether it had uncommitted changes). Metrics are logged
+    checkout; ``git_dirty`` says whether it had uncommitted changes), ``cftool.process`` (the
+    process training it, :data:`PROCESS_TAG`). Metrics are logged
     with ``step`` = environment steps. Artifacts: ``config.yaml``/``config.json``, the spec file the
     run trained on, checkpoints, plots. At its end a run logs the summary metrics
     (:func:`log_summary`): the final success in % with its 95 % interval, the environment steps and
@@ -161,6 +162,10 @@ class RunNotFound(TrackingError):
     """No run has the id or name that was asked for."""
 
 
+class RunInUse(TrackingError):
+    """A run that a live process on this machine is still training (resuming it would make two writers)."""
+
+
 class StoreError(TrackingError):
     """A tracking URI that cannot work (:func:`check_store`); ``usage`` marks a malformed URI (exit 2)."""
 
@@ -225,6 +230,7 @@ def standard_tags(
         "seed": str(seed),
         "cftool_version": __version__,
         RUN_KIND_TAG: RUN_KIND_TRAINING,
+        PROCESS_TAG: process_tag(),
     }
     commit, dirty = git_state()
     if commit:
@@ -235,6 +241,44 @@ def standard_tags(
     for key, value in (extra or {}).items():
         tags[key] = str(value)
     return tags
+
+
+#: ``host:pid:start`` of the process that trains a run (set when it starts and at each resume; start
+#: is the process's start time in clock ticks since boot, so a reused pid is not mistaken for it).
+#: A run that MLflow still calls RUNNING is one that a live process trains, or one whose process died
+#: without ending it (killed, out of memory, a reboot): :func:`process_state` tells which on this machine.
+PROCESS_TAG = "cftool.process"
+
+
+def _process_start(pid: int) -> str | None:
+    """The start time of process ``pid`` (field 22 of ``/proc/PID/stat``), None where unavailable."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    fields = stat.rsplit(")", 1)[-1].split()  # the name in parentheses may hold spaces
+    return fields[19] if len(fields) > 19 else None
+
+
+def process_tag(pid: int | None = None) -> str:
+    """The :data:`PROCESS_TAG` value of process ``pid`` (this one by default)."""
+    import socket
+
+    pid = os.getpid() if pid is None else pid
+    return f"{socket.gethostname()}:{pid}:{_process_start(pid) or ''}"
+
+
+def process_state(tag: str | None) -> str:
+    """``alive`` (the process of :data:`PROCESS_TAG` value ``tag`` still runs), ``gone`` (it does not),
+    or ``unknown`` (no tag, another machine, or no ``/proc`` to look in)."""
+    import socket
+
+    if not tag or tag.count(":") < 2:
+        return "unknown"
+    host, pid, start = tag.rsplit(":", 2)
+    if host != socket.gethostname() or not pid.isdigit() or not start or not Path("/proc/self/stat").exists():
+        return "unknown"
+    return "alive" if _process_start(int(pid)) == start else "gone"
 
 
 # --- MLflow plumbing -----------------------------------------------------------------------------

@@ -708,6 +708,25 @@ def test_runs_of_a_former_default_are_left_out_of_the_variant_unless_pooled(tmp_
     assert cli.exit_code == 0 and "left out: trained with" not in cli.stderr, cli.output
 
 
+def test_a_running_run_whose_process_is_gone_is_named_so(tmp_path, monkeypatch):
+    import subprocess
+    import sys
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv(tracking.TRACKING_URI_ENV, uri)
+    gone = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    tag = tracking.process_tag(gone.pid)
+    gone.kill()
+    gone.wait()
+    crashed = _training_run("dreamer", "learned", "0", [10_000], [0.5], 250, status="RUNNING")
+    crashed.set_tags({tracking.PROCESS_TAG: tag})
+    live = _training_run("dreamer", "learned", "1", [10_000], [0.5], 250, status="RUNNING")  # this process
+    notes = cmp.compare(cmp.load_store(FILTER, uri), (0.9,)).notes
+    assert f"dreamer/learned seed 0: run {crashed.run_id} is RUNNING (its process is gone); " in " ".join(notes)
+    assert f"dreamer/learned seed 1: run {live.run_id} is RUNNING; its evaluations so far are used" in notes
+
+
 def test_cli_default_out_folder_and_no_log(in_store):
     root, uri, _ = in_store
     before = set(_comparison_runs(uri))

@@ -592,6 +592,53 @@ def test_resume_errors(store):
     assert "drop --seed" in line
 
 
+def test_process_state_tells_a_live_process_from_a_gone_one():
+    from cftool import tracking
+
+    assert tracking.process_state(tracking.process_tag()) == "alive"
+    done = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(30)"])
+    try:
+        tag = tracking.process_tag(done.pid)
+        assert tracking.process_state(tag) == "alive"
+    finally:
+        done.kill()
+        done.wait()
+    assert tracking.process_state(tag) == "gone"
+    host, pid, start = tracking.process_tag().rsplit(":", 2)
+    assert tracking.process_state(f"{host}:{pid}:{int(start) + 1}") == "gone"  # a reused pid is not it
+    assert tracking.process_state(f"another-host:{pid}:{start}") == "unknown"
+    for tag in (None, "", "garbage", f"{host}:x:1"):
+        assert tracking.process_state(tag) == "unknown"
+
+
+def test_resume_refuses_a_run_its_live_process_still_trains_and_takes_over_a_gone_one(store):
+    """A run left RUNNING: resuming it beside the process that still trains it would make two writers
+    of one run (refused, exit 1, the run untouched); once that process is gone, resume goes on."""
+    from cftool import tracking
+    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.cli import app
+
+    result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
+    run = tracking.find_run(result.run_id, tracking_uri=store)
+    assert run.tags[tracking.PROCESS_TAG] == tracking.process_tag()
+    other = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        run.set_tags({tracking.PROCESS_TAG: tracking.process_tag(other.pid)})
+        run.mark_running()  # as if ``other`` were still training it
+        args = ["train-dreamer", "--resume", result.run_id, "--steps", "80", "--tracking-uri", store, "--no-progress"]
+        line = _one_error_line(runner.invoke(app, args), code=1)
+        assert f"still being trained by process {other.pid} on this machine" in line
+        assert run.get().info.status == "RUNNING" and int(run.get().data.params["total_steps"]) == 60
+    finally:
+        other.kill()
+        other.wait()
+    out = runner.invoke(app, args)
+    assert out.exit_code == 0, out.output
+    assert "its process is gone" in out.output
+    resumed = tracking.find_run(result.run_id, tracking_uri=store)
+    assert resumed.get().info.status == "FINISHED" and resumed.tags[tracking.PROCESS_TAG] == tracking.process_tag()
+
+
 def test_milestones_evaluate_on_more_filters_and_at_the_end(store):
     from cftool import tracking
     from cftool.agents.dreamer.train import train_dreamer

@@ -247,9 +247,20 @@ def resume_run(
     config.validate()
     spec = load_spec(run_spec_file(run, config.filter))
     if run.get().info.status == "RUNNING":
-        console.print(
-            f"[yellow]Warning: {who} is marked RUNNING (a crashed process, or one still training it).[/yellow]"
+        owner = run.tags.get(tracking.PROCESS_TAG)
+        owner_state = tracking.process_state(owner)
+        if owner_state == "alive" and owner != tracking.process_tag():
+            pid = owner.rsplit(":", 2)[1]
+            raise tracking.RunInUse(
+                f"{who} is still being trained by process {pid} on this machine: stop it first "
+                f"(Ctrl-C in its terminal, or kill {pid}: it saves a checkpoint), then resume"
+            )
+        why = (
+            "its process is gone: killed or crashed before it could end the run"
+            if owner_state == "gone"
+            else "a crashed process, or one still training it on another machine"
         )
+        console.print(f"[yellow]Warning: {who} is marked RUNNING ({why}).[/yellow]")
     used = setup_torch(config.threads)
     return RunSession(
         run,
@@ -294,6 +305,7 @@ def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], prog
             run.write_config_files(config)
             run.set_tags(
                 {
+                    tracking.PROCESS_TAG: tracking.process_tag(),
                     "total_steps": config.total_steps,
                     "torch_threads": session.threads,
                     f"env_seed.{session.segment}": session.env_seed,
