@@ -1132,7 +1132,10 @@ def compare(
     for note in comparison.notes:
         typer.echo(f"Note: {note}", err=True)
     wide = not sys.stdout.isatty() and not os.environ.get("COLUMNS")  # a file or pipe: do not wrap the table at 80
-    Console(width=200 if wide else None).print(cmp.rich_table(comparison))
+    console = Console(width=200 if wide else None)
+    console.print(cmp.rich_table(comparison))
+    if comparison.seeds is not None and len(comparison.seeds):
+        console.print(cmp.rich_seed_table(comparison))
     out_dir = out if out is not None else Path(f"compare-{filter_name}")
     paths: list[Path] = []
     _write_output(

@@ -98,7 +98,15 @@ PROFILE_TAUS = tuple(t / 10 for t in range(1001))
 REFERENCE_ALGORITHM = "sac"
 REFERENCE_VARIANTS = ("sb3-default", "default")
 #: Files written to ``--out`` and logged to the comparison run.
-OUTPUT_FILES = ("summary.csv", "summary.md", "curves.csv", "curves.png", "profiles.csv", "profiles.png")
+OUTPUT_FILES = (
+    "summary.csv",
+    "summary.md",
+    "curves.csv",
+    "curves.png",
+    "profiles.csv",
+    "profiles.png",
+    "seeds.csv",
+)
 _EPS = 1e-12
 
 RUN_COLUMNS = ["run_id", "algorithm", "variant", "seed", "status", "start_time", "eval_n", "settings"]
@@ -106,6 +114,8 @@ CURVE_COLUMNS = ["run_id", "step", "success_rate", "ci_low", "ci_high", "n"]
 EVAL_COLUMNS = ["run_id", "training_run_id", "algorithm", "variant", "seed", "step", "n", "success_rate", "start_time"]
 #: Per-seed final success of the training groups (:attr:`Comparison.finals`).
 FINAL_COLUMNS = ["group", "seed", "run_id", "step", "n", "successes", "success_rate", "source"]
+#: Per-seed rows of :func:`seed_table` before the per-target columns ``steps_to_T``.
+SEED_COLUMNS = ["group", "seed", "run_id", "last_step"]
 
 
 class CompareError(ValueError):
@@ -146,6 +156,7 @@ class Comparison:
     reference: str | None  # label of the SAC reference group, None if there is none
     notes: list[str] = field(default_factory=list)
     finals: "pd.DataFrame | None" = None
+    seeds: "pd.DataFrame | None" = None  # :func:`seed_table`
 
 
 def empty_frames() -> tuple["pd.DataFrame", "pd.DataFrame", "pd.DataFrame"]:
@@ -237,11 +248,46 @@ def training_settings(params: dict[str, str]) -> tuple[tuple[str, str], ...]:
     return tuple(sorted((k, str(v)) for k, v in params.items() if k not in ignored))
 
 
-def setting_differences(a: Sequence[tuple[str, str]], b: Sequence[tuple[str, str]]) -> list[tuple[str, str, str]]:
-    """``(key, value in a, value in b)`` for every key both have with different values. A key only one
-    of them has is no difference: a later version logs settings an earlier one did not have."""
-    left, right = dict(a), dict(b)
-    return [(k, left[k], right[k]) for k in sorted(left.keys() & right.keys()) if left[k] != right[k]]
+def config_defaults(algorithm: str) -> dict[str, str]:
+    """The flattened field defaults of the algorithm's config class (:class:`cftool.agents.registry.AgentKind`
+    ``config_class``; fields without a default left out), as params are written; empty for an
+    unknown algorithm. A setting an older run did not log had this value: cftool adds an option
+    with a default that keeps the former behaviour."""
+    import dataclasses
+
+    from cftool.agents import registry
+    from cftool.config import flatten_config
+
+    kind = registry.kinds().get(algorithm)
+    if kind is None or kind.config_class is None or not dataclasses.is_dataclass(kind.config_class):
+        return {}
+
+    def defaults(cls) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            if f.default is not dataclasses.MISSING:
+                out[f.name] = f.default
+            elif f.default_factory is not dataclasses.MISSING:
+                value = f.default_factory()
+                out[f.name] = defaults(type(value)) if dataclasses.is_dataclass(value) else value
+        return out
+
+    return flatten_config(defaults(kind.config_class))
+
+
+def setting_differences(
+    a: Sequence[tuple[str, str]], b: Sequence[tuple[str, str]], defaults: dict[str, str] | None = None
+) -> list[tuple[str, str, str]]:
+    """``(key, value in a, value in b)`` for every setting whose values differ. A key only one of them
+    logged takes its value in ``defaults`` (:func:`config_defaults`) for the other (a later version
+    logs settings an earlier one did not have), and is no difference where it has no default."""
+    left, right, defaults = dict(a), dict(b), defaults or {}
+    out = []
+    for key in sorted(left.keys() | right.keys()):
+        mine, theirs = left.get(key, defaults.get(key)), right.get(key, defaults.get(key))
+        if mine is not None and theirs is not None and mine != theirs:
+            out.append((key, mine, theirs))
+    return out
 
 
 def keep_newest_settings(runs: "pd.DataFrame", evaluated: set[str]) -> tuple["pd.DataFrame", list[str]]:
@@ -259,10 +305,11 @@ def keep_newest_settings(runs: "pd.DataFrame", evaluated: set[str]) -> tuple["pd
         if known.empty:
             continue
         newest = known.sort_values("start_time", ascending=False).iloc[0]
+        defaults = config_defaults(algorithm)
         for row in known.itertuples():  # a run that has not evaluated is left out anyway, with its own note
             if row.run_id == newest.run_id:
                 continue
-            diff = setting_differences(row.settings, newest.settings)
+            diff = setting_differences(row.settings, newest.settings, defaults)
             if not diff:
                 continue
             drop.append(row.Index)
@@ -668,6 +715,50 @@ def summarize(
     return pd.DataFrame(rows)
 
 
+def seed_table(data: CompareData, targets: Sequence[float], finals: "pd.DataFrame") -> "pd.DataFrame":
+    """One row per seed of the training groups: :data:`SEED_COLUMNS` (``last_step``: its last
+    evaluated step), ``steps_to_T`` per target label (NaN where the seed had not reached it by
+    ``last_step``), and its final success (``final_success``, ``final_ci_low``/``_high`` (Wilson),
+    ``final_n``, ``final_step``, ``final_source``), in the summary's group order."""
+    import pandas as pd
+
+    from cftool.evaluation import wilson_interval
+
+    runs = _selected_runs(data)
+    final = {row.run_id: row for row in finals.itertuples()}
+    rows = []
+    for row in runs.itertuples():
+        curve = data.curves[data.curves["run_id"] == row.run_id]
+        steps, rates = curve["step"].to_numpy(), curve["success_rate"].to_numpy()
+        record: dict[str, Any] = {
+            "group": group_label(row.algorithm, row.variant),
+            "seed": row.seed,
+            "run_id": row.run_id,
+            "last_step": float(steps.max()),
+        }
+        for target in targets:
+            record[f"steps_to_{target_label(target)}"] = steps_to_target(steps, rates, target)
+        f = final.get(row.run_id)
+        if f is not None and f.n > 0:
+            low, high = wilson_interval(int(f.successes), int(f.n))
+            record.update(
+                final_success=f.successes / f.n,
+                final_ci_low=low,
+                final_ci_high=high,
+                final_n=int(f.n),
+                final_step=float(f.step),
+                final_source=f.source,
+            )
+        rows.append(record)
+    columns = SEED_COLUMNS + [f"steps_to_{target_label(t)}" for t in targets]
+    columns += ["final_success", "final_ci_low", "final_ci_high", "final_n", "final_step", "final_source"]
+    table = pd.DataFrame(rows, columns=columns)
+    order = {(a, v): i for i, (a, v) in enumerate(dict.fromkeys(zip(runs["algorithm"], runs["variant"])))}
+    ref = reference_group(list(order))
+    rank = {group_label(*g): (-1 if g == ref else i) for g, i in order.items()}
+    return table.sort_values("group", key=lambda c: c.map(rank), kind="stable").reset_index(drop=True)
+
+
 def _baseline_rows(evaluations: "pd.DataFrame", targets: Sequence[float]) -> list[dict[str, Any]]:
     """Rows of the evaluation runs of baseline policies (no training run): final success only, from
     the largest evaluation of each seed (most filters; the newest among equals)."""
@@ -792,6 +883,7 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
         )
     finals = final_per_seed(data)
     summary = summarize(data, targets, finals)
+    seeds = seed_table(data, targets, finals)
     ref = reference_group(
         list(
             zip(
@@ -815,6 +907,7 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
         None if ref is None else group_label(*ref),
         data.notes + notes,
         finals=finals,
+        seeds=seeds,
     )
 
 
@@ -898,6 +991,52 @@ def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
             cells += [steps, format_ratio(r[f"ratio_vs_sac_{label}"], r[f"ratio_vs_sac_{label}_bound"])]
         rows.append(cells)
     return headers, rows
+
+
+def seed_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
+    """Headers and cells of the per-seed table: each training seed's steps to every target (``> L``
+    where it was not there at its last evaluation L) and its final success with its Wilson interval."""
+    headers = ["Group", "Seed", "Run"] + [f"Steps to {target_label(t)} %" for t in comparison.targets]
+    headers += ["Final success % [95 % CI]", "n", "at step"]
+    rows = []
+    seeds = comparison.seeds if comparison.seeds is not None else []
+    for r in seeds.to_dict("records") if len(seeds) else []:
+        cells = [r["group"], str(r["seed"]), r["run_id"][:8]]
+        for target in comparison.targets:
+            value = r[f"steps_to_{target_label(target)}"]
+            cells.append(f"> {format_steps(r['last_step'])}" if math.isnan(value) else format_steps(value))
+        if isinstance(r["final_n"], (int, float)) and r["final_n"] == r["final_n"]:
+            final = f"{_percent(r['final_success'])} [{_percent(r['final_ci_low'])}, {_percent(r['final_ci_high'])}]"
+            if r["final_source"] == "training":
+                final += " *"
+            cells += [final, f"{int(r['final_n']):,d}", format_steps(r["final_step"])]
+        else:
+            cells += ["–", "–", "–"]
+        rows.append(cells)
+    return headers, rows
+
+
+def seed_caption(comparison: Comparison) -> str:
+    return (
+        'Per seed: the first evaluation step at or above each target, "> L" where the seed had not reached it by '
+        "its last evaluation L; final success with its 95 % Wilson interval (* from the last in-training "
+        "evaluation, no evaluation run)."
+    )
+
+
+def rich_seed_table(comparison: Comparison) -> "Table":
+    """The per-seed table for the console."""
+    from rich.table import Table
+
+    headers, rows = seed_rows(comparison)
+    table = Table(
+        title=f"Per seed on {comparison.filter_name}", caption=seed_caption(comparison), caption_justify="left"
+    )
+    for i, name in enumerate(headers):
+        table.add_column(name, justify="left" if i < 3 else "right", overflow="fold")
+    for cells in rows:
+        table.add_row(*cells)
+    return table
 
 
 def table_caption(comparison: Comparison) -> str:
@@ -992,6 +1131,16 @@ def markdown_table(comparison: Comparison) -> str:
     ]
     lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |" for cells in rows]
     lines += ["", table_caption(comparison), ""]
+    headers, rows = seed_rows(comparison)
+    if rows:
+        lines += [
+            "### Per seed",
+            "",
+            "| " + " | ".join(headers) + " |",
+            "|" + "|".join(["---"] * 3 + ["---:"] * (len(headers) - 3)) + "|",
+        ]
+        lines += ["| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |" for cells in rows]
+        lines += ["", seed_caption(comparison), ""]
     return "\n".join(lines)
 
 
@@ -1166,6 +1315,8 @@ def _save_figure(fig, path: Path) -> None:
 
 def write_outputs(comparison: Comparison, out_dir: Path, log_x: bool = False) -> list[Path]:
     """Write :data:`OUTPUT_FILES` to ``out_dir`` (created); returns their paths. Raises OSError."""
+    import pandas as pd
+
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = [out_dir / name for name in OUTPUT_FILES]
@@ -1176,6 +1327,8 @@ def write_outputs(comparison: Comparison, out_dir: Path, log_x: bool = False) ->
     profiles = performance_profiles(comparison)
     profiles.to_csv(paths[4], index=False)
     _save_figure(profiles_figure(comparison, profiles), paths[5])
+    seeds = comparison.seeds if comparison.seeds is not None else pd.DataFrame(columns=SEED_COLUMNS)
+    seeds.to_csv(paths[6], index=False)
     return paths
 
 

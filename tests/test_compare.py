@@ -384,6 +384,37 @@ def test_bounds_in_summary_csv_and_markdown_and_the_cli(in_store, bounds, tmp_pa
     assert "4.29×" not in result.stdout  # no rounded-up ratio that pretends SAC reached 90 %
 
 
+def test_per_seed_table_gives_each_seeds_steps_and_final_success(in_store, bounds, tmp_path):
+    """Issue 18's per-seed view: every training seed's steps to each target ("> L" where it was not
+    there by its last evaluation L) and its final success, in the console, summary.md and seeds.csv."""
+    _, uri, runs = in_store
+    seeds = bounds.seeds.set_index(["group", "seed"])
+    training = bounds.summary.loc[bounds.summary["kind"] == "training", "group"].tolist()
+    assert list(dict.fromkeys(bounds.seeds["group"])) == training and len(bounds.seeds) == 5  # the summary's order
+    assert seeds.loc[("dreamer/learned", "0"), "steps_to_90"] == 60_000
+    assert seeds.loc[("dreamer/learned", "1"), "steps_to_99"] == 100_000
+    assert math.isnan(seeds.loc[("dreamer/learned", "2"), "steps_to_99"])
+    assert seeds.loc[("dreamer/learned", "2"), "last_step"] == 100_000
+    assert seeds.loc[("dreamer/learned", "2"), "run_id"] == runs["bounds-dreamer2"].run_id
+    k = round(0.97 * DREAMER_EVAL_N)
+    assert seeds.loc[("dreamer/learned", "2"), "final_success"] == pytest.approx(k / DREAMER_EVAL_N)
+    assert seeds.loc[("dreamer/learned", "2"), "final_ci_low"] == pytest.approx(wilson_interval(k, DREAMER_EVAL_N)[0])
+    headers, rows = cmp.seed_rows(bounds)
+    cells = dict(zip(headers, next(r for r in rows if r[0] == "dreamer/learned" and r[1] == "2")))
+    assert cells["Steps to 90 %"] == "90k" and cells["Steps to 99 %"] == "> 100k" and cells["n"] == "250"
+    sac = dict(zip(headers, rows[0]))
+    assert sac["Group"] == "sac/sb3-default" and sac["Steps to 90 %"] == "> 300k"
+    paths = cmp.write_outputs(bounds, tmp_path / "out")
+    written = pd.read_csv(paths[cmp.OUTPUT_FILES.index("seeds.csv")], dtype={"seed": str})
+    assert len(written) == 5 and written["steps_to_90"].isna().sum() == 2  # SAC and σ = 1
+    markdown = paths[1].read_text()
+    assert "### Per seed" in markdown and "| dreamer/learned | 2 |" in markdown and "| > 100k |" in markdown
+    result = runner.invoke(
+        app, ["compare", "--filter", BOUNDS_FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "cli"), "--no-log"]
+    )
+    assert result.exit_code == 0 and "Per seed on 8p4z" in result.stdout and "> 300k" in result.stdout
+
+
 def test_partial_sac_seeds_give_a_lower_bound_from_the_median_of_reached_and_last_steps():
     def run(run_id, algorithm, seed):
         return {
@@ -670,38 +701,47 @@ def test_runs_of_other_spec_versions_are_left_out_unless_asked_for(in_store, tmp
 
 def test_runs_of_a_former_default_are_left_out_of_the_variant_unless_pooled(tmp_path, monkeypatch):
     """Runs that share a variant name but were trained with other settings (a former default) are not
-    pooled with the newest run's settings: the note names the differing settings; run-only settings
-    (threads, eval_n, seed, total_steps) and a setting only the newer run logs are no difference."""
+    pooled with the newest run's settings: the note names the differing settings. Run-only settings
+    (threads, eval_n, seed, total_steps) are no difference; a setting an older run did not log counts
+    as the config's default (``model.success_terminates`` false), one the config does not know is no
+    difference."""
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path}/mlflow.db"
     monkeypatch.setenv(tracking.TRACKING_URI_ENV, uri)
     monkeypatch.setattr(cmp, "RLIABLE_RESAMPLES", FAST_RESAMPLES)
     steps = [10_000, 20_000, 30_000]
     former = {"train_every": 5, "model.reward_source": "head", "threads": 2, "total_steps": 30_000}
-    current = {"train_every": 2, "model.reward_source": "margins", "threads": 1, "total_steps": 100_000}
+    current = {"train_every": 5, "model.reward_source": "margins", "threads": 1, "total_steps": 100_000}
     made = {}
     for seed, curve in (("0", [0.0, 0.5, 0.95]), ("1", [0.0, 0.2, 0.91]), ("2", [0.0, 0.0, 0.1])):
         made[f"former{seed}"] = _training_run("dreamer", "learned", seed, steps, curve, 250, params=former)
-    for seed, extra in (("0", {}), ("1", {"model.mask_margin_db": 1.0})):  # a setting the former code did not log
+    # seed 0 trained by a version without success_terminates (its default, false, then)
+    made["older0"] = _training_run("dreamer", "learned", "0", steps, [0.9, 1.0, 1.0], 1000, params=current)
+    for seed, extra in (("0", {}), ("1", {"model.an_option_of_a_later_version": 3})):
+        settings = {**current, "model.success_terminates": "true", **extra}
         made[f"current{seed}"] = _training_run(
-            "dreamer", "learned", seed, steps, [0.92, 1.0, 1.0], 1000, params={**current, **extra}
+            "dreamer", "learned", seed, steps, [0.92, 1.0, 1.0], 1000, params=settings
         )
     data = cmp.load_store(FILTER, uri)
     kept = set(data.runs["run_id"])
     assert kept == {made["current0"].run_id, made["current1"].run_id}
     assert set(data.curves["run_id"]) == kept
-    left_out = [n for n in data.notes if "left out: trained with" in n]
-    assert len(left_out) == 3, data.notes
-    assert all("model.reward_source=head (not margins), train_every=5 (not 2)" in n for n in left_out)
-    assert any(n.startswith("dreamer/learned seed 2: run " + made["former2"].run_id) for n in left_out)
+    left_out = {n.split(": run ")[1].split()[0]: n for n in data.notes if "left out: trained with" in n}
+    assert set(left_out) == {made[k].run_id for k in ("former0", "former1", "former2", "older0")}, data.notes
+    for k in ("former0", "former1", "former2"):
+        assert (
+            "model.reward_source=head (not margins), model.success_terminates=false (not true)"
+            in left_out[made[k].run_id]
+        )
+    assert "trained with model.success_terminates=false (not true), unlike" in left_out[made["older0"].run_id]
     row = _row(cmp.compare(data, (0.9,)), "dreamer/learned")
     assert row["seeds"] == 2 and row["steps_to_90_per_seed"] == "10000;10000"
     pooled = cmp.compare(cmp.load_store(FILTER, uri, pool_settings=True), (0.9,))
     row = _row(pooled, "dreamer/learned")  # the newest run per seed, and seed 2 of the former settings
-    assert row["seeds"] == 3 and row["steps_to_90_per_seed"].startswith("10000;10000;")
+    assert row["seeds"] == 3 and row["steps_to_90_per_seed"] == "10000;10000;>30000"
     monkeypatch.delenv(tracking.TRACKING_URI_ENV)
     cli = runner.invoke(app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--no-log", "--out", "a"])
-    assert cli.exit_code == 0 and "train_every=5 (not 2)" in cli.stderr, cli.output
+    assert cli.exit_code == 0 and "train_every" not in cli.stderr and "(not margins)" in cli.stderr, cli.output
     cli = runner.invoke(
         app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--no-log", "--out", "b", "--pool-settings"]
     )
