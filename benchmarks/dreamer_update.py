@@ -20,10 +20,17 @@ and the wall-clock to the default total. Machine-readable lines::
     6p2z threads=<n> old_s=<…> new_s=<…> speedup=<…>
     6p2z updates_per_s=<…> env_steps_per_s=<…> minutes_to_total=<…>
 
+``--variant K=V,K=V`` adds a third worker, the working tree with those config overrides (e.g.
+``batch_size=32,train_every=4,model.imag_starts=256``: the same replay ratio in fewer, larger
+updates), timed in the same rounds; since its updates per env step may differ, it is compared per
+env step (seconds of update per env step, its wall-clock to the default total)::
+
+    6p2z variant threads=<n> new_ms_per_env_step=<…> variant_ms_per_env_step=<…> speedup=<…>
+
 Run with nothing else running (other processes on the cores slow both sides, two threads most)::
 
     python benchmarks/dreamer_update.py [--threads 1 2] [--rounds 6] [--updates 3] [--steps 200]
-        [--profile K] [--filters 6p2z] [--old c25ab37 | --old-tree PATH]
+        [--profile K] [--filters 6p2z] [--old c25ab37 | --old-tree PATH] [--variant K=V,...]
 
 ``--profile K`` adds a table of one update by section (encoder, posterior loop, decoder, KL, world
 model backward and step, imagination, actor backward and step, critic backward and step, clipping,
@@ -49,7 +56,7 @@ OLD_COMMIT = "c25ab37"
 
 
 # --- worker (runs in its own process, importing cftool from --root) ---------------------------------
-def worker(root: str, data_file: str, filter_name: str) -> None:
+def worker(root: str, data_file: str, filter_name: str, overrides: str = "") -> None:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     # import cftool from ``root``: drop the editable install's finder, which would take /work/main's
     sys.meta_path[:] = [f for f in sys.meta_path if not type(f).__module__.startswith("__editable__")]
@@ -68,6 +75,11 @@ def worker(root: str, data_file: str, filter_name: str) -> None:
         data = {k: f[k] for k in f.files}
     obs_dim, action_dim = int(data.pop("obs_dim")), int(data.pop("action_dim"))
     cfg = default_config(filter_name)
+    if overrides:
+        from cftool.config import apply_overrides
+
+        apply_overrides(cfg, overrides.split(","))
+        cfg.validate()
     agent = DreamerAgent(cfg, obs_dim, action_dim, num_envs=1, seed=0)
     agent.replay = SequenceReplay(obs_dim, action_dim, int(data["num_streams"]))
     agent.replay.streams.clear()
@@ -233,7 +245,7 @@ def make_replay(filter_name: str, path: Path, envs: int = 8, steps: int = 40) ->
 
 
 class Worker:
-    def __init__(self, name: str, root: Path, data: Path, filter_name: str, threads: int):
+    def __init__(self, name: str, root: Path, data: Path, filter_name: str, threads: int, overrides: str = ""):
         env = dict(os.environ, OMP_NUM_THREADS=str(threads), MKL_NUM_THREADS=str(threads))
         env.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         cmd = [
@@ -246,6 +258,8 @@ class Worker:
             "--filters",
             filter_name,
         ]
+        if overrides:
+            cmd += ["--worker-set", overrides]
         self.name = name
         self.proc = subprocess.Popen(
             cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env, cwd=str(root)
@@ -286,11 +300,18 @@ def main() -> None:
     parser.add_argument("--filters", nargs="+", default=["6p2z"])
     parser.add_argument("--old", default=OLD_COMMIT, help="the former commit (a temporary git worktree)")
     parser.add_argument("--old-tree", type=Path, default=None, help="an existing checkout of the former code instead")
+    parser.add_argument(
+        "--variant",
+        default="",
+        metavar="K=V,...",
+        help="also time the working tree with these config overrides, per env step (e.g. batch_size=32,train_every=4)",
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
+    parser.add_argument("--worker-set", help=argparse.SUPPRESS)
     parser.add_argument("--data", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
-        return worker(args.worker, args.data, args.filters[0])
+        return worker(args.worker, args.data, args.filters[0], args.worker_set or "")
     if min(args.threads) < 1 or args.rounds < 1 or args.updates < 1:
         parser.error("--threads, --rounds and --updates must be at least 1")
     if args.profile < 0 or args.steps < 0:
@@ -337,12 +358,14 @@ def run(args, old_tree: Path, tmp: Path) -> None:
             "old": Worker("old", old_tree, data, name, max(args.threads)),
             "new": Worker("new", ROOT, data, name, max(args.threads)),
         }
+        if args.variant:
+            workers["variant"] = Worker("variant", ROOT, data, name, max(args.threads), args.variant)
         try:
             times = {(side, t): [] for side in workers for t in args.threads}
             cpu = {(side, t): [] for side in workers for t in args.threads}
             for r in range(args.rounds):
                 for t in args.threads:
-                    for side in ("old", "new") if r % 2 == 0 else ("new", "old"):
+                    for side in list(workers) if r % 2 == 0 else list(workers)[::-1]:
                         got = workers[side].ask(f"run {args.updates} {t}")
                         times[side, t] += got["times"]
                         cpu[side, t] += got["cpu"]
@@ -368,8 +391,30 @@ def run(args, old_tree: Path, tmp: Path) -> None:
             for t in args.threads:
                 old, new = np.median(times["old", t]), np.median(times["new", t])
                 print(f"{name} threads={t} old_s={old:.4f} new_s={new:.4f} speedup={old / new:.2f}")
+            if args.variant:
+                per_step = {
+                    side: workers[side].ask(f"act 1 {max(args.threads)}")["updates_per_env_step"]
+                    for side in ("new", "variant")
+                }
+                print(
+                    f"  per env step, with {args.variant}: new {per_step['new']:.3g} updates/env step, "
+                    f"variant {per_step['variant']:.3g}"
+                )
+                for t in args.threads:
+                    ms = {side: 1e3 * np.median(times[side, t]) * per_step[side] for side in per_step}
+                    cells = [
+                        f"{side} {1e3 * np.median(times[side, t]):.0f} ms/update = {ms[side]:.1f} ms/env step"
+                        for side in per_step
+                    ]
+                    print(f"  {t:>7} thread(s): " + "; ".join(cells))
+                for t in args.threads:
+                    ms = {side: 1e3 * np.median(times[side, t]) * per_step[side] for side in per_step}
+                    print(
+                        f"{name} variant threads={t} new_ms_per_env_step={ms['new']:.2f} "
+                        f"variant_ms_per_env_step={ms['variant']:.2f} speedup={ms['new'] / ms['variant']:.2f}"
+                    )
             if args.profile > 0:
-                prof = {side: workers[side].ask(f"profile {args.profile} 1")["sections"] for side in workers}
+                prof = {side: workers[side].ask(f"profile {args.profile} 1")["sections"] for side in ("old", "new")}
                 print(f"  one update by section, ms (one thread, thread CPU time, median of {args.profile}):")
                 print(f"  {'section':<50} {'old':>7} {'new':>7}")
                 for sec in (*SECTIONS, "total"):
