@@ -719,7 +719,7 @@ def seed_table(data: CompareData, targets: Sequence[float], finals: "pd.DataFram
     """One row per seed of the training groups: :data:`SEED_COLUMNS` (``last_step``: its last
     evaluated step), ``steps_to_T`` per target label (NaN where the seed had not reached it by
     ``last_step``), and its final success (``final_success``, ``final_ci_low``/``_high`` (Wilson),
-    ``final_n``, ``final_step``, ``final_source``), in the summary's group order."""
+    ``final_n``, ``final_step``, ``final_source``)."""
     import pandas as pd
 
     from cftool.evaluation import wilson_interval
@@ -752,11 +752,7 @@ def seed_table(data: CompareData, targets: Sequence[float], finals: "pd.DataFram
         rows.append(record)
     columns = SEED_COLUMNS + [f"steps_to_{target_label(t)}" for t in targets]
     columns += ["final_success", "final_ci_low", "final_ci_high", "final_n", "final_step", "final_source"]
-    table = pd.DataFrame(rows, columns=columns)
-    order = {(a, v): i for i, (a, v) in enumerate(dict.fromkeys(zip(runs["algorithm"], runs["variant"])))}
-    ref = reference_group(list(order))
-    rank = {group_label(*g): (-1 if g == ref else i) for g, i in order.items()}
-    return table.sort_values("group", key=lambda c: c.map(rank), kind="stable").reset_index(drop=True)
+    return pd.DataFrame(rows, columns=columns)
 
 
 def _baseline_rows(evaluations: "pd.DataFrame", targets: Sequence[float]) -> list[dict[str, Any]]:
@@ -883,7 +879,6 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
         )
     finals = final_per_seed(data)
     summary = summarize(data, targets, finals)
-    seeds = seed_table(data, targets, finals)
     ref = reference_group(
         list(
             zip(
@@ -899,6 +894,8 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
     curves = curves.sort_values(
         ["group", "step"], key=lambda c: c.map(order) if c.name == "group" else c, kind="stable"
     ).reset_index(drop=True)
+    seeds = seed_table(data, targets, finals)
+    seeds = seeds.sort_values("group", key=lambda c: c.map(order), kind="stable").reset_index(drop=True)
     return Comparison(
         data.filter_name,
         tuple(targets),
@@ -999,13 +996,13 @@ def seed_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
     headers = ["Group", "Seed", "Run"] + [f"Steps to {target_label(t)} %" for t in comparison.targets]
     headers += ["Final success % [95 % CI]", "n", "at step"]
     rows = []
-    seeds = comparison.seeds if comparison.seeds is not None else []
-    for r in seeds.to_dict("records") if len(seeds) else []:
+    records = comparison.seeds.to_dict("records") if comparison.seeds is not None else []
+    for r in records:
         cells = [r["group"], str(r["seed"]), r["run_id"][:8]]
         for target in comparison.targets:
             value = r[f"steps_to_{target_label(target)}"]
             cells.append(f"> {format_steps(r['last_step'])}" if math.isnan(value) else format_steps(value))
-        if isinstance(r["final_n"], (int, float)) and r["final_n"] == r["final_n"]:
+        if not math.isnan(float(r["final_n"])):
             final = f"{_percent(r['final_success'])} [{_percent(r['final_ci_low'])}, {_percent(r['final_ci_high'])}]"
             if r["final_source"] == "training":
                 final += " *"
