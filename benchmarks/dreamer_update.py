@@ -400,6 +400,7 @@ def run(args, old_tree: Path, tmp: Path) -> None:
                     f"  per env step, with {args.variant}: new {per_step['new']:.3g} updates/env step, "
                     f"variant {per_step['variant']:.3g}"
                 )
+                lines = []
                 for t in args.threads:
                     ms = {side: 1e3 * np.median(times[side, t]) * per_step[side] for side in per_step}
                     cells = [
@@ -407,12 +408,11 @@ def run(args, old_tree: Path, tmp: Path) -> None:
                         for side in per_step
                     ]
                     print(f"  {t:>7} thread(s): " + "; ".join(cells))
-                for t in args.threads:
-                    ms = {side: 1e3 * np.median(times[side, t]) * per_step[side] for side in per_step}
-                    print(
+                    lines.append(
                         f"{name} variant threads={t} new_ms_per_env_step={ms['new']:.2f} "
                         f"variant_ms_per_env_step={ms['variant']:.2f} speedup={ms['new'] / ms['variant']:.2f}"
                     )
+                print("\n".join(lines))
             if args.profile > 0:
                 prof = {side: workers[side].ask(f"profile {args.profile} 1")["sections"] for side in ("old", "new")}
                 print(f"  one update by section, ms (one thread, thread CPU time, median of {args.profile}):")
