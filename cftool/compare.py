@@ -629,7 +629,10 @@ def final_per_seed(data: CompareData) -> "pd.DataFrame":
 
 
 def summarize(
-    data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS, finals: "pd.DataFrame | None" = None
+    data: CompareData,
+    targets: Sequence[float] = DEFAULT_TARGETS,
+    finals: "pd.DataFrame | None" = None,
+    seeds: "pd.DataFrame | None" = None,
 ) -> "pd.DataFrame":
     """One row per group: seeds, final success, its IQM, steps to each target and the ratio against SAC.
 
@@ -640,12 +643,15 @@ def summarize(
     reached it), ``steps_to_T_lower_bound`` (NaN when every seed reached it), ``_reached`` (seeds
     that reached it), ``_per_seed`` (``40000;50000;>100000``), ``ratio_vs_sac_T`` and
     ``ratio_vs_sac_T_bound`` (``exact``, ``lower``, ``upper`` or empty; see :func:`ratio_against`).
-    ``finals``: :func:`final_per_seed` of ``data``, if already computed.
+    ``finals``: :func:`final_per_seed` of ``data``, and ``seeds``: :func:`seed_table` of ``data`` and
+    ``targets``, if already computed (each seed's steps to a target come from the latter).
     """
     import pandas as pd
 
     runs = _selected_runs(data)
     finals = final_per_seed(data) if finals is None else finals
+    seeds = seed_table(data, targets, finals) if seeds is None else seeds
+    per_run = seeds.set_index("run_id")
     rows: list[dict[str, Any]] = []
     groups = list(dict.fromkeys(zip(runs["algorithm"], runs["variant"])))
     ref = reference_group(groups)
@@ -668,11 +674,9 @@ def summarize(
         row.update({"final_iqm": iqm, "final_iqm_ci_low": low, "final_iqm_ci_high": high})
         for target in targets:
             label = target_label(target)
-            per_seed, last_steps = [], []
-            for run_id in members["run_id"]:
-                curve = data.curves[data.curves["run_id"] == run_id]
-                per_seed.append(steps_to_target(curve["step"].to_numpy(), curve["success_rate"].to_numpy(), target))
-                last_steps.append(float(curve["step"].max()))
+            mine_steps = per_run.loc[list(members["run_id"])]
+            per_seed = [float(v) for v in mine_steps[f"steps_to_{label}"]]
+            last_steps = [float(v) for v in mine_steps["last_step"]]
             reached = int(sum(not math.isnan(v) for v in per_seed))
             if reached == len(per_seed):
                 median, low, high = median_interval(per_seed)
@@ -878,7 +882,8 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
             "experiment; left out"
         )
     finals = final_per_seed(data)
-    summary = summarize(data, targets, finals)
+    seeds = seed_table(data, targets, finals)
+    summary = summarize(data, targets, finals, seeds)
     ref = reference_group(
         list(
             zip(
@@ -894,7 +899,6 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
     curves = curves.sort_values(
         ["group", "step"], key=lambda c: c.map(order) if c.name == "group" else c, kind="stable"
     ).reset_index(drop=True)
-    seeds = seed_table(data, targets, finals)
     seeds = seeds.sort_values("group", key=lambda c: c.map(order), kind="stable").reset_index(drop=True)
     return Comparison(
         data.filter_name,
