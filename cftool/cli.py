@@ -992,6 +992,13 @@ def evaluate(
         False, "--json", help="Print the results as one JSON object (and nothing else) on stdout."
     ),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="Show the progress bar on stderr."),
+    plan: Optional[int] = typer.Option(
+        None,
+        "--plan",
+        metavar="N",
+        help="Dreamer: act with the best of N candidate actions by one imagined step of its world model "
+        "(plan_candidates; default: as the run was trained; 1: the actor's mode alone).",
+    ),
 ) -> None:
     """Evaluate an agent on n i.i.d. detuned filters and log an evaluation run."""
     import contextlib
@@ -1007,6 +1014,8 @@ def evaluate(
         target = ev.resolve_target(
             run, checkpoint, policy, filter_name, spec_file, step, seed, tracking_uri, notes=notes
         )
+        if plan is not None:
+            ev.set_planning(target, plan)
     except ev.EvaluateError as exc:
         fail(str(exc), code=2 if exc.usage else 1)
     except KeyboardInterrupt:

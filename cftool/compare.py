@@ -1436,7 +1436,15 @@ def load_store(
             "--all-specs includes them"
         )
     evaluations = []
+    acting = {row["run_id"]: dict(row["settings"]).get("plan_candidates", "1") for row in train_rows}
     for base, training_run_id, run in eval_rows:
+        plan = run.data.params.get("plan_candidates")
+        if plan is not None and training_run_id in acting and plan != acting[training_run_id]:
+            notes.append(
+                f"evaluation run {base['run_id']} acted with plan_candidates={plan}, its training run "
+                f"{training_run_id} with {acting[training_run_id]}; left out (it measures another policy)"
+            )
+            continue
         tracked = tracking.TrackedRun(base["run_id"], uri)
         history = tracked.metric_history("eval/success_rate")
         n = run.data.metrics.get("eval/n", _float_or_nan(run.data.params.get("n")))

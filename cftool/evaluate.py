@@ -131,6 +131,25 @@ def resolve_target(
     return from_run(tracked, step, filter_name)
 
 
+def set_planning(target: Target, candidates: int) -> None:
+    """``--plan N``: the Dreamer agent of ``target`` acts with the best of N candidate actions
+    (``plan_candidates``, :meth:`~cftool.agents.dreamer.behavior.ActorCritic.plan`)."""
+    config = getattr(target.policy, "config", None)
+    if target.algorithm != "dreamer" or not hasattr(config, "plan_candidates"):
+        raise EvaluateError(
+            f"--plan applies to Dreamer agents, which plan with their world model; not to {target.label}"
+        )
+    if candidates < 1:
+        raise EvaluateError(f"--plan {candidates}: give at least 1 candidate (1: the actor's mode alone)")
+    config.plan_candidates = int(candidates)
+
+
+def planning_of(policy) -> int | None:
+    """The candidate actions a Dreamer policy acts with (``plan_candidates``); None for other policies."""
+    value = getattr(getattr(policy, "config", None), "plan_candidates", None)
+    return None if value is None else int(value)
+
+
 def _policy_target(name: str, filter_name: str | None, spec_file: str | Path | None, seed: int) -> Target:
     from cftool.agents.base import make_policy
 
@@ -347,6 +366,7 @@ def result_payload(outcome: EvaluateOutcome) -> dict[str, Any]:
         "training_run_name": t.training_run_name,
         "checkpoint": t.checkpoint,
         "step": t.step,
+        "plan_candidates": planning_of(t.policy),
         "n": r.n,
         "seed": r.seed,
         "num_envs": outcome.num_envs,
@@ -383,9 +403,10 @@ def log_evaluation(outcome: EvaluateOutcome, tracking_uri: str | None = None):
     tags = tracking.standard_tags(t.algorithm, t.spec.name, seed, t.variant, extra=extra)
     run = tracking.start_run(t.spec.name, t.run_name, tags=tags, tracking_uri=tracking_uri)
     try:
-        run.log_params(
-            {"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name}
-        )
+        params = {"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name}
+        if planning_of(t.policy) is not None:
+            params["plan_candidates"] = planning_of(t.policy)
+        run.log_params(params)
         run.log_metrics({**r.metrics(), "eval/n": r.n, "time/eval_seconds": outcome.wall_seconds}, step=t.step)
         tracking.log_summary(run, r, t.step)
         payload = {**outcome.payload, "evaluation_run_id": run.run_id}
@@ -575,6 +596,8 @@ def print_report(outcome: EvaluateOutcome, console=None) -> None:
     table.add_row("n", f"{r.n:,d}")
     table.add_row("seed", str(r.seed))
     table.add_row("checkpoint step", f"{t.step:,d}")
+    if (plan := planning_of(t.policy)) is not None:
+        table.add_row("acting", "the actor's mode" if plan == 1 else f"best of {plan} candidates (one imagined step)")
     rate = outcome.env_steps / outcome.wall_seconds if outcome.wall_seconds > 0 else 0.0
     table.add_row(
         "wall time",

@@ -464,3 +464,92 @@ def test_collect_mode_fraction_acts_with_the_mode_in_that_share_of_episodes(tmp_
     assert modal == episodes > 0
     with pytest.raises(ValueError, match="collect_mode_fraction"):
         tiny_config("6p2z", collect_mode_fraction=1.5).validate()
+
+
+def test_planning_acts_with_the_candidate_one_imagined_step_values_most():
+    """``plan_candidates`` > 1: the deterministic action is, per filter, the candidate (the actor's mode,
+    then tanh(μ + noise·σ·ε) draws from ``PLAN_SEED``) with the largest r(s') − c‖a‖² + γ·v(s') under the
+    prior's mode; a new rollout repeats the draws; stochastic acting and ``plan_candidates=1`` are the
+    actor's own."""
+    from cftool.agents.dreamer.agent import PLAN_SEED
+
+    obs = np.random.default_rng(0).uniform(-1, 1, (3, OBS)).astype(np.float32)
+    plain = DreamerAgent(tiny_config("6p2z"), OBS, ACT, seed=0)
+    planning = tiny_config("6p2z", plan_candidates=6, plan_noise=0.5)
+    planning.model.actor_action_cost = (
+        0.0  # the untrained critic's values, not the cost, decide (the mode's |a| is least)
+    )
+    planner = DreamerAgent(planning, OBS, ACT, seed=0)
+    torch.manual_seed(1)
+    with torch.no_grad():  # the heads start at zero output: give them values that differ between states
+        for p in (*plain.ac.critic.parameters(), *plain.wm.reward_head.parameters()):
+            p.normal_(0.0, 0.3)
+    planner.wm.load_state_dict(plain.wm.state_dict())
+    planner.ac.load_state_dict(plain.ac.state_dict())
+    mode, (post, _) = plain.predict(obs, deterministic=True)
+    chosen, _ = planner.predict(obs, deterministic=True)
+    again, state = planner.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(chosen, again)  # a new rollout (state None): the same draws
+    later, _ = planner.predict(obs, state, np.zeros(3, bool), deterministic=True)
+    assert not np.array_equal(later, chosen)  # within a rollout the draws go on
+
+    cfg, wm, ac = planner.config.model, planner.wm, planner.ac
+    with torch.no_grad():
+        mean, std = ac.actor.dist(wm.rssm.feat(post))
+        eps = torch.randn(6, 3, ACT, generator=torch.Generator().manual_seed(PLAN_SEED))
+        eps[0] = 0
+        candidates = torch.tanh(mean + 0.5 * std * eps)
+        scores = []
+        for a in candidates:  # one candidate at a time, from the definition
+            feat = wm.rssm.feat(wm.rssm.img_step({"deter": post["deter"], "stoch": post["stoch"]}, a, sample=False))
+            r = wm.reward(feat) - cfg.actor_action_cost * a.square().sum(-1)
+            scores.append(r + cfg.discount * ac.critic.value(feat))
+        scores = torch.stack(scores)  # [6, 3]
+    np.testing.assert_allclose(candidates[0].numpy(), mode, rtol=1e-6)
+    best = scores.argmax(0)
+    np.testing.assert_allclose(chosen, candidates[best, torch.arange(3)].numpy(), rtol=1e-5, atol=1e-6)
+    assert (scores.max(0).values >= scores[0]).all() and (best > 0).any()  # some filter gains over the mode
+
+    torch.manual_seed(3)
+    sampled_plain, _ = plain.predict(obs, deterministic=False)
+    torch.manual_seed(3)
+    sampled_planner, _ = planner.predict(obs, deterministic=False)
+    np.testing.assert_array_equal(sampled_plain, sampled_planner)  # training collection is unchanged
+    for bad in ({"plan_candidates": 0}, {"plan_noise": 0.0}):
+        with pytest.raises(ValueError, match="plan_candidates"):
+            tiny_config("6p2z", **bad).validate()
+
+
+def test_planning_evaluation_repeats_and_reads_tuned_states_as_ends(monkeypatch):
+    """An evaluation with planning gives the same numbers twice; with ``success_terminates`` a
+    candidate leading to a state read as tuned is worth its reward alone (no value after it)."""
+    from cftool.evaluation import evaluate_policy
+
+    spec = resolve_spec("6p2z")
+    cfg = tiny_config("6p2z", plan_candidates=4)
+    cfg.model.reward_source, cfg.model.success_terminates = "margins", True
+    agent = DreamerAgent(cfg, spec.obs_dim, spec.n_screws, seed=0, spec=spec)
+    first = evaluate_policy(agent, spec, n=6, num_envs=3)
+    second = evaluate_policy(agent, spec, n=6, num_envs=3)
+    assert first.success_rate == second.success_rate and np.array_equal(first.returns, second.returns)
+
+    post = agent.wm.rssm.initial(2)
+    big = torch.full((8,), 1e6)
+    monkeypatch.setattr(agent.ac.critic, "value", lambda feat: big[: feat.shape[0]])
+    calls = []
+
+    def reward_and_tuned(feat):  # candidate 0 of each state leads to a tuned state, the rest do not
+        n = feat.shape[0]
+        tuned = torch.zeros(n, dtype=torch.bool)
+        tuned[:2] = True
+        calls.append(n)
+        return torch.where(tuned, torch.tensor(100.0), torch.tensor(-1.0)), tuned
+
+    monkeypatch.setattr(agent.wm, "reward_and_tuned", reward_and_tuned)
+    mean, _ = agent.ac.actor.dist(agent.wm.rssm.feat(post))
+    action = agent.ac.plan(agent.wm, post, 4, 0.3, torch.Generator().manual_seed(0))
+    assert calls == [8]
+    assert not torch.allclose(action, torch.tanh(mean))  # −1 + 0.9·1e6 beats 100 with nothing after it
+    big.fill_(0.0)
+    action = agent.ac.plan(agent.wm, post, 4, 0.3, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(action, torch.tanh(mean))  # without value after it, the tuned state wins

@@ -385,6 +385,27 @@ def test_evaluate_a_dreamer_run_and_checkpoint(uri):
     again = evaluate_json("--checkpoint", str(folder / "agent.pt"), "--n", "4", "--num-envs", "4", uri=uri)
     assert (again["policy"], again["training_run_id"], again["step"]) == ("dreamer", trained.run_id, 60)
     assert again["mean_return"] == pytest.approx(payload["mean_return"], rel=1e-6)
+    assert payload["plan_candidates"] == 1  # as trained
+
+    # --plan N: the same agent acting with the best of N candidates; repeatable, logged, and kept out of compare
+    planned = evaluate_json("--run", trained.run_id, "--n", "4", "--num-envs", "4", "--plan", "8", uri=uri)
+    assert planned["plan_candidates"] == 8 and planned["mean_return"] != payload["mean_return"]
+    repeat = evaluate_json("--run", trained.run_id, "--n", "4", "--num-envs", "4", "--plan", "8", uri=uri)
+    assert numbers(repeat) == numbers(planned)
+    eval_run = tracking.find_run(planned["evaluation_run_id"], tracking_uri=uri)
+    assert eval_run.params["plan_candidates"] == "8"
+    from cftool.compare import load_store
+
+    data = load_store("6p2z", uri)
+    used = set(data.evaluations["run_id"])
+    assert payload["evaluation_run_id"] in used and planned["evaluation_run_id"] not in used
+    assert any(planned["evaluation_run_id"] in note and "plan_candidates=8" in note for note in data.notes)
+    for args, message in (
+        (["--policy", "random", "--filter", "6p2z", "--plan", "4"], "--plan applies to Dreamer agents"),
+        (["--run", trained.run_id, "--plan", "0"], "--plan 0: give at least 1 candidate"),
+    ):
+        bad = evaluate(*args, "--n", "4", uri=uri)
+        assert bad.exit_code == 2 and message in bad.output and "Traceback" not in bad.output, bad.output
 
 
 def test_seeds_on_train_dreamer(uri, monkeypatch):

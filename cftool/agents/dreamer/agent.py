@@ -27,6 +27,10 @@ from cftool.agents.dreamer.replay import SequenceReplay
 from cftool.agents.dreamer.world_model import WorldModel
 
 
+#: Seed of the planner's candidate draws, restarted with every rollout (evaluation) it acts in.
+PLAN_SEED = 0
+
+
 class DreamerAgent:
     uses_true_state = False
     #: Torch threads to (re)apply before acting and updating (None: leave torch alone). numba's
@@ -64,6 +68,7 @@ class DreamerAgent:
         self.replay = SequenceReplay(self.obs_dim, self.action_dim, num_envs or config.num_envs)
         self.rng = np.random.default_rng(seed)
         self.updates = 0
+        self._plan_generator: torch.Generator | None = None
 
     # --- acting (the Policy protocol) -------------------------------------------------------------
     @torch.no_grad()
@@ -72,7 +77,10 @@ class DreamerAgent:
     ):
         """Actions ``[K, m]`` and the new state. ``deterministic``: a bool (mode actions and latents, or
         samples), or a bool array ``[K]`` choosing the mode action per filter (training collection with
-        ``collect_mode_fraction``; latents are sampled)."""
+        ``collect_mode_fraction``; latents are sampled). With ``plan_candidates`` > 1 the deterministic
+        action is the best of that many candidates by one imagined step (:meth:`ActorCritic.plan`); its
+        draws restart from :data:`PLAN_SEED` with every new rollout (``state`` None), so an evaluation
+        repeats exactly."""
         self._pin_threads()
         obs = torch.as_tensor(np.asarray(observation, np.float32))
         k = obs.shape[0]
@@ -91,9 +99,16 @@ class DreamerAgent:
         per_filter = not isinstance(deterministic, (bool, np.bool_))  # latents are sampled for all filters then
         post, _ = rssm.obs_step(latent, prev_action, embed, first, sample=per_filter or not deterministic)
         feat = rssm.feat(post)
+        plans = self.config.plan_candidates > 1 and not per_filter and bool(deterministic)
+        if plans and (state is None or self._plan_generator is None):  # a new rollout: the same draws again
+            self._plan_generator = torch.Generator().manual_seed(PLAN_SEED)
         if per_filter:  # the mode where true, a sample elsewhere
             mode = torch.as_tensor(np.asarray(deterministic, bool)).unsqueeze(-1)
             action = torch.where(mode, self.ac.actor(feat, deterministic=True), self.ac.actor(feat))
+        elif plans:
+            action = self.ac.plan(
+                self.wm, post, self.config.plan_candidates, self.config.plan_noise, self._plan_generator
+            )
         else:
             action = self.ac.actor(feat, deterministic=bool(deterministic))
         if noise > 0:

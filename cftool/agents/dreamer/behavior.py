@@ -236,6 +236,49 @@ class ActorCritic(nn.Module):
         log_probs, entropies = self.actor.log_prob_entropy(std, eps, u)
         return Imagined(torch.stack(feats), log_probs, entropies, action, mean)
 
+    @torch.no_grad()
+    def plan(
+        self,
+        world_model,
+        state: dict[str, torch.Tensor],
+        candidates: int,
+        noise: float,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """The best of ``candidates`` actions ``[K, m]`` for K posterior states (``deter`` / ``stoch``
+        ``[K, ...]``), chosen by one imagined step of the world model.
+
+        Candidate 0 is the actor's mode tanh(μ); the others are tanh(μ + noise·σ·ε), ε ~ N(0, I) drawn
+        from ``generator``. Each is scored as behaviour learning values it: the reward of the state it
+        leads to, less the control cost, plus the discounted critic value there —
+        r(s') − c·‖a‖² + γ(s')·v(s'), with γ(s') = 0 at a state read as tuned (``success_terminates``);
+        s' is the prior's mode (no latent sampling). The actor lags the critic and the world model by
+        many updates; this reads them directly where the actor's mode does not yet act on what they know.
+        """
+        cfg = self.cfg
+        rssm = world_model.rssm
+        mean, std = self.actor.dist(rssm.feat(state))  # [K, m]
+        k, m = mean.shape
+        eps = torch.randn(candidates, k, m, generator=generator, dtype=mean.dtype)
+        eps[0] = 0.0
+        actions = torch.tanh(mean + noise * std * eps)  # [n, K, m]
+        start = {
+            key: state[key].unsqueeze(0).expand(candidates, *state[key].shape).flatten(0, 1)
+            for key in ("deter", "stoch")
+        }
+        flat = actions.flatten(0, 1)
+        feat = rssm.feat(rssm.img_step(start, flat, sample=False))
+        reward, tuned = world_model.reward_and_tuned(feat)
+        if cfg.actor_action_cost:
+            reward = reward - cfg.actor_action_cost * flat.square().sum(-1)
+        discount = torch.full_like(reward, cfg.discount)
+        if world_model.termination is not None:
+            discount = discount * torch.sigmoid(world_model.termination(feat))
+        if cfg.success_terminates and tuned is not None:
+            discount = discount * (~tuned).to(discount.dtype)
+        score = (reward + discount * self.critic.value(feat)).reshape(candidates, k)
+        return actions[score.argmax(0), torch.arange(k)]
+
     def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):

@@ -186,6 +186,10 @@ class DreamerConfig(RunConfig):
     batch_length: int = 32
     expl_noise: float = 0.0  # extra Gaussian noise on the collected actions
     collect_mode_fraction: float = 0.0  # share of collected episodes that act with the policy's mode (no sampling)
+    # deterministic acting (evaluation): the best of this many candidate actions by one imagined step of the world
+    # model (the actor's mode and tanh(μ + plan_noise·σ·ε) draws; ActorCritic.plan); 1: the actor's mode alone
+    plan_candidates: int = 1
+    plan_noise: float = 0.3  # the candidates' spread around the actor's mean, in units of its pre-tanh σ
     log_every: int = 500  # training losses and throughput
     dataset: str | None = None  # warm-start the replay from this HDF5 (Minari layout) dataset id
     dataset_root: str | None = None
@@ -211,6 +215,8 @@ class DreamerConfig(RunConfig):
                 raise ValueError(f"{name} must be at least 1")
         if self.prefill < 0 or self.pretrain < 0:
             raise ValueError("prefill and pretrain must be >= 0")
+        if self.plan_candidates < 1 or not self.plan_noise > 0:
+            raise ValueError("plan_candidates must be at least 1 (1: the actor's mode) and plan_noise positive")
         if not 0.0 <= self.collect_mode_fraction <= 1.0:
             raise ValueError("collect_mode_fraction must be in [0, 1]")
         if self.train_ratio is not None and not self.train_ratio > 0:

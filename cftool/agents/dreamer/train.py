@@ -181,7 +181,12 @@ def _description(config: DreamerConfig) -> str:
     if config.model.mask_margin_db > 0:
         masks += f" {config.model.mask_margin_db:g} dB inside their levels"
     ends = ", imagination ends at tuned states" if config.model.success_terminates else ""
-    return f"Dreamer (decoder σ {config.model.decoder_std}{masks}{ends})"
+    plans = (
+        f", evaluated with the best of {config.plan_candidates} candidate actions a step"
+        if config.plan_candidates > 1
+        else ""
+    )
+    return f"Dreamer (decoder σ {config.model.decoder_std}{masks}{ends}{plans})"
 
 
 def _details(config: DreamerConfig) -> str:
