@@ -227,15 +227,17 @@ def test_parse_decoder_std_and_defaults():
 
 def test_filter_presets_set_the_measured_defaults_and_yield_to_explicit_settings():
     """6p2z: margins with a 1 dB margin, imagination ending at tuned states, one update every 2 steps
-    (ratio 256); 8p4z and spec files: the reward head, ending at tuned states, one update every 5."""
+    (ratio 256), evaluation planning with 16 candidates; 8p4z and spec files: the reward head, ending at
+    tuned states, one update every 5, the actor's mode."""
     from cftool.agents.dreamer.config import ModelConfig
 
     six = default_config("6p2z")
-    assert (six.replay_ratio, six.train_every, six.train_ratio) == (256.0, 2, None)
+    assert (six.replay_ratio, six.train_every, six.train_ratio, six.plan_candidates) == (256.0, 2, None, 16)
     assert (six.model.reward_source, six.model.mask_margin_db, six.model.success_terminates) == ("margins", 1.0, True)
     for name in ("8p4z", "my-filter"):
         other = default_config(name)
         assert other.replay_ratio == 102.4 and other.model.reward_source == "head" and other.model.success_terminates
+        assert other.plan_candidates == 1
     assert default_config("6p2z", train_every=5).replay_ratio == 102.4  # an explicit value wins
     given = ModelConfig()
     assert default_config("6p2z", model=given).model is given and given.reward_source == "head"

@@ -57,6 +57,11 @@ head of the per-point excesses (``reward_source = "margins"``), masks tightened 
 collapsed (seeds 0–2: 0.4–20.8 % at 16k after up to 95.2 % at 12k); with it, seeds 0–2 tuned 92.8 %,
 100 % and 100 % at 16k and none lost it.
 
+On 6p2z the deterministic (evaluation) action is the best of ``plan_candidates`` = 16 candidates by
+one imagined step (:meth:`~.behavior.ActorCritic.plan`): on the same checkpoints and filters it tuned
+2.8 / 72.8 / 94.7 % at 8k / 12k / 16k on seed 0 (the actor's mode: 0.8 / 65.2 / 93.7 %) and 60.0 /
+84.0 / 100 % on seed 1 (24.8 / 82.0 / 100 %). 8p4z was not measured with it and keeps the mode.
+
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
 A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
@@ -89,6 +94,7 @@ FILTER_PRESETS: dict[str, dict[str, Any]] = {
         "model.reward_source": "margins",
         "model.mask_margin_db": 1.0,
         "model.success_terminates": True,
+        "plan_candidates": 16,  # evaluation acts with the best of 16 actions by one imagined step
     },
     "8p4z": {"model.success_terminates": True},
 }
