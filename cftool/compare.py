@@ -1436,10 +1436,14 @@ def load_store(
             "--all-specs includes them"
         )
     evaluations = []
-    acting = {row["run_id"]: dict(row["settings"]).get("plan_candidates", "1") for row in train_rows}
+    defaults = {algorithm: config_defaults(algorithm) for algorithm in {row["algorithm"] for row in train_rows}}
+    acting = {  # the plan_candidates each training run acted with (the default where it logged none)
+        row["run_id"]: dict(row["settings"]).get("plan_candidates", defaults[row["algorithm"]].get("plan_candidates"))
+        for row in train_rows
+    }
     for base, training_run_id, run in eval_rows:
         plan = run.data.params.get("plan_candidates")
-        if plan is not None and training_run_id in acting and plan != acting[training_run_id]:
+        if plan is not None and acting.get(training_run_id) not in (None, plan):
             notes.append(
                 f"evaluation run {base['run_id']} acted with plan_candidates={plan}, its training run "
                 f"{training_run_id} with {acting[training_run_id]}; left out (it measures another policy)"

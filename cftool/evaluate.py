@@ -404,8 +404,8 @@ def log_evaluation(outcome: EvaluateOutcome, tracking_uri: str | None = None):
     run = tracking.start_run(t.spec.name, t.run_name, tags=tags, tracking_uri=tracking_uri)
     try:
         params = {"n": r.n, "seed": r.seed, "num_envs": outcome.num_envs, "step": t.step, "policy": t.policy_name}
-        if planning_of(t.policy) is not None:
-            params["plan_candidates"] = planning_of(t.policy)
+        if (plan := planning_of(t.policy)) is not None:
+            params["plan_candidates"] = plan
         run.log_params(params)
         run.log_metrics({**r.metrics(), "eval/n": r.n, "time/eval_seconds": outcome.wall_seconds}, step=t.step)
         tracking.log_summary(run, r, t.step)

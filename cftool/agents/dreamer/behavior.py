@@ -255,7 +255,6 @@ class ActorCritic(nn.Module):
         s' is the prior's mode (no latent sampling). The actor lags the critic and the world model by
         many updates; this reads them directly where the actor's mode does not yet act on what they know.
         """
-        cfg = self.cfg
         rssm = world_model.rssm
         mean, std = self.actor.dist(rssm.feat(state))  # [K, m]
         k, m = mean.shape
@@ -268,29 +267,30 @@ class ActorCritic(nn.Module):
         }
         flat = actions.flatten(0, 1)
         feat = rssm.feat(rssm.img_step(start, flat, sample=False))
+        reward, discount = self.step_values(world_model, feat, flat)
+        score = (reward + discount * self.critic.value(feat)).reshape(candidates, k)
+        return actions[score.argmax(0), torch.arange(k)]
+
+    def step_values(self, world_model, feat: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(reward, discount) ``[...]`` of arriving in imagined states ``feat`` ``[..., feat]`` by actions
+        ``[..., m]``: the world model's reward less the control cost c·‖a‖², and γ times the predicted
+        continue probability (termination head), 0 at a state read as tuned (``success_terminates``)."""
+        cfg = self.cfg
         reward, tuned = world_model.reward_and_tuned(feat)
-        if cfg.actor_action_cost:
-            reward = reward - cfg.actor_action_cost * flat.square().sum(-1)
+        if cfg.actor_action_cost:  # a control cost c·‖a_t‖² on the step that earns r(s_{t+1})
+            reward = reward - cfg.actor_action_cost * action.square().sum(-1)
         discount = torch.full_like(reward, cfg.discount)
         if world_model.termination is not None:
             discount = discount * torch.sigmoid(world_model.termination(feat))
-        if cfg.success_terminates and tuned is not None:
+        if cfg.success_terminates:  # as in the environment: the bonus once, then the episode ends
             discount = discount * (~tuned).to(discount.dtype)
-        score = (reward + discount * self.critic.value(feat)).reshape(candidates, k)
-        return actions[score.argmax(0), torch.arange(k)]
+        return reward, discount
 
     def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):
             feats, log_probs, entropies, actions, means = self.imagine(world_model, start, cfg.horizon)
-            reward, tuned = world_model.reward_and_tuned(feats[1:])  # [H, N]
-            if cfg.actor_action_cost:  # a control cost c·‖a_t‖² on the step that earns r(s_{t+1})
-                reward = reward - cfg.actor_action_cost * actions.square().sum(-1)
-            discount = torch.full_like(reward, cfg.discount)
-            if world_model.termination is not None:
-                discount = discount * torch.sigmoid(world_model.termination(feats[1:]))
-            if cfg.success_terminates:  # as in the environment: the bonus once, then the episode ends
-                discount = discount * (~tuned).to(discount.dtype)
+            reward, discount = self.step_values(world_model, feats[1:], actions)  # [H, N]
             value = self.slow_critic.value(feats[1:])
             returns = lambda_returns(reward, value, discount, cfg.lambda_)  # [H, N]
             weights = torch.cat([torch.ones_like(discount[:1]), torch.cumprod(discount[:-1], 0)], 0).detach()
