@@ -151,6 +151,8 @@ def run_kind(tags: Mapping[str, str]) -> str:
 
 
 _RUN_ID = re.compile(r"^[0-9a-f]{32}$")
+#: The shortest start of a run id that :func:`find_run` takes for the run (when no run has it as its name).
+_RUN_ID_PREFIX = re.compile(r"^[0-9a-f]{6,31}$")
 _LOCK_RETRY_SECONDS = 60.0
 
 
@@ -925,7 +927,9 @@ def find_run(
     ref: str, filter_name: str | None = None, tracking_uri: str | None = None, require_checkpoint: bool = False
 ) -> TrackedRun:
     """A run by id, or by name: the newest run of that name in the filter's experiment (in every
-    ``cftool-*`` experiment when ``filter_name`` is None). Raises :class:`TrackingError` if none.
+    ``cftool-*`` experiment when ``filter_name`` is None), or by the first 6 or more digits of its id
+    when no run has that name and exactly one id starts with them (as printed in tables and notes).
+    Raises :class:`TrackingError` if none, :class:`RunNotFound` also when several ids share the digits.
 
     With ``require_checkpoint`` a name means the newest run of that name that has a checkpoint
     (:data:`CHECKPOINT_TAG`): newer runs without one (a start that failed on its inputs, a run
@@ -965,8 +969,14 @@ def find_run(
         raise
     except Exception as exc:  # noqa: BLE001
         raise TrackingError(f"cannot search tracking store {describe_uri(uri)}: {_one_line(exc)}") from exc
+    where = f"experiment {experiment_name(filter_name)}" if filter_name else "any cftool experiment"
+    if not runs and _RUN_ID_PREFIX.match(ref):  # the first digits of a run id, as git takes a commit's
+        matches = [r for r in list_runs(filter_name, uri) if r.info.run_id.startswith(ref)]
+        if len(matches) > 1:
+            listed = ", ".join(r.info.run_id for r in matches[:3]) + (", ..." if len(matches) > 3 else "")
+            raise RunNotFound(f"{ref!r} is the start of {len(matches)} run ids in {where}: {listed}; give more digits")
+        runs = matches
     if not runs:
-        where = f"experiment {experiment_name(filter_name)}" if filter_name else "any cftool experiment"
         raise RunNotFound(f"no run with id or name {ref!r} in {where} of {describe_uri(uri)}")
     run, note = runs[0], None
     if require_checkpoint:

@@ -9,6 +9,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Optional
 
 import pytest
@@ -243,7 +244,7 @@ def test_run_params_tags_metrics_and_artifacts(in_store):
     assert run.get().info.status == "FINISHED"
 
 
-def test_find_run_by_id_and_by_name_newest_first(in_store):
+def test_find_run_by_id_and_by_name_newest_first(in_store, monkeypatch):
     _, uri = in_store
     first = tracking.start_run("6p2z", "lookup-seed1", tags={"algorithm": "sac"}, tracking_uri=uri)
     time.sleep(0.01)
@@ -263,6 +264,21 @@ def test_find_run_by_id_and_by_name_newest_first(in_store):
         tracking.find_run("0" * 32, tracking_uri=uri)
     names = [r.info.run_name for r in tracking.list_runs("6p2z", tracking_uri=uri)]
     assert names.count("lookup-seed1") == 2
+    # The first digits of an id, when they are no run's name and start exactly one id.
+    ids = [first.run_id, second.run_id, other.run_id]
+    digits = next(n for n in range(6, 33) if sum(i.startswith(first.run_id[:n]) for i in ids) == 1)
+    assert tracking.find_run(first.run_id[:digits], tracking_uri=uri).run_id == first.run_id
+    assert tracking.find_run(first.run_id[:8], "6p2z", tracking_uri=uri).run_id == first.run_id
+    with pytest.raises(tracking.RunNotFound, match="no run with id or name"):
+        tracking.find_run(other.run_id[:8], "6p2z", tracking_uri=uri)  # in another filter's experiment
+    with pytest.raises(tracking.RunNotFound, match="no run with id or name"):
+        tracking.find_run(first.run_id[:5], tracking_uri=uri)  # too short to mean an id
+    named = tracking.start_run("6p2z", first.run_id[:8], tags={"algorithm": "sac"}, tracking_uri=uri)
+    assert tracking.find_run(first.run_id[:8], "6p2z", tracking_uri=uri).run_id == named.run_id  # a name first
+    twins = [SimpleNamespace(info=SimpleNamespace(run_id="abcdef" + c * 26)) for c in "01"]
+    monkeypatch.setattr(tracking, "list_runs", lambda *a, **k: twins)
+    with pytest.raises(tracking.RunNotFound, match="'abcdef' is the start of 2 run ids.*give more digits"):
+        tracking.find_run("abcdef", tracking_uri=uri)
 
 
 def test_env_var_selects_the_store(in_store, monkeypatch):
