@@ -522,52 +522,6 @@ def test_planning_acts_with_the_candidate_one_imagined_step_values_most():
             tiny_config("6p2z", **bad).validate()
 
 
-def test_collection_planning_acts_with_the_best_actor_sample():
-    """``collect_plan_candidates`` N > 1: a stochastic (collection) action is, per filter, the best of N
-    samples tanh(μ + σ·ε) of the actor, drawn from torch's generator after the latent sample, by the
-    planner's one imagined step; deterministic acting is unchanged."""
-    obs = np.random.default_rng(0).uniform(-1, 1, (3, OBS)).astype(np.float32)
-    plain = DreamerAgent(tiny_config("6p2z"), OBS, ACT, seed=0)
-    cfg = tiny_config("6p2z", collect_plan_candidates=5)
-    cfg.model.actor_action_cost = 0.0
-    collector = DreamerAgent(cfg, OBS, ACT, seed=0)
-    torch.manual_seed(1)
-    with torch.no_grad():
-        for p in (*plain.ac.critic.parameters(), *plain.wm.reward_head.parameters()):
-            p.normal_(0.0, 0.3)
-    collector.wm.load_state_dict(plain.wm.state_dict())
-    collector.ac.load_state_dict(plain.ac.state_dict())
-    torch.manual_seed(3)
-    chosen, _ = collector.predict(obs, deterministic=False)
-
-    wm, ac, rssm = collector.wm, collector.ac, collector.wm.rssm
-    torch.manual_seed(3)
-    with torch.no_grad():  # the same draws in the same order: the latent sample, then the candidates
-        embed = wm.encoder(torch.as_tensor(obs))
-        post, _ = rssm.obs_step(
-            rssm.initial(3), torch.zeros(3, ACT), embed, torch.ones(3, dtype=torch.bool), sample=True
-        )
-        mean, std = ac.actor.dist(rssm.feat(post))
-        candidates = torch.tanh(mean + std * torch.randn(5, 3, ACT))
-        scores = torch.stack(
-            [
-                wm.reward(f) + cfg.model.discount * ac.critic.value(f)
-                for f in (
-                    rssm.feat(rssm.img_step({"deter": post["deter"], "stoch": post["stoch"]}, a, sample=False))
-                    for a in candidates
-                )
-            ]
-        )
-    best = scores.argmax(0)
-    np.testing.assert_allclose(chosen, candidates[best, torch.arange(3)].numpy(), rtol=1e-5, atol=1e-6)
-    assert (best > 0).any()  # not simply the first sample
-    np.testing.assert_array_equal(
-        plain.predict(obs, deterministic=True)[0], collector.predict(obs, deterministic=True)[0]
-    )
-    with pytest.raises(ValueError, match="collect_plan_candidates"):
-        tiny_config("6p2z", collect_plan_candidates=0).validate()
-
-
 def test_planning_evaluation_repeats_and_reads_tuned_states_as_ends(monkeypatch):
     """An evaluation with planning gives the same numbers twice; with ``success_terminates`` a
     candidate leading to a state read as tuned is worth its reward alone (no value after it)."""

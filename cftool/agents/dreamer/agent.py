@@ -80,9 +80,7 @@ class DreamerAgent:
         ``collect_mode_fraction``; latents are sampled). With ``plan_candidates`` > 1 the deterministic
         action is the best of that many candidates by one imagined step (:meth:`ActorCritic.plan`); its
         draws restart from :data:`PLAN_SEED` with every new rollout (``state`` None), so an evaluation
-        repeats exactly. With ``collect_plan_candidates`` > 1 a stochastic action (training collection)
-        is the best of that many samples of the actor by the same imagined step, drawn from torch's
-        global generator like a single sample."""
+        repeats exactly."""
         self._pin_threads()
         obs = torch.as_tensor(np.asarray(observation, np.float32))
         k = obs.shape[0]
@@ -111,8 +109,6 @@ class DreamerAgent:
             action = self.ac.plan(
                 self.wm, post, self.config.plan_candidates, self.config.plan_noise, self._plan_generator
             )
-        elif not deterministic and self.config.collect_plan_candidates > 1:
-            action = self.ac.plan(self.wm, post, self.config.collect_plan_candidates, 1.0, include_mode=False)
         else:
             action = self.ac.actor(feat, deterministic=bool(deterministic))
         if noise > 0:

@@ -244,15 +244,13 @@ class ActorCritic(nn.Module):
         candidates: int,
         noise: float,
         generator: torch.Generator | None = None,
-        include_mode: bool = True,
     ) -> torch.Tensor:
         """The best of ``candidates`` actions ``[K, m]`` for K posterior states (``deter`` / ``stoch``
         ``[K, ...]``), chosen by one imagined step of the world model.
 
-        Candidate 0 is the actor's mode tanh(μ) (unless ``include_mode`` is false); the others are
-        tanh(μ + noise·σ·ε), ε ~ N(0, I) drawn from ``generator`` (noise 1: the actor's own samples).
-        Each is scored as behaviour learning values it: the reward of the state it leads to, less the
-        control cost, plus the discounted critic value there —
+        Candidate 0 is the actor's mode tanh(μ); the others are tanh(μ + noise·σ·ε), ε ~ N(0, I) drawn
+        from ``generator``. Each is scored as behaviour learning values it: the reward of the state it
+        leads to, less the control cost, plus the discounted critic value there —
         r(s') − c·‖a‖² + γ(s')·v(s'), with γ(s') = 0 at a state read as tuned (``success_terminates``);
         s' is the prior's mode (no latent sampling). The actor lags the critic and the world model by
         many updates; this reads them directly where the actor's mode does not yet act on what they know.
@@ -261,8 +259,7 @@ class ActorCritic(nn.Module):
         mean, std = self.actor.dist(rssm.feat(state))  # [K, m]
         k, m = mean.shape
         eps = torch.randn(candidates, k, m, generator=generator, dtype=mean.dtype)
-        if include_mode:
-            eps[0] = 0.0
+        eps[0] = 0.0
         actions = torch.tanh(mean + noise * std * eps)  # [n, K, m]
         start = {
             key: state[key].unsqueeze(0).expand(candidates, *state[key].shape).flatten(0, 1)

@@ -196,8 +196,6 @@ class DreamerConfig(RunConfig):
     # model (the actor's mode and tanh(μ + plan_noise·σ·ε) draws; ActorCritic.plan); 1: the actor's mode alone
     plan_candidates: int = 1
     plan_noise: float = 0.3  # the candidates' spread around the actor's mean, in units of its pre-tanh σ
-    # training collection: the best of this many samples of the actor by the same one imagined step (1: one sample)
-    collect_plan_candidates: int = 1
     log_every: int = 500  # training losses and throughput
     dataset: str | None = None  # warm-start the replay from this HDF5 (Minari layout) dataset id
     dataset_root: str | None = None
@@ -225,8 +223,6 @@ class DreamerConfig(RunConfig):
             raise ValueError("prefill and pretrain must be >= 0")
         if self.plan_candidates < 1 or not self.plan_noise > 0:
             raise ValueError("plan_candidates must be at least 1 (1: the actor's mode) and plan_noise positive")
-        if self.collect_plan_candidates < 1:
-            raise ValueError("collect_plan_candidates must be at least 1 (1: one sample of the actor)")
         if not 0.0 <= self.collect_mode_fraction <= 1.0:
             raise ValueError("collect_mode_fraction must be in [0, 1]")
         if self.train_ratio is not None and not self.train_ratio > 0:

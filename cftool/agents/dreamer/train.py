@@ -186,8 +186,6 @@ def _description(config: DreamerConfig) -> str:
         if config.plan_candidates > 1
         else ""
     )
-    if config.collect_plan_candidates > 1:
-        plans += f", collecting with the best of {config.collect_plan_candidates} actor samples a step"
     return f"Dreamer (decoder σ {config.model.decoder_std}{masks}{ends}{plans})"
 
 
