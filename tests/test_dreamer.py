@@ -226,13 +226,13 @@ def test_parse_decoder_std_and_defaults():
 
 
 def test_filter_presets_set_the_measured_defaults_and_yield_to_explicit_settings():
-    """6p2z: margins with a 1 dB margin, imagination ending at tuned states, one update every 2 steps
-    (ratio 256), evaluation planning with 16 candidates; 8p4z and spec files: the reward head, ending at
+    """6p2z: margins with a 1 dB margin, imagination ending at tuned states, one update every step
+    (ratio 512), evaluation planning with 16 candidates; 8p4z and spec files: the reward head, ending at
     tuned states, one update every 5, the actor's mode."""
     from cftool.agents.dreamer.config import ModelConfig
 
     six = default_config("6p2z")
-    assert (six.replay_ratio, six.train_every, six.train_ratio, six.plan_candidates) == (256.0, 2, None, 16)
+    assert (six.replay_ratio, six.train_every, six.train_ratio, six.plan_candidates) == (512.0, 1, None, 16)
     assert (six.model.reward_source, six.model.mask_margin_db, six.model.success_terminates) == ("margins", 1.0, True)
     for name in ("8p4z", "my-filter"):
         other = default_config(name)

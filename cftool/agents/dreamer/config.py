@@ -55,7 +55,9 @@ the rollouts ending there, 100.0 %). On 6p2z the imagined reward is read through
 head of the per-point excesses (``reward_source = "margins"``), masks tightened by 1 dB
 (``mask_margin_db``), at a replay ratio of 256: without the margin the high ratio learned fast and then
 collapsed (seeds 0–2: 0.4–20.8 % at 16k after up to 95.2 % at 12k); with it, seeds 0–2 tuned 92.8 %,
-100 % and 100 % at 16k and none lost it.
+100 % and 100 % at 16k and none lost it. With the margin the 6p2z preset replays at 512 (one update
+per env step; DreamerV3's ratio for low-dimensional control): seed 0, which tuned 93.7 % at 16k at
+256, tunes 100 % of 250 filters at 12k and 100 % of 1000 at 16k and 32k; seed 1 100 % at 16k.
 
 On 6p2z the deterministic (evaluation) action is the best of ``plan_candidates`` = 16 candidates by
 one imagined step (:meth:`~.behavior.ActorCritic.plan`): on the same checkpoints and filters it tuned
@@ -90,7 +92,7 @@ FALLBACK_STEPS = 32_000
 #: (``--spec``) get :data:`FALLBACK_PRESET`. A ``--set`` or command-line option overrides them.
 FILTER_PRESETS: dict[str, dict[str, Any]] = {
     "6p2z": {
-        "train_every": 2,  # a replay ratio of 256 with 16 × 32 sequences
+        "train_every": 1,  # a replay ratio of 512 with 16 × 32 sequences
         "model.reward_source": "margins",
         "model.mask_margin_db": 1.0,
         "model.success_terminates": True,
