@@ -57,7 +57,7 @@ head of the per-point excesses (``reward_source = "margins"``), masks tightened 
 collapsed (seeds 0–2: 0.4–20.8 % at 16k after up to 95.2 % at 12k); with it, seeds 0–2 tuned 92.8 %,
 100 % and 100 % at 16k and none lost it. With the margin the 6p2z preset replays at 512 (one update
 per env step; DreamerV3's ratio for low-dimensional control): seed 0, which tuned 93.7 % at 16k at
-256, tunes 100 % of 250 filters at 12k and 100 % of 1000 at 16k and 32k; seed 1 100 % at 16k.
+256, tunes 100 % of 250 filters at 12k and 100 % of 1000 at 16k and 32k; seeds 1 and 2 100 % at 16k.
 
 On 6p2z the deterministic (evaluation) action is the best of ``plan_candidates`` = 16 candidates by
 one imagined step (:meth:`~.behavior.ActorCritic.plan`): on the same checkpoints and filters it tuned
