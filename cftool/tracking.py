@@ -938,6 +938,7 @@ def find_run(
     it has none). A run id always means that run."""
     uri = resolve_tracking_uri(tracking_uri)
     _require_existing_store(uri, f"no run with id or name {ref!r}")
+    where = f"experiment {experiment_name(filter_name)}" if filter_name else "any cftool experiment"
     c = client(uri)
     try:
         if is_run_id(ref):
@@ -965,17 +966,15 @@ def find_run(
                     max_results=_NAME_LOOKUP_DEPTH if require_checkpoint else 1,
                 )
             )
+        if not runs and _RUN_ID_PREFIX.match(ref):  # the first digits of a run id, as git takes a commit's
+            runs = [r for r in list_runs(filter_name, uri) if r.info.run_id.startswith(ref)]
+            if len(runs) > 1:
+                listed = ", ".join(r.info.run_id for r in runs[:3]) + (", ..." if len(runs) > 3 else "")
+                raise RunNotFound(f"{ref!r} is the start of {len(runs)} run ids in {where}: {listed}; give more digits")
     except TrackingError:
         raise
     except Exception as exc:  # noqa: BLE001
         raise TrackingError(f"cannot search tracking store {describe_uri(uri)}: {_one_line(exc)}") from exc
-    where = f"experiment {experiment_name(filter_name)}" if filter_name else "any cftool experiment"
-    if not runs and _RUN_ID_PREFIX.match(ref):  # the first digits of a run id, as git takes a commit's
-        matches = [r for r in list_runs(filter_name, uri) if r.info.run_id.startswith(ref)]
-        if len(matches) > 1:
-            listed = ", ".join(r.info.run_id for r in matches[:3]) + (", ..." if len(matches) > 3 else "")
-            raise RunNotFound(f"{ref!r} is the start of {len(matches)} run ids in {where}: {listed}; give more digits")
-        runs = matches
     if not runs:
         raise RunNotFound(f"no run with id or name {ref!r} in {where} of {describe_uri(uri)}")
     run, note = runs[0], None

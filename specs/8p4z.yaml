@@ -47,8 +47,8 @@ nominal:
   qu: 2500.0
 # Screw steps: not yet calibrated on SAC (6p2z's former 0.3 / 6 %). SAC (stable-baselines3 defaults,
 # seed 0, 1 env, 500 evaluation filters every 25k; `cftool train-sac --filter 8p4z --threads 1`):
-#   0.30 / 6 %: 0 % at 25k-125k (returns -82 ... -26), 100 % [99.2, 100] at 150k (5.1 steps), 99.0 % at 175k, 100 % at 200k;
-#               on another machine 0 % at 25k-150k and 12.8 % at 175k
+#   0.30 / 6 %: 0 % at 25k-125k (returns -82 ... -26), 100 % [99.2, 100] at 150k (5.1 steps),
+#               99.0 % at 175k, 100 % at 200k; on another machine 0 % at 25k-150k, 12.8 % at 175k
 # The paper's SAC needs 700k for 93 %: this setting is easier for SAC, so it is to be recalibrated
 # (larger steps, as 6p2z's 0.6 / 12 %) before Dreamer/SAC ratios on 8p4z mean what the paper's do.
 screws:
