@@ -21,7 +21,8 @@ What a run holds
     ``variant``, ``filter``, ``seed``, ``cftool_version``, ``run_kind`` (training, evaluation, parent
     of a multi-seed training, comparison), ``git_commit`` (when the package runs from a git
     checkout; ``git_dirty`` says whether it had uncommitted changes), ``cftool.process`` (the
-    process training it, :data:`PROCESS_TAG`). Metrics are logged
+    process training it, :data:`PROCESS_TAG`), ``cftool.machine`` (the CPU and the torch kernels it
+    ran on, :data:`MACHINE_TAG`; ``cftool.machine.1``, … for each resumed segment). Metrics are logged
     with ``step`` = environment steps. Artifacts: ``config.yaml``/``config.json``, the spec file the
     run trained on, checkpoints, plots. At its end a run logs the summary metrics
     (:func:`log_summary`): the final success in % with its 95 % interval, the environment steps and
@@ -233,6 +234,7 @@ def standard_tags(
         "cftool_version": __version__,
         RUN_KIND_TAG: RUN_KIND_TRAINING,
         PROCESS_TAG: process_tag(),
+        MACHINE_TAG: machine_description(),
     }
     commit, dirty = git_state()
     if commit:
@@ -250,6 +252,39 @@ def standard_tags(
 #: A run that MLflow still calls RUNNING is one that a live process trains, or one whose process died
 #: without ending it (killed, out of memory, a reboot): :func:`process_state` tells which on this machine.
 PROCESS_TAG = "cftool.process"
+
+
+#: What a run's floats depend on beyond its seed: the CPU and the kernel set torch picked for it
+#: (:func:`machine_description`). The same seed repeats exactly on one machine; on another CPU model
+#: torch and MKL may pick other vector kernels (AVX2 against AVX512), whose rounding differs, and a
+#: long training can then drift to another curve. The tag says which runs are comparable bit for bit.
+MACHINE_TAG = "cftool.machine"
+
+
+def machine_description() -> str:
+    """``cpu=<model>; cores=<n>; torch=<version>; kernels=<capability>; blas=<library>`` of this
+    machine (the :data:`MACHINE_TAG` value). Torch's parts appear only where torch is already
+    imported (a training always has it), so tagging never imports it."""
+    import platform
+    import sys
+
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    parts = [f"cpu={model or platform.processor() or platform.machine() or 'unknown'}", f"cores={os.cpu_count()}"]
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        parts.append(f"torch={torch.__version__}")
+        with contextlib.suppress(Exception):  # get_cpu_capability is torch >= 2.0; absent: leave it out
+            parts.append(f"kernels={torch.backends.cpu.get_cpu_capability()}")
+        with contextlib.suppress(Exception):
+            parts.append(f"blas={'mkl' if torch.backends.mkl.is_available() else 'other'}")
+    return "; ".join(parts)
 
 
 def _process_start(pid: int) -> str | None:

@@ -236,6 +236,22 @@ def test_training_draws_only_training_filters_and_tags_them(store, monkeypatch):
     assert set(s for s in seen if is_evaluation_seed(s)) <= set(int(s) for s in evaluation_seeds(0, cfg.eval_n))
 
 
+def test_runs_record_the_machine_of_each_segment(store, monkeypatch):
+    """The CPU and torch's kernel set are tagged at the start and again at each resume, under its segment."""
+    from cftool import tracking
+    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+
+    here = tracking.machine_description()
+    assert f"torch={torch.__version__}" in here and f"kernels={torch.backends.cpu.get_cpu_capability()}" in here
+    assert here.startswith("cpu=") and f"cores={os.cpu_count()}" in here
+    result = train_dreamer(tiny_config("6p2z", seed=0), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
+    assert tracking.find_run(result.run_id, tracking_uri=store).tags[tracking.MACHINE_TAG] == here
+    monkeypatch.setattr(tracking, "machine_description", lambda: "cpu=Other; kernels=AVX2")  # the resume elsewhere
+    resume_dreamer(result.run_id, total_steps=90, tracking_uri=store, progress=False)
+    tags = tracking.find_run(result.run_id, tracking_uri=store).tags
+    assert tags[tracking.MACHINE_TAG] == here and tags[f"{tracking.MACHINE_TAG}.1"] == "cpu=Other; kernels=AVX2"
+
+
 def test_a_dataset_of_evaluation_filters_is_refused_before_a_run_exists(tmp_path, monkeypatch):
     from cftool.cli import app
 

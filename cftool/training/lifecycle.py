@@ -306,6 +306,7 @@ def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], prog
             run.set_tags(
                 {
                     tracking.PROCESS_TAG: tracking.process_tag(),
+                    f"{tracking.MACHINE_TAG}.{session.segment}": tracking.machine_description(),
                     "total_steps": config.total_steps,
                     "torch_threads": session.threads,
                     f"env_seed.{session.segment}": session.env_seed,
