@@ -20,6 +20,10 @@ and the wall-clock to the default total. Machine-readable lines::
     6p2z threads=<n> old_s=<…> new_s=<…> speedup=<…>
     6p2z updates_per_s=<…> env_steps_per_s=<…> minutes_to_total=<…>
 
+Each round also sets the agent's ``threads`` to the round's count, as the trainer does, so with
+``overlap_updates`` (the default) the two-thread rows overlap the update's halves, one torch thread
+each; ``--variant overlap_updates=false`` times the sequential update beside it.
+
 ``--variant K=V,K=V`` adds a third worker, the working tree with those config overrides (e.g.
 ``batch_size=32,train_every=4,model.imag_starts=256``: the same replay ratio in fewer, larger
 updates), timed in the same rounds; since its updates per env step may differ, it is compared per
@@ -98,6 +102,8 @@ def worker(root: str, data_file: str, filter_name: str, overrides: str = "") -> 
         if cmd[0] == "run":  # run K THREADS
             k, threads = int(cmd[1]), int(cmd[2])
             torch.set_num_threads(threads)
+            if hasattr(agent, "flush"):  # the agent pins its threads as in training (overlap_updates: 1 each)
+                agent.threads = threads
             agent.update()
             times, cpu = [], []
             for _ in range(k):

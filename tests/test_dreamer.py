@@ -555,3 +555,38 @@ def test_planning_evaluation_repeats_and_reads_tuned_states_as_ends(monkeypatch)
     big.fill_(0.0)
     action = agent.ac.plan(agent.wm, post, 4, 0.3, torch.Generator().manual_seed(0))
     torch.testing.assert_close(action, torch.tanh(mean))  # without value after it, the tuned state wins
+
+
+def test_overlapped_training_repeats_itself_logs_both_halves_and_resumes(tmp_path, monkeypatch):
+    """``overlap_updates``: the same seed gives the same run (nothing random is drawn on the second
+    thread), the actor-critic metrics are logged, and a resume carries the counters on."""
+    from cftool import tracking
+    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+
+    import threading
+
+    from cftool.agents.dreamer.agent import DreamerAgent
+
+    threads_seen = set()
+    real = DreamerAgent._behaviour_update
+
+    def record(self, *args):
+        threads_seen.add(threading.current_thread().name.split("_")[0])
+        return real(self, *args)
+
+    monkeypatch.setattr(DreamerAgent, "_behaviour_update", record)
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    runs = []
+    for _ in range(2):
+        cfg = tiny_config("6p2z", discrete=0, seed=4, threads=2)  # two threads: the halves overlap
+        result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+        assert result.steps == 60 and result.updates == 2 + (60 - 20) // 5
+        runs.append(tracking.find_run(result.run_id, tracking_uri=uri))
+    first, second = runs
+    assert threads_seen == {"dreamer-behaviour", "MainThread"}  # beside the world model; flushed before evaluations
+    assert first.params["overlap_updates"] == "true"
+    for key in ("train/actor_loss", "train/critic_loss", "train/recon_nll", "eval/mean_return"):
+        assert first.metric_history(key) == second.metric_history(key), key
+    resumed = resume_dreamer(first.run_id, total_steps=100, tracking_uri=uri, progress=False)
+    assert resumed.steps == 100 and resumed.updates == 2 + (100 - 20) // 5

@@ -494,3 +494,65 @@ def test_checkpoints_of_the_former_optimisers_load_into_fused_ones(tmp_path):
     assert metrics["train/model_loss"] == pytest.approx(ref_metrics["train/model_loss"], rel=1e-5)
     for (name, p), (_, q) in zip(new.wm.named_parameters(), old.wm.named_parameters()):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6, msg=name)
+
+
+# --- overlapped updates: the actor-critic half on a second thread --------------------------------------
+def test_overlapped_updates_compute_the_sequential_updates():
+    """``overlap_updates``: four updates and a flush leave every parameter, optimiser moment and random
+    generator exactly where four sequential updates leave them; the world model's metrics are this
+    update's, the actor-critic's the previous one's (the last one comes from :meth:`flush`)."""
+    sequential, overlapped = make_agent(), make_agent()
+    sequential.config.overlap_updates, overlapped.threads = False, 2  # overlapped: two threads, one torch thread each
+    assert overlapped.overlaps and not sequential.overlaps
+    batches = [seeded_batch(sequential, seed=step) for step in range(4)]
+    runs = {}
+    for name, agent in (("sequential", sequential), ("overlapped", overlapped)):
+        torch.manual_seed(7)
+        metrics = [agent.update(batch) for batch in batches]
+        runs[name] = (metrics, agent.flush(), torch.get_rng_state())
+    (seq, seq_flush, seq_rng), (ovl, ovl_flush, ovl_rng) = runs["sequential"], runs["overlapped"]
+    assert seq_flush == {} and torch.equal(seq_rng, ovl_rng)
+    assert sequential.rng.bit_generator.state == overlapped.rng.bit_generator.state
+    ac_keys = {k for k in seq[0] if k not in ovl[0]}
+    assert "train/actor_loss" in ac_keys and "train/critic_loss" in ac_keys and "train/recon_nll" not in ac_keys
+    for k in range(4):
+        for key in seq[k]:
+            if key in ac_keys:  # the actor-critic half of update k reports with update k + 1 (or the flush)
+                later = ovl[k + 1] if k < 3 else ovl_flush
+                assert later[key] == seq[k][key], (k, key)
+            else:
+                assert ovl[k][key] == seq[k][key], (k, key)
+    for module in ("wm", "ac"):
+        for (name, p), (_, q) in zip(
+            getattr(sequential, module).named_parameters(), getattr(overlapped, module).named_parameters()
+        ):
+            assert torch.equal(p, q), f"{module}.{name}"
+    for opt in ("wm.opt", "ac.actor_opt", "ac.critic_opt"):
+        owner, attr = opt.split(".")
+        a, b = (getattr(getattr(agent, owner), attr).state_dict()["state"] for agent in (sequential, overlapped))
+        for key in a:
+            for field_name in ("exp_avg", "exp_avg_sq"):
+                assert torch.equal(a[key][field_name], b[key][field_name]), (opt, key, field_name)
+    assert sequential.ac.updates == overlapped.ac.updates == 4 and overlapped.updates == 4
+
+
+def test_updates_overlap_only_with_two_threads_and_the_fused_imagination(torch_threads):
+    agent = make_agent()
+    assert agent.config.overlap_updates and not agent.overlaps  # the default, but no threads given
+    agent.threads = 1
+    assert not agent.overlaps
+    agent.threads = 2
+    assert agent.overlaps
+    agent._pin_threads()
+    assert torch.get_num_threads() == 1  # one torch thread on each of the two
+    for overrides in ({"discrete": 4}, {"actor_grad": "reinforce"}, {"overlap_updates": False}):
+        other = make_agent(**overrides)
+        other.threads = 2
+        assert not other.overlaps, overrides
+        other.update(seeded_batch(other))  # sequential, nothing held
+        assert other._pending is None and other.ac.updates == 1
+    agent.update(seeded_batch(agent))
+    assert agent._pending is not None and agent.ac.updates == 0  # held for the next update
+    agent.threads = 1  # e.g. resumed with --threads 1: the held half runs first, then sequentially
+    agent.update(seeded_batch(agent, seed=1))
+    assert agent._pending is None and agent.ac.updates == 2 and agent.updates == 2

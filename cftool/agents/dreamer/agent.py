@@ -15,6 +15,7 @@ the fused step (:func:`_load_optimizer`).
 
 from __future__ import annotations
 
+import copy
 from pathlib import Path
 from typing import Any
 
@@ -117,8 +118,12 @@ class DreamerAgent:
         return action.numpy().astype(np.float32), new_state
 
     def _pin_threads(self) -> None:
-        if self.threads is not None and torch.get_num_threads() != self.threads:
-            torch.set_num_threads(self.threads)
+        """Torch at :attr:`threads` (one when :attr:`overlaps`: each of its two threads has a core)."""
+        if self.threads is None:
+            return
+        threads = 1 if self.overlaps else self.threads
+        if torch.get_num_threads() != threads:
+            torch.set_num_threads(threads)
 
     # --- learning ----------------------------------------------------------------------------------
     def sample_batch(self) -> dict[str, torch.Tensor]:
@@ -127,23 +132,91 @@ class DreamerAgent:
         return {k: torch.as_tensor(v) for k, v in data.items()}
 
     def update(self, batch: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
-        """One update of world model, actor and critic; returns the metrics."""
+        """One update of world model, actor and critic; returns the metrics.
+
+        Overlapped (:attr:`overlaps`: ``overlap_updates`` and two or more :attr:`threads`), the
+        actor–critic half of update k runs on a second thread while the world model takes step
+        k + 1. It imagines on a copy of the world model as step k left it (:meth:`_stage`), from the
+        same start states and with its normal draws made beforehand in the sequential order, so
+        every update computes what it computes sequentially and the random generators advance alike.
+        Until the next call (or :meth:`flush`) the actor is one update behind; the metrics are the
+        world model's of this update and the actor–critic's of the previous one."""
         self._pin_threads()
         keep_freed_memory()
         batch = self.sample_batch() if batch is None else batch
+        if not self.overlaps:
+            self.flush()  # a held half from an overlapped stretch first (the order of the updates)
+            post, metrics = self.wm.update(batch)
+            metrics.update(self.ac.update(self.wm, self._imagination_starts(post)))
+            self.updates += 1
+            return metrics
+        pending, self._pending = self._pending, None
+        running = self._pool().submit(self._behaviour_update, *pending) if pending is not None else None
         post, metrics = self.wm.update(batch)
+        if running is not None:
+            metrics.update(running.result())
+        self._stage(self._imagination_starts(post))
+        self.updates += 1
+        return metrics
+
+    def _imagination_starts(self, post: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """``imag_starts`` posterior states ``[N, ·]`` drawn from the batch's, without replacement."""
         start = {k: post[k].reshape(-1, post[k].shape[-1]) for k in ("deter", "stoch")}
         n = start["deter"].shape[0]
         m = self.config.model.imag_starts
         if m is not None and m < n:
             idx = torch.as_tensor(self.rng.choice(n, size=m, replace=False))
             start = {k: v[idx] for k, v in start.items()}
-        metrics.update(self.ac.update(self.wm, start))
-        self.updates += 1
-        return metrics
+        return start
+
+    # --- overlapped updates (``overlap_updates``) ----------------------------------------------------
+    @property
+    def overlaps(self) -> bool:
+        """Whether updates overlap: ``overlap_updates``, two or more :attr:`threads` (a core for each
+        half), and the fused imagination (dynamics gradients, Gaussian latents), which takes its
+        normal draws from the caller."""
+        m = self.config.model
+        fused = self.wm.rssm.fused_loops and not self.wm.rssm.discrete and m.actor_grad == "dynamics"
+        return bool(self.config.overlap_updates and (self.threads or 1) >= 2 and fused)
+
+    _pending: tuple | None = None
+    _executor = None
+    _imagined_wm: WorldModel | None = None
+
+    def _stage(self, start: dict[str, torch.Tensor]) -> None:
+        """Hold the actor–critic half of the update just done: the world model's parameters copied
+        into the one the imagination reads, and the rollout's normal draws made now, where the
+        sequential update makes them."""
+        from cftool.agents.dreamer.fused import imagination_noise
+
+        if self._imagined_wm is None:  # a copy without the optimiser (memo: the optimiser maps to None)
+            self._imagined_wm = copy.deepcopy(self.wm, memo={id(self.wm.opt): None})
+        with torch.no_grad():
+            for target, source in zip(self._imagined_wm.parameters(), self.wm.parameters()):
+                target.copy_(source)
+        noise = imagination_noise(start["stoch"], self.action_dim, self.config.model.horizon)
+        self._pending = (start, noise)
+
+    def _behaviour_update(self, start: dict[str, torch.Tensor], noise) -> dict[str, float]:
+        return self.ac.update(self._imagined_wm, start, noise)
+
+    def _pool(self):
+        if self._executor is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dreamer-behaviour")
+        return self._executor
+
+    def flush(self) -> dict[str, float]:
+        """Finish a held actor–critic update now (``overlap_updates``), so the actor, the critic and a
+        checkpoint are where the sequential updates leave them; its metrics (none when nothing was held)."""
+        pending, self._pending = self._pending, None
+        return self._behaviour_update(*pending) if pending is not None else {}
 
     # --- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        """Networks, optimisers, counters and generator states, after :meth:`flush`."""
+        self.flush()
         return {
             "world_model": self.wm.state_dict(),
             "model_opt": self.wm.opt.state_dict(),
@@ -159,6 +232,7 @@ class DreamerAgent:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
+        self._pending = None  # a held actor-critic update belongs to the state being replaced
         self.wm.load_state_dict(state["world_model"])
         _load_optimizer(self.wm.opt, state["model_opt"])
         self.ac.load_state_dict(state["actor_critic"])

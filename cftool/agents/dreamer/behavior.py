@@ -202,21 +202,24 @@ class ActorCritic(nn.Module):
             self.alpha_opt = fused_optimizer(torch.optim.Adam, [self.log_alpha], lr=cfg.alpha_lr)
         self.updates = 0
 
-    def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int) -> Imagined:
+    def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int, noise=None) -> Imagined:
         """An imagined rollout of ``horizon`` steps from ``start`` (see :class:`Imagined`).
 
         The loop holds only what the recurrence needs (actor mean and σ, the action, the RSSM prior
         step); log-probabilities and entropies, elementwise in the stored ε and u, are one batched
-        pass over the rollout afterwards. Random draws keep :meth:`Actor.sample`'s order."""
+        pass over the rollout afterwards. Random draws keep :meth:`Actor.sample`'s order. ``noise``:
+        the fused rollout's draws made beforehand (:func:`.fused.imagination_noise`)."""
         rssm = world_model.rssm
         dynamics = self.cfg.actor_grad == "dynamics"
         frozen = not any(t.requires_grad for t in (*rssm.parameters(), *start.values()))
         if rssm.fused_loops and dynamics and not rssm.discrete and frozen:  # the update's case: a hand-written backward
             from cftool.agents.dreamer.fused import imagine
 
-            feats, mean, std, u, action, eps = imagine(self.actor, rssm, start, horizon)
+            feats, mean, std, u, action, eps = imagine(self.actor, rssm, start, horizon, noise)
             log_probs, entropies = self.actor.log_prob_entropy(std, eps, u)
             return Imagined(feats, log_probs, entropies, action, mean)
+        if noise is not None:
+            raise ValueError("noise drawn beforehand needs the fused imagination (dynamics gradients, Gaussian latent)")
         state = {"deter": start["deter"], "stoch": start["stoch"]}
         feats = [rssm.feat(state)]
         stds, epss, us, actions, means = [], [], [], [], []
@@ -286,10 +289,11 @@ class ActorCritic(nn.Module):
             discount = discount * (~tuned).to(discount.dtype)
         return reward, discount
 
-    def update(self, world_model, start: dict[str, torch.Tensor]) -> dict[str, float]:
+    def update(self, world_model, start: dict[str, torch.Tensor], noise=None) -> dict[str, float]:
+        """One actor and critic step on imagination from ``start`` (``noise``: see :meth:`imagine`)."""
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):
-            feats, log_probs, entropies, actions, means = self.imagine(world_model, start, cfg.horizon)
+            feats, log_probs, entropies, actions, means = self.imagine(world_model, start, cfg.horizon, noise)
             reward, discount = self.step_values(world_model, feats[1:], actions)  # [H, N]
             value = self.slow_critic.value(feats[1:])
             returns = lambda_returns(reward, value, discount, cfg.lambda_)  # [H, N]

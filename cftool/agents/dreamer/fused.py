@@ -468,7 +468,7 @@ class _Imagine(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, spec, deter, stoch, *params):
-        horizon, n_actor, actor, rssm_spec = spec
+        horizon, n_actor, actor, rssm_spec, noise = spec
         n_act = 4 * n_actor + 2
         actor_layers = [Layer(*params[4 * i : 4 * i + 4], eps) for i, eps in enumerate(rssm_spec[3])]
         in_w, in_b, in_lw, in_lb, out1_w, out1_b, out1_lw, out1_lb, out2_w, out2_b, *gru = params[n_act:]
@@ -486,16 +486,9 @@ class _Imagine(torch.autograd.Function):
             actor,
             rssm_spec[2],
         )
-        n, s_dim = stoch.shape
-        noise = []
-        for _ in range(horizon):  # the order of the one-step formulation: the actor's ε, then the prior's
-            noise.append(
-                (
-                    torch.randn(n, actor.action_dim, dtype=stoch.dtype, device=stoch.device),
-                    torch.randn(n, s_dim, dtype=stoch.dtype, device=stoch.device),
-                )
-            )
-        blocks = _blocks(n)
+        if noise is None:
+            noise = imagination_noise(stoch, actor.action_dim, horizon)
+        blocks = _blocks(stoch.shape[0])
         parts = _run_blocks(lambda b: _imagine_rows(p, deter[b], stoch[b], [(e[b], ep[b]) for e, ep in noise]), blocks)
         if len(parts) == 1:
             seqs = parts[0][:5]
@@ -528,9 +521,27 @@ class _Imagine(torch.autograd.Function):
         return tuple(grads)
 
 
-def imagine(actor, rssm, start: dict[str, Tensor], horizon: int) -> tuple[Tensor, ...]:
+def imagination_noise(stoch: Tensor, action_dim: int, horizon: int) -> list[tuple[Tensor, Tensor]]:
+    """The normal draws of an imagined rollout from start latents ``stoch`` ``[N, S]``: per step the
+    actor's ε ``[N, m]``, then the prior's ``[N, S]``, from torch's default generator in the order of
+    the one-step formulation (so drawing them ahead of the rollout changes no number)."""
+    n, s_dim = stoch.shape
+    return [
+        (
+            torch.randn(n, action_dim, dtype=stoch.dtype, device=stoch.device),
+            torch.randn(n, s_dim, dtype=stoch.dtype, device=stoch.device),
+        )
+        for _ in range(horizon)
+    ]
+
+
+def imagine(
+    actor, rssm, start: dict[str, Tensor], horizon: int, noise: list[tuple[Tensor, Tensor]] | None = None
+) -> tuple[Tensor, ...]:
     """The actor's imagined rollout with dynamics gradients: (features ``[H+1, N, F]``, pre-squash
-    means, σ, u, actions, ε ``[H, N, m]``), differentiable in the actor's parameters only."""
+    means, σ, u, actions, ε ``[H, N, m]``), differentiable in the actor's parameters only. ``noise``:
+    :func:`imagination_noise` drawn beforehand (a rollout on another thread draws nothing from the
+    shared generator), else drawn here."""
     layers, out = mlp_layers(actor.net)
     (lay_in, *_), _ = mlp_layers(rssm.img_in)
     (lay_out, *_), out2 = mlp_layers(rssm.img_out)
@@ -547,5 +558,6 @@ def imagine(actor, rssm, start: dict[str, Tensor], horizon: int) -> tuple[Tensor
         len(layers),
         ActorSpec(out.out_features // 2, actor.min_std, actor.max_std, actor._std_bias),
         (lay_in.eps, lay_out.eps, float(rssm.min_std), tuple(lay.eps for lay in layers)),
+        noise,
     )
     return _Imagine.apply(spec, start["deter"], start["stoch"], *params)

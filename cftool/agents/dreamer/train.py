@@ -80,7 +80,7 @@ class DreamerTrainer(Trainer):
             self.rng.bit_generator.state = rng_state
         self.env = CavityFilterVectorEnv(num_envs=config.num_envs, spec=session.spec)
         self._sums: dict[str, float] = {}
-        self._count = 0
+        self._counts: dict[str, int] = {}
         self._episodes: list[tuple[float, bool, int, bool]] = []  # (return, success, length, mode actions)
         super().__init__(session, progress)
 
@@ -93,6 +93,7 @@ class DreamerTrainer(Trainer):
         return int(self.agent.updates)
 
     def policy(self):
+        self.agent.flush()  # overlap_updates: evaluate the actor every update so far has trained
         return self.agent
 
     def loop(self) -> bool:
@@ -125,16 +126,16 @@ class DreamerTrainer(Trainer):
             self._step += k
             target = target_updates(c, self._step)
             while agent.updates < target and agent.replay.can_sample(c.batch_length):
-                for key, value in agent.update().items():
-                    self._sums[key] = self._sums.get(key, 0.0) + value
-                self._count += 1
+                for key, value in agent.update().items():  # per key: an overlapped update reports
+                    self._sums[key] = self._sums.get(key, 0.0) + value  # its actor-critic half later
+                    self._counts[key] = self._counts.get(key, 0) + 1
                 if self.stop.requested:
                     break
             self.periodic(self._step)
         return self.stop.requested
 
     def training_metrics(self) -> dict[str, float]:
-        metrics = {k: v / self._count for k, v in self._sums.items()} if self._count else {}
+        metrics = {k: v / self._counts[k] for k, v in self._sums.items()}
         metrics["train/updates"] = self.agent.updates
         metrics["train/replay_rows"] = self.agent.replay.rows
         if self._episodes:
@@ -147,7 +148,7 @@ class DreamerTrainer(Trainer):
                 metrics["rollout/mode_episodes"] = len(modal)
                 if modal:
                     metrics["rollout/mode_success_rate"] = float(np.mean(modal))
-        self._sums, self._count, self._episodes = {}, 0, []
+        self._sums, self._counts, self._episodes = {}, {}, []
         return metrics
 
     def write_checkpoint(self, folder: str, step: int) -> dict[str, Any]:
