@@ -102,7 +102,7 @@ def worker(root: str, data_file: str, filter_name: str, overrides: str = "") -> 
         if cmd[0] == "run":  # run K THREADS
             k, threads = int(cmd[1]), int(cmd[2])
             torch.set_num_threads(threads)
-            if hasattr(agent, "flush"):  # the agent pins its threads as in training (overlap_updates: 1 each)
+            if hasattr(agent, "overlaps"):  # a tree with overlapped updates: it pins its threads as in training
                 agent.threads = threads
             agent.update()
             times, cpu = [], []
