@@ -1441,13 +1441,12 @@ def load_store(
         row["run_id"]: dict(row["settings"]).get("plan_candidates", defaults[row["algorithm"]].get("plan_candidates"))
         for row in train_rows
     }
+    other_policy: dict[tuple[str, str], int] = {}  # (training run, plan_candidates) -> evaluations left out
     for base, training_run_id, run in eval_rows:
         plan = run.data.params.get("plan_candidates")
         if plan is not None and acting.get(training_run_id) not in (None, plan):
-            notes.append(
-                f"evaluation run {base['run_id']} acted with plan_candidates={plan}, its training run "
-                f"{training_run_id} with {acting[training_run_id]}; left out (it measures another policy)"
-            )
+            key = (training_run_id, plan)
+            other_policy[key] = other_policy.get(key, 0) + 1
             continue
         tracked = tracking.TrackedRun(base["run_id"], uri)
         history = tracked.metric_history("eval/success_rate")
@@ -1464,6 +1463,11 @@ def load_store(
                 "n": float(n),
                 "success_rate": float(rate),
             }
+        )
+    for (training_run_id, plan), count in other_policy.items():  # one line per training run, not per evaluation
+        notes.append(
+            f"left out {count} evaluation run(s) of training run {training_run_id[:8]} that acted with "
+            f"plan_candidates={plan} (the training run's: {acting[training_run_id]}); they measure another policy"
         )
     evals = pd.DataFrame(evaluations, columns=EVAL_COLUMNS)
     return CompareData(filter_name, runs, curves, evals, notes)

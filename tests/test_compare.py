@@ -117,6 +117,7 @@ def _evaluation_run(
     successes: int,
     n: int = 10_000,
     spec_sha: str | None = SPEC_SHA,
+    params: dict | None = None,
 ):
     tags = tracking.standard_tags(
         algorithm, FILTER, int(seed), variant=variant, extra={tracking.RUN_KIND_TAG: tracking.RUN_KIND_EVALUATION}
@@ -126,6 +127,8 @@ def _evaluation_run(
     if training is not None:
         tags[tracking.TRAINING_RUN_TAG] = training if isinstance(training, str) else training.run_id
     run = tracking.start_run(FILTER, f"eval-{algorithm}-seed{seed}", tags=tags)
+    if params:
+        run.log_params(params)
     low, high = wilson_interval(successes, n)
     run.log_metrics(
         {"eval/success_rate": successes / n, "eval/success_ci_low": low, "eval/success_ci_high": high, "eval/n": n},
@@ -765,6 +768,25 @@ def test_a_running_run_whose_process_is_gone_is_named_so(tmp_path, monkeypatch):
     notes = cmp.compare(cmp.load_store(FILTER, uri), (0.9,)).notes
     assert f"dreamer/learned seed 0: run {crashed.run_id} is RUNNING (its process is gone); " in " ".join(notes)
     assert f"dreamer/learned seed 1: run {live.run_id} is RUNNING; its evaluations so far are used" in notes
+
+
+def test_evaluations_acting_otherwise_than_their_training_run_are_left_out_in_one_note(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv(tracking.TRACKING_URI_ENV, uri)
+    planned = _training_run("dreamer", "learned", "0", [10_000], [0.5], 250, params={"plan_candidates": 16})
+    for successes in (100, 200, 300):  # the actor's mode alone: another policy than the one trained to plan
+        _evaluation_run(planned, "dreamer", "learned", "0", 10_000, successes, n=1000, params={"plan_candidates": 1})
+    _evaluation_run(planned, "dreamer", "learned", "0", 10_000, 990, n=1000, params={"plan_candidates": 16})
+    data = cmp.load_store(FILTER, uri)
+    left_out = [note for note in data.notes if "another policy" in note]
+    assert left_out == [
+        f"left out 3 evaluation run(s) of training run {planned.run_id[:8]} that acted with plan_candidates=1 "
+        "(the training run's: 16); they measure another policy"
+    ]
+    assert data.evaluations["success_rate"].tolist() == [0.99]  # only the evaluation acting as trained
+    row = _row(cmp.compare(data, (0.9,)), "dreamer/learned")
+    assert (row["final_successes"], row["final_success"]) == (990, pytest.approx(0.99))
 
 
 def test_cli_default_out_folder_and_no_log(in_store):

@@ -24,6 +24,7 @@ import torch
 
 from cftool.agents.dreamer.behavior import ActorCritic
 from cftool.agents.dreamer.config import DreamerConfig
+from cftool.agents.dreamer.networks import set_compute_dtype
 from cftool.agents.dreamer.replay import SequenceReplay
 from cftool.agents.dreamer.world_model import WorldModel
 
@@ -66,6 +67,8 @@ class DreamerAgent:
             mask_reward = MaskReward(spec)
         self.wm = WorldModel(self.obs_dim, self.action_dim, config.model, mask_reward)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, self.action_dim, config.model)
+        for module in (self.wm, self.ac):
+            set_compute_dtype(module, config.model.compute_dtype)
         self.replay = SequenceReplay(self.obs_dim, self.action_dim, num_envs or config.num_envs)
         self.rng = np.random.default_rng(seed)
         self.updates = 0

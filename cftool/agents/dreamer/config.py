@@ -119,6 +119,9 @@ class ModelConfig:
     unimix: float = 0.01  # uniform mix of the discrete latents' probabilities
     gaussian_min_std: float = 0.1
     layer_norm: bool = True
+    # the hidden layers' products of every network: "float32" or "bfloat16" (DreamerV3's compute dtype;
+    # parameters, LayerNorms, output layers, losses and the fused recurrent loops stay float32)
+    compute_dtype: str = "float32"
     decoder_std: str | float = "learned"  # "learned" or a fixed σ (1.0: original Dreamer)
     decoder_min_std: float = 1e-3
     decoder_max_std: float = 1.0
@@ -239,6 +242,8 @@ class DreamerConfig(RunConfig):
             raise ValueError("need 0 < decoder_min_std < decoder_max_std")
         if not m.decoder_min_std < m.decoder_init_std < m.decoder_max_std:
             raise ValueError("decoder_init_std must lie strictly between decoder_min_std and decoder_max_std")
+        if m.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', not {m.compute_dtype!r}")
         if m.actor_grad not in ("dynamics", "reinforce"):
             raise ValueError("actor_grad must be 'dynamics' or 'reinforce'")
         if not m.actor_alpha_init > 0 or not m.alpha_lr > 0:

@@ -111,14 +111,39 @@ def hidden_backward(layer: Layer, saved: _Saved, grad: Tensor, ln_grads: list | 
     return g
 
 
+def _addmm(bias: Tensor | None, x: Tensor, w: Tensor) -> Tensor:
+    """``bias + x @ w``. A ``w`` in a lower precision than ``x`` (a hidden layer's copy under
+    ``model.compute_dtype``, :func:`_low_precision`) takes the product in its dtype; the result and
+    the sum are in ``x``'s."""
+    if w.dtype == x.dtype:
+        return torch.mm(x, w) if bias is None else torch.addmm(bias, x, w)
+    out = torch.mm(x.to(w.dtype), w).to(x.dtype)
+    return out if bias is None else out.add_(bias)
+
+
 def _linear(x: Tensor, weight: Tensor, bias: Tensor | None) -> Tensor:
-    return torch.mm(x, weight.t()) if bias is None else torch.addmm(bias, x, weight.t())
+    return _addmm(bias, x, weight.t())
 
 
-def _linear_grads(grads: Tensor, inputs: Tensor, bias: bool) -> tuple[Tensor, Tensor | None]:
-    """(∂W, ∂b) of a Linear applied at every step: ``grads [..., out]``, ``inputs [..., in]`` over the same rows."""
+def _linear_grads(
+    grads: Tensor, inputs: Tensor, bias: bool, dtype: torch.dtype | None = None
+) -> tuple[Tensor, Tensor | None]:
+    """(∂W, ∂b) of a Linear applied at every step: ``grads [..., out]``, ``inputs [..., in]`` over the same
+    rows; ``dtype``: the dtype of the layer's product (∂W's product in it, returned in the grads' dtype)."""
     g2 = grads.reshape(-1, grads.shape[-1])
-    return g2.t().mm(inputs.reshape(-1, inputs.shape[-1])), g2.sum(0) if bias else None
+    x2 = inputs.reshape(-1, inputs.shape[-1])
+    if dtype is None or dtype == g2.dtype:
+        return g2.t().mm(x2), g2.sum(0) if bias else None
+    return g2.t().to(dtype).mm(x2.to(dtype)).to(g2.dtype), g2.sum(0) if bias else None
+
+
+def _low_precision(layer: Layer, dtype: torch.dtype | None) -> Layer:
+    """``layer`` with its weight in ``dtype`` (its product computed so); None: as it is."""
+    return layer if dtype is None else layer._replace(weight=layer.weight.to(dtype))
+
+
+def _low_precision_gru(gru: GRUParams, dtype: torch.dtype | None) -> GRUParams:
+    return gru if dtype is None else gru._replace(w_ih=gru.w_ih.to(dtype), w_hh=gru.w_hh.to(dtype))
 
 
 def _ln_sums(ln_grads: list) -> tuple[Tensor, Tensor]:
@@ -136,8 +161,8 @@ class _GRUSaved(NamedTuple):
 def gru_forward(x: Tensor, h: Tensor, w_ih: Tensor, w_hh: Tensor, b_ih: Tensor, b_hh: Tensor):
     """:class:`torch.nn.GRUCell`'s step (its CPU formulation, operation for operation): (h', saved)."""
     d = h.shape[-1]
-    gi = torch.addmm(b_ih, x, w_ih.t())
-    gh = torch.addmm(b_hh, h, w_hh.t())
+    gi = _addmm(b_ih, x, w_ih.t())
+    gh = _addmm(b_hh, h, w_hh.t())
     rz = torch.sigmoid(gh[:, : 2 * d] + gi[:, : 2 * d])
     r, z = rz[:, :d], rz[:, d:]
     hn = gh[:, 2 * d :]
@@ -179,10 +204,11 @@ class _Observe(torch.autograd.Function):
     @staticmethod
     def forward(ctx, spec, act_part, emb_part, deter, stoch, keep, *params):
         w_in_z, ln_in_w, ln_in_b, w_ih, w_hh, b_ih, b_hh, w_obs_h, ln_obs_w, ln_obs_b, w_out, b_out = params
-        resets, eps_in, eps_obs, min_std = spec
-        lay_in = Layer(w_in_z, None, ln_in_w, ln_in_b, eps_in)
-        lay_obs = Layer(w_obs_h, None, ln_obs_w, ln_obs_b, eps_obs)
-        gru = GRUParams(w_ih, w_hh, b_ih, b_hh)
+        resets, eps_in, eps_obs, min_std, dtype = spec
+        lay_in = _low_precision(Layer(w_in_z, None, ln_in_w, ln_in_b, eps_in), dtype)
+        lay_obs = _low_precision(Layer(w_obs_h, None, ln_obs_w, ln_obs_b, eps_obs), dtype)
+        gru = _low_precision_gru(GRUParams(w_ih, w_hh, b_ih, b_hh), dtype)
+        w_in_z, w_obs_h = lay_in.weight, lay_obs.weight
         b, length = act_part.shape[:2]
         s_dim = w_out.shape[0] // 2
         w_in_t, w_obs_t, w_out_t = w_in_z.t(), w_obs_h.t(), w_out.t()
@@ -193,10 +219,10 @@ class _Observe(torch.autograd.Function):
                 deter, stoch = deter * k, stoch * k
             stoch_in.append(stoch)
             deter_in.append(deter)
-            x, sv_in = hidden_forward(lay_in, torch.addmm(act_part[:, t], stoch, w_in_t))
+            x, sv_in = hidden_forward(lay_in, _addmm(act_part[:, t], stoch, w_in_t))
             deter, sv_gru = gru_forward(x, deter, *gru)
             noise.append(torch.randn(b, s_dim, dtype=deter.dtype, device=deter.device))  # the prior's sample's draw
-            y, sv_obs = hidden_forward(lay_obs, torch.addmm(emb_part[:, t], deter, w_obs_t))
+            y, sv_obs = hidden_forward(lay_obs, _addmm(emb_part[:, t], deter, w_obs_t))
             raw = torch.addmm(b_out, y, w_out_t)
             mean, std_raw = raw[:, :s_dim], raw[:, s_dim:]
             std = F.softplus(std_raw) + min_std
@@ -235,20 +261,21 @@ class _Observe(torch.autograd.Function):
             g_std_t = torch.addcmul(g_std[:, t], gs, eps)
             g_out[t] = go = torch.cat([g_mean[:, t] + gs, aten.softplus_backward(g_std_t, std_raw, 1.0, 20.0)], 1)
             g_obs[t] = gp = hidden_backward(lay_obs, sv_obs, go.mm(w_out), ln_obs)
-            gd = torch.addmm(gd + g_deter[:, t], gp, w_obs_h)
+            gd = _addmm(gd + g_deter[:, t], gp, w_obs_h)
             g_gi[t], g_gh[t], gd = gru_backward(sv_gru, gd)
-            gd = torch.addmm(gd, g_gh[t], gru.w_hh)
-            g_in[t] = gx = hidden_backward(lay_in, sv_in, g_gi[t].mm(gru.w_ih), ln_in)
-            gs = gx.mm(w_in_z)
+            gd = _addmm(gd, g_gh[t], gru.w_hh)
+            g_in[t] = gx = hidden_backward(lay_in, sv_in, _addmm(None, g_gi[t], gru.w_ih), ln_in)
+            gs = _addmm(None, gx, w_in_z)
             if resets[t]:
                 k = keep[:, t]
                 gd, gs = gd * k, gs * k
         stoch_in, deter_in, xs, ys, deter_out = ctx.stacked
         g_in, g_gi, g_gh, g_obs, g_out = (torch.stack(v, 1) for v in (g_in, g_gi, g_gh, g_obs, g_out))
-        gw_in, _ = _linear_grads(g_in, stoch_in, False)
-        gw_ih, gb_ih = _linear_grads(g_gi, xs, True)
-        gw_hh, gb_hh = _linear_grads(g_gh, deter_in, True)
-        gw_obs, _ = _linear_grads(g_obs, deter_out, False)
+        dtype = ctx.spec[-1]
+        gw_in, _ = _linear_grads(g_in, stoch_in, False, dtype)
+        gw_ih, gb_ih = _linear_grads(g_gi, xs, True, dtype)
+        gw_hh, gb_hh = _linear_grads(g_gh, deter_in, True, dtype)
+        gw_obs, _ = _linear_grads(g_obs, deter_out, False, dtype)
         gw_out, gb_out = _linear_grads(g_out, ys, True)
         ln_in_w = ln_in_b = ln_obs_w = ln_obs_b = None
         if need_ln and lay_in.ln_weight is not None:
@@ -276,6 +303,20 @@ class _Observe(torch.autograd.Function):
         )
 
 
+def compute_dtype(seq: nn.Sequential) -> torch.dtype | None:
+    """The dtype the hidden layers of an :func:`~cftool.agents.dreamer.networks.mlp` compute in (None:
+    their parameters'); the fused loops compute the RSSM's hidden layers and GRU in it."""
+    return getattr(seq[0], "compute_dtype", None)
+
+
+def _part(x: Tensor, weight: Tensor, bias: Tensor | None, dtype: torch.dtype | None) -> Tensor:
+    """``F.linear(x, weight, bias)`` with the product in ``dtype`` (None: as it is), differentiable."""
+    if dtype is None:
+        return F.linear(x, weight, bias)
+    out = F.linear(x.to(dtype), weight.to(dtype)).to(x.dtype)
+    return out if bias is None else out + bias
+
+
 def observe(rssm, embed: Tensor, action: Tensor, is_first: Tensor, state: dict[str, Tensor] | None = None):
     """:meth:`RSSM.observe` for Gaussian latents: the same (posterior, prior) dicts ``[B, L, ·]``."""
     b = embed.shape[0]
@@ -290,10 +331,11 @@ def observe(rssm, embed: Tensor, action: Tensor, is_first: Tensor, state: dict[s
     (lay_obs, *_), out = mlp_layers(rssm.obs_out)
     w_in_z, w_in_a = lin_in.weight.split([rssm.stoch_dim, lin_in.in_features - rssm.stoch_dim], 1)
     w_obs_h, w_obs_e = lin_obs.weight.split([rssm.deter_dim, lin_obs.in_features - rssm.deter_dim], 1)
-    act_part = F.linear(action, w_in_a, lin_in.bias)  # W·[z; a] = W_z·z + W_a·a: the a part for all steps at once
-    emb_part = F.linear(embed, w_obs_e, lin_obs.bias)  # W·[h; e] = W_h·h + W_e·e
+    dtype = compute_dtype(rssm.img_in)
+    act_part = _part(action, w_in_a, lin_in.bias, dtype)  # W·[z; a] = W_z·z + W_a·a: the a part for all steps at once
+    emb_part = _part(embed, w_obs_e, lin_obs.bias, dtype)  # W·[h; e] = W_h·h + W_e·e
     g = rssm.gru
-    spec = (resets, lay_in.eps, lay_obs.eps, float(rssm.min_std))
+    spec = (resets, lay_in.eps, lay_obs.eps, float(rssm.min_std), dtype)
     params = (
         w_in_z,
         lay_in.ln_weight,
@@ -386,11 +428,11 @@ def _imagine_rows_backward(p: _ImagineParams, saved, g_feats, g_means, g_stds, g
         gd, gs = g_feat[:, :d_dim], g_feat[:, d_dim:]
         g_raw_p = torch.cat([gs, aten.softplus_backward(gs * eps_p, std_raw, 1.0, 20.0)], 1)
         gp = hidden_backward(p.lay_out, sv_out, g_raw_p.mm(p.out2_w), None)
-        gd = torch.addmm(gd, gp, p.lay_out.weight)
+        gd = _addmm(gd, gp, p.lay_out.weight)
         g_i, g_h, gd = gru_backward(sv_gru, gd)
-        gd = torch.addmm(gd, g_h, p.gru.w_hh)
-        gx = hidden_backward(p.lay_in, sv_in, g_i.mm(p.gru.w_ih), None)
-        g_cat = gx.mm(p.lay_in.weight)  # ∂ w.r.t. [stoch_t, a_t]
+        gd = _addmm(gd, g_h, p.gru.w_hh)
+        gx = hidden_backward(p.lay_in, sv_in, _addmm(None, g_i, p.gru.w_ih), None)
+        g_cat = _addmm(None, gx, p.lay_in.weight)  # ∂ w.r.t. [stoch_t, a_t]
         g_a = g_cat[:, -m:] + g_actions[t]
         g_u = g_us[t] + aten.tanh_backward(g_a, action)
         g_std = torch.addcmul(g_stds[t], g_u, eps)
@@ -400,12 +442,14 @@ def _imagine_rows_backward(p: _ImagineParams, saved, g_feats, g_means, g_stds, g
             lay = p.actor_layers[i]
             g_hidden[i][t] = gpre = hidden_backward(lay, sv_actor[i], gh, ln_grads[i])
             if i > 0 or t > 0:  # the start states take no gradient
-                gh = gpre.mm(lay.weight)
+                gh = _addmm(None, gpre, lay.weight)
         if t > 0:
             g_feat = g_feats[t] + gh + torch.cat([gd, g_cat[:, :-m]], 1)
     out = []
     for i, lay in enumerate(p.actor_layers):
-        gw, gb = _linear_grads(torch.stack(g_hidden[i]), torch.stack(acts_in[i]), lay.bias is not None)
+        gw, gb = _linear_grads(
+            torch.stack(g_hidden[i]), torch.stack(acts_in[i]), lay.bias is not None, lay.weight.dtype
+        )
         out.append([gw, gb, *(_ln_sums(ln_grads[i]) if lay.ln_weight is not None else (None, None))])
     out.append(list(_linear_grads(torch.stack(g_outs), torch.stack([s[1] for s in steps]), True)))
     return out
@@ -468,12 +512,14 @@ class _Imagine(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, spec, deter, stoch, *params):
-        horizon, n_actor, actor, rssm_spec, noise = spec
+        horizon, n_actor, actor, rssm_spec, noise, dtype = spec
         n_act = 4 * n_actor + 2
-        actor_layers = [Layer(*params[4 * i : 4 * i + 4], eps) for i, eps in enumerate(rssm_spec[3])]
+        actor_layers = [
+            _low_precision(Layer(*params[4 * i : 4 * i + 4], eps), dtype) for i, eps in enumerate(rssm_spec[3])
+        ]
         in_w, in_b, in_lw, in_lb, out1_w, out1_b, out1_lw, out1_lb, out2_w, out2_b, *gru = params[n_act:]
-        lay_in = Layer(in_w, in_b, in_lw, in_lb, rssm_spec[0])
-        lay_out = Layer(out1_w, out1_b, out1_lw, out1_lb, rssm_spec[1])
+        lay_in = _low_precision(Layer(in_w, in_b, in_lw, in_lb, rssm_spec[0]), dtype)
+        lay_out = _low_precision(Layer(out1_w, out1_b, out1_lw, out1_lb, rssm_spec[1]), dtype)
         p = _ImagineParams(
             actor_layers,
             params[4 * n_actor],
@@ -482,7 +528,7 @@ class _Imagine(torch.autograd.Function):
             lay_out,
             out2_w,
             out2_b,
-            GRUParams(*gru),
+            _low_precision_gru(GRUParams(*gru), dtype),
             actor,
             rssm_spec[2],
         )
@@ -559,5 +605,6 @@ def imagine(
         ActorSpec(out.out_features // 2, actor.min_std, actor.max_std, actor._std_bias),
         (lay_in.eps, lay_out.eps, float(rssm.min_std), tuple(lay.eps for lay in layers)),
         noise,
+        compute_dtype(rssm.img_in),
     )
     return _Imagine.apply(spec, start["deter"], start["stoch"], *params)

@@ -32,12 +32,43 @@ def symexp(x: torch.Tensor) -> torch.Tensor:
     return torch.sign(x) * torch.expm1(x.abs())
 
 
+#: ``model.compute_dtype`` names → torch dtypes (None: the parameters' float32 throughout).
+COMPUTE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
+
+
+class HiddenLinear(nn.Linear):
+    """An :func:`mlp` hidden layer: ``nn.Linear`` (same parameters, same state-dict names) whose product
+    runs in :attr:`compute_dtype` when one is set (:func:`set_compute_dtype`), as DreamerV3 computes in
+    bfloat16: input, weight and bias rounded to it, the result returned in the input's dtype, so the
+    LayerNorm after it, every head's output layer, the losses and the parameters stay float32. On a CPU
+    with AVX-512 BF16 a bfloat16 product of these sizes is about 4× a float32 one."""
+
+    compute_dtype: torch.dtype | None = None
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        dtype = self.compute_dtype
+        if dtype is None:
+            return super().forward(x)
+        bias = None if self.bias is None else self.bias.to(dtype)
+        return nn.functional.linear(x.to(dtype), self.weight.to(dtype), bias).to(x.dtype)
+
+
+def set_compute_dtype(module: nn.Module, name: str) -> None:
+    """Every :class:`HiddenLinear` in ``module`` computes in ``name`` (a :data:`COMPUTE_DTYPES` key)."""
+    dtype = COMPUTE_DTYPES[name]
+    for sub in module.modules():
+        if isinstance(sub, HiddenLinear):
+            sub.compute_dtype = dtype
+
+
 def mlp(inp: int, units: int, layers: int, out: int | None = None, layer_norm: bool = True) -> nn.Sequential:
-    """``layers`` × (Linear → LayerNorm → SiLU), then an optional linear output layer."""
+    """``layers`` × (Linear → LayerNorm → SiLU), then an optional linear output layer. The hidden
+    Linears are :class:`HiddenLinear` (float32 unless :func:`set_compute_dtype` says otherwise); the
+    output layer is always float32."""
     mods: list[nn.Module] = []
     d = inp
     for _ in range(layers):
-        mods.append(nn.Linear(d, units, bias=not layer_norm))
+        mods.append(HiddenLinear(d, units, bias=not layer_norm))
         if layer_norm:
             mods.append(nn.LayerNorm(units))
         mods.append(nn.SiLU())
