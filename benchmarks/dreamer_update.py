@@ -26,8 +26,9 @@ each; ``--variant overlap_updates=false`` times the sequential update beside it.
 
 ``--variant K=V,K=V`` adds a third worker, the working tree with those config overrides (e.g.
 ``batch_size=32,train_every=4,model.imag_starts=256``: the same replay ratio in fewer, larger
-updates), timed in the same rounds; since its updates per env step may differ, it is compared per
-env step (seconds of update per env step, its wall-clock to the default total)::
+updates; ``model.compute_dtype=float32``: the float32 products beside 6p2z's bfloat16 default), timed
+in the same rounds; since its updates per env step may differ, it is compared per env step (seconds
+of update per env step, its wall-clock to the default total)::
 
     6p2z variant threads=<n> new_ms_per_env_step=<…> variant_ms_per_env_step=<…> speedup=<…>
 

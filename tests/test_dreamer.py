@@ -227,17 +227,18 @@ def test_parse_decoder_std_and_defaults():
 
 def test_filter_presets_set_the_measured_defaults_and_yield_to_explicit_settings():
     """6p2z: margins with a 1 dB margin, imagination ending at tuned states, one update every step
-    (ratio 512), evaluation planning with 16 candidates; 8p4z and spec files: the reward head, ending at
-    tuned states, one update every 5, the actor's mode."""
+    (ratio 512), evaluation planning with 16 candidates, bfloat16 products; 8p4z and spec files: the
+    reward head, ending at tuned states, one update every 5, the actor's mode, float32."""
     from cftool.agents.dreamer.config import ModelConfig
 
     six = default_config("6p2z")
     assert (six.replay_ratio, six.train_every, six.train_ratio, six.plan_candidates) == (512.0, 1, None, 16)
     assert (six.model.reward_source, six.model.mask_margin_db, six.model.success_terminates) == ("margins", 1.0, True)
+    assert six.model.compute_dtype == "bfloat16"
     for name in ("8p4z", "my-filter"):
         other = default_config(name)
         assert other.replay_ratio == 102.4 and other.model.reward_source == "head" and other.model.success_terminates
-        assert other.plan_candidates == 1
+        assert other.plan_candidates == 1 and other.model.compute_dtype == "float32"
     assert default_config("6p2z", train_every=5).replay_ratio == 102.4  # an explicit value wins
     given = ModelConfig()
     assert default_config("6p2z", model=given).model is given and given.reward_source == "head"
@@ -407,6 +408,26 @@ def test_cli_rejects_bad_options():
     assert out.exit_code == 2 and "decoder-std" in out.output
     out = runner.invoke(app, ["train-dreamer", "--resume", "x", "--spec", "examples/custom_filter.yaml"])
     assert out.exit_code == 2 and "drop --spec" in out.output
+    out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--set", "model.compute_dtype=float16"])
+    assert out.exit_code == 2 and "compute_dtype must be 'float32' or 'bfloat16'" in out.output
+
+
+def test_a_bfloat16_run_says_so_and_warns_where_the_cpu_emulates_it(tmp_path, monkeypatch, capsys):
+    from cftool import tracking
+    from cftool.agents.dreamer import train as dtrain
+
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
+    monkeypatch.setattr(dtrain, "native_bfloat16", lambda: False)
+    cfg = tiny_config("6p2z", compute_dtype="bfloat16", total_steps=30, eval_every=30)
+    result = dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    out = " ".join(capsys.readouterr().err.split())  # the run's console is stderr
+    assert "bfloat16 products" in out and "no native bfloat16 products" in out
+    assert "--set model.compute_dtype=float32" in out
+    assert tracking.find_run(result.run_id, tracking_uri=uri).params["model.compute_dtype"] == "bfloat16"
+    monkeypatch.setattr(dtrain, "native_bfloat16", lambda: True)
+    dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    assert "no native bfloat16" not in capsys.readouterr().err
 
 
 def test_agent_pins_torch_threads_that_numba_resets():
@@ -590,3 +611,14 @@ def test_overlapped_training_repeats_itself_logs_both_halves_and_resumes(tmp_pat
         assert first.metric_history(key) == second.metric_history(key), key
     resumed = resume_dreamer(first.run_id, total_steps=100, tracking_uri=uri, progress=False)
     assert resumed.steps == 100 and resumed.updates == 2 + (100 - 20) // 5
+
+
+def test_runs_saved_before_compute_dtype_existed_load_as_float32():
+    """An older run's config.json has no ``compute_dtype``: it resumes and evaluates in float32, as it
+    trained, although 6p2z's preset is now bfloat16."""
+    from cftool.agents.dreamer.config import DreamerConfig
+    from cftool.config import config_from_dict, config_to_dict
+
+    saved = config_to_dict(default_config("6p2z"))
+    assert saved["model"].pop("compute_dtype") == "bfloat16"
+    assert config_from_dict(DreamerConfig, saved).model.compute_dtype == "float32"

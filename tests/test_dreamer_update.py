@@ -437,6 +437,7 @@ def test_default_6p2z_update_matches_the_former_update():
     """The default 6p2z sizes (808 observations, 13 screws, batch 16 × 32, horizon 12 from 128 starts)."""
     config = default_config("6p2z")  # the default sizes, with the reward head the reference update implements
     config.model.reward_source, config.model.mask_margin_db, config.model.success_terminates = "head", 0.0, False
+    config.model.compute_dtype = "float32"  # the former update's
     agent = make_agent(808, 13, config=config)
     ref = with_reference_optimizers(agent)
     batch = seeded_batch(agent)
@@ -556,3 +557,84 @@ def test_updates_overlap_only_with_two_threads_and_the_fused_imagination(torch_t
     agent.threads = 1  # e.g. resumed with --threads 1: the held half runs first, then sequentially
     agent.update(seeded_batch(agent, seed=1))
     assert agent._pending is None and agent.ac.updates == 2 and agent.updates == 2
+
+
+# --- model.compute_dtype = "bfloat16" ---------------------------------------------------------------
+def test_bfloat16_hidden_layers_compute_in_bfloat16_and_keep_float32_parameters(tmp_path):
+    """compute_dtype bfloat16: every mlp hidden layer's product is the bfloat16 one (returned in float32),
+    the output layers stay float32 Linears, the parameters stay float32 under the same names, and a
+    float32 agent's checkpoint loads into a bfloat16 one."""
+    from cftool.agents.dreamer.networks import HiddenLinear
+
+    full, half = make_agent(), make_agent(compute_dtype="bfloat16")
+    hidden = [m for m in half.wm.modules() if isinstance(m, HiddenLinear)]
+    hidden += [m for m in half.ac.modules() if isinstance(m, HiddenLinear)]
+    assert hidden and all(m.compute_dtype is torch.bfloat16 for m in hidden)
+    assert all(m.compute_dtype is None for m in full.wm.modules() if isinstance(m, HiddenLinear))
+    for head in (half.wm.decoder.mean, half.wm.reward_head.net[-1], half.ac.critic.net[-1], half.ac.actor.net[-1]):
+        assert type(head) is nn.Linear  # output layers: float32
+    assert all(p.dtype == torch.float32 for p in (*half.wm.parameters(), *half.ac.parameters()))
+    layer = hidden[0]
+    x = torch.randn(5, layer.in_features)
+    expected = F.linear(x.bfloat16(), layer.weight.bfloat16(), None if layer.bias is None else layer.bias.bfloat16())
+    out = layer(x)
+    assert out.dtype == torch.float32 and torch.equal(out, expected.float())
+    assert not torch.equal(out, F.linear(x, layer.weight, layer.bias))  # not the float32 product
+    assert full.state_dict().keys() == half.state_dict().keys()
+    full.save(tmp_path / "agent.pt")
+    state = torch.load(tmp_path / "agent.pt", weights_only=False)
+    half.load_state_dict(state)
+    for (name, p), (_, q) in zip(full.wm.named_parameters(), half.wm.named_parameters()):
+        assert torch.equal(p, q), name
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_bfloat16_fused_loops_agree_with_autograd_through_the_bfloat16_layers(threads, monkeypatch, torch_threads):
+    """The hand-written posterior loop and imagination in bfloat16 give the losses and the gradients of
+    autograd through the same layers in bfloat16 (``fused_loops = False``; only the GRU's products
+    differ, float32 there) to bfloat16's precision: every gradient within 3 % (relative norm of the
+    difference; measured ≤ 0.8 %) and the losses within 0.2 %. Each differs from its float32 value, so
+    the products did run in bfloat16."""
+    from cftool.agents.dreamer import fused
+
+    monkeypatch.setattr(fused, "SPLIT_MIN_ROWS", 2)
+    results = {}
+    for dtype in ("bfloat16", "float32"):
+        for fused_loops in (True, False):
+            monkeypatch.setattr(RSSM, "fused_loops", fused_loops)
+            torch_threads(threads)
+            agent = make_agent(compute_dtype=dtype)
+            batch = seeded_batch(agent)
+            torch.manual_seed(3)
+            loss, post, _ = agent.wm.loss(batch)
+            agent.wm.zero_grad(set_to_none=True)
+            loss.backward()
+            wm_grads = grads(agent.wm)
+            start = {k: post[k].detach().reshape(-1, post[k].shape[-1])[:12] for k in ("deter", "stoch")}
+            torch.manual_seed(5)
+            with _FrozenParams(agent.wm, agent.ac.critic):
+                feats, log_probs, *_ = agent.ac.imagine(agent.wm, start, agent.ac.cfg.horizon)
+                objective = (agent.wm.reward(feats[1:]) + agent.ac.slow_critic.value(feats[1:]) - log_probs).mean()
+            agent.ac.zero_grad(set_to_none=True)
+            objective.backward()
+            actor_grads = grads(agent.ac.actor)
+            results[dtype, fused_loops] = (float(loss.detach()), wm_grads, float(objective.detach()), actor_grads)
+    for dtype in ("bfloat16", "float32"):
+        (loss, wm_g, obj, actor_g), (ref_loss, ref_wm_g, ref_obj, ref_actor_g) = (
+            results[dtype, True],
+            results[dtype, False],
+        )
+        assert loss == pytest.approx(ref_loss, rel=2e-3) and obj == pytest.approx(ref_obj, rel=2e-3), dtype
+        for new, ref in ((wm_g, ref_wm_g), (actor_g, ref_actor_g)):
+            for name in ref:
+                if float(ref[name].abs().max()) > 0:  # measured: at most 0.8 % in bfloat16
+                    assert float((new[name] - ref[name]).norm() / ref[name].norm()) < 0.03, (dtype, name)
+    assert results["bfloat16", True][0] != results["float32", True][0]
+    assert results["bfloat16", True][2] != results["float32", True][2]
+    half, full = results["bfloat16", True][1], results["float32", True][1]
+    assert any(not torch.equal(half[name], full[name]) for name in full if name.startswith("rssm.gru"))
+
+
+def test_compute_dtype_is_validated():
+    with pytest.raises(ValueError, match="compute_dtype"):
+        tiny_config("6p2z", compute_dtype="float16").validate()

@@ -64,6 +64,12 @@ one imagined step (:meth:`~.behavior.ActorCritic.plan`): on the same checkpoints
 2.8 / 72.8 / 94.7 % at 8k / 12k / 16k on seed 0 (the actor's mode: 0.8 / 65.2 / 93.7 %) and 60.0 /
 84.0 / 100 % on seed 1 (24.8 / 82.0 / 100 %). 8p4z was not measured with it and keeps the mode.
 
+On 6p2z the hidden layers' products run in bfloat16 (``model.compute_dtype``, as DreamerV3 computes;
+parameters, LayerNorms, output layers — the decoder's mean and σ among them, whose σ falls to 1e-3 —
+losses and optimiser stay float32): on a CPU with AVX-512 BF16 that made an update 1.41× (two
+threads) and 1.56× (one) faster, and the default run alone reached 32k in 43 min instead of 58, with
+the same success on seeds 0–2 (CHANGELOG). 8p4z was not measured with it and keeps float32.
+
 The learned decoder σ is per observation dimension and state dependent, bounded in log space:
 ``log σ = log σ_min + (log σ_max − log σ_min) · sigmoid(raw)``, initialised at ``decoder_init_std``.
 A log-space bound gives σ the same speed at every scale (the gradient w.r.t. log σ of the Gaussian
@@ -97,6 +103,7 @@ FILTER_PRESETS: dict[str, dict[str, Any]] = {
         "model.mask_margin_db": 1.0,
         "model.success_terminates": True,
         "plan_candidates": 16,  # evaluation acts with the best of 16 actions by one imagined step
+        "model.compute_dtype": "bfloat16",  # the hidden layers' products in bfloat16 (DreamerV3's compute dtype)
     },
     "8p4z": {"model.success_terminates": True},
 }

@@ -192,7 +192,19 @@ def _description(config: DreamerConfig) -> str:
 
 def _details(config: DreamerConfig) -> str:
     every = "" if config.train_ratio is not None else f": one update every {config.train_every} steps"
-    return f", prefill {config.prefill:,d}, train ratio {config.replay_ratio:g} (replayed steps per env step{every})"
+    dtype = ", bfloat16 products" if config.model.compute_dtype == "bfloat16" else ""
+    ratio = f"train ratio {config.replay_ratio:g} (replayed steps per env step{every})"
+    return f", prefill {config.prefill:,d}, {ratio}{dtype}"
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (oneDNN's check: AVX-512 BF16 or AMX)."""
+    import torch
+
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def _new_agent(session: RunSession):
@@ -201,6 +213,12 @@ def _new_agent(session: RunSession):
     from cftool.agents.dreamer.agent import DreamerAgent
 
     config = session.config
+    if config.model.compute_dtype == "bfloat16" and not native_bfloat16():
+        session.console.print(
+            "[yellow]Note: this CPU has no native bfloat16 products (AVX-512 BF16 or AMX), so "
+            "model.compute_dtype=bfloat16 is emulated and slower than float32: "
+            "--set model.compute_dtype=float32[/yellow]"
+        )
     torch.manual_seed(config.seed)
     agent = DreamerAgent(config, session.spec.obs_dim, session.spec.n_screws, seed=config.seed, spec=session.spec)
     agent.threads = session.threads
