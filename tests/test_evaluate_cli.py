@@ -399,7 +399,10 @@ def test_evaluate_a_dreamer_run_and_checkpoint(uri):
     data = load_store("6p2z", uri)
     used = set(data.evaluations["run_id"])
     assert payload["evaluation_run_id"] in used and planned["evaluation_run_id"] not in used
-    assert any(planned["evaluation_run_id"] in note and "plan_candidates=8" in note for note in data.notes)
+    assert (
+        f"left out 2 evaluation run(s) of training run {trained.run_id[:8]} that acted with plan_candidates=8 "
+        "(the training run's: 1); they measure another policy"
+    ) in data.notes  # planned and repeat
     for args, message in (
         (["--policy", "random", "--filter", "6p2z", "--plan", "4"], "--plan applies to Dreamer agents"),
         (["--run", trained.run_id, "--plan", "0"], "--plan 0: give at least 1 candidate"),
