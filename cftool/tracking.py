@@ -262,8 +262,8 @@ MACHINE_TAG = "cftool.machine"
 
 
 def machine_description() -> str:
-    """``cpu=<model>; cores=<n>; torch=<version>; kernels=<capability>; blas=<library>`` of this
-    machine (the :data:`MACHINE_TAG` value). Torch's parts appear only where torch is already
+    """``cpu=<model>; cores=<n>; torch=<version>; kernels=<capability>; blas=<library>;
+    bf16=<native|emulated>`` of this machine (the :data:`MACHINE_TAG` value). Torch's parts appear only where torch is already
     imported (a training always has it), so tagging never imports it."""
     import platform
     import sys
@@ -284,6 +284,8 @@ def machine_description() -> str:
             parts.append(f"kernels={torch.backends.cpu.get_cpu_capability()}")
         with contextlib.suppress(Exception):
             parts.append(f"blas={'mkl' if torch.backends.mkl.is_available() else 'other'}")
+        with contextlib.suppress(Exception):  # whether bfloat16 products are native (model.compute_dtype)
+            parts.append(f"bf16={'native' if torch.ops.mkldnn._is_mkldnn_bf16_supported() else 'emulated'}")
     return "; ".join(parts)
 
 

@@ -244,6 +244,8 @@ def test_runs_record_the_machine_of_each_segment(store, monkeypatch):
     here = tracking.machine_description()
     assert f"torch={torch.__version__}" in here and f"kernels={torch.backends.cpu.get_cpu_capability()}" in here
     assert here.startswith("cpu=") and f"cores={os.cpu_count()}" in here
+    native = torch.ops.mkldnn._is_mkldnn_bf16_supported()
+    assert here.endswith(f"; bf16={'native' if native else 'emulated'}")
     result = train_dreamer(tiny_config("6p2z", seed=0), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
     assert tracking.find_run(result.run_id, tracking_uri=store).tags[tracking.MACHINE_TAG] == here
     monkeypatch.setattr(tracking, "machine_description", lambda: "cpu=Other; kernels=AVX2")  # the resume elsewhere
