@@ -263,8 +263,8 @@ MACHINE_TAG = "cftool.machine"
 
 def machine_description() -> str:
     """``cpu=<model>; cores=<n>; torch=<version>; kernels=<capability>; blas=<library>;
-    bf16=<native|emulated>`` of this machine (the :data:`MACHINE_TAG` value). Torch's parts appear only where torch is already
-    imported (a training always has it), so tagging never imports it."""
+    bf16=<native|emulated>`` of this machine (the :data:`MACHINE_TAG` value). Torch's parts appear
+    only where torch is already imported (a training always has it), so tagging never imports it."""
     import platform
     import sys
 
