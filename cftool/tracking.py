@@ -284,9 +284,18 @@ def machine_description() -> str:
             parts.append(f"kernels={torch.backends.cpu.get_cpu_capability()}")
         with contextlib.suppress(Exception):
             parts.append(f"blas={'mkl' if torch.backends.mkl.is_available() else 'other'}")
-        with contextlib.suppress(Exception):  # whether bfloat16 products are native (model.compute_dtype)
-            parts.append(f"bf16={'native' if torch.ops.mkldnn._is_mkldnn_bf16_supported() else 'emulated'}")
+        parts.append(f"bf16={'native' if native_bfloat16() else 'emulated'}")  # model.compute_dtype's speed
     return "; ".join(parts)
+
+
+def native_bfloat16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (oneDNN's check: AVX-512 BF16 or AMX); imports torch."""
+    import torch
+
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):
+        return False
 
 
 def _process_start(pid: int) -> str | None:

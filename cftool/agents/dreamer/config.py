@@ -126,8 +126,8 @@ class ModelConfig:
     unimix: float = 0.01  # uniform mix of the discrete latents' probabilities
     gaussian_min_std: float = 0.1
     layer_norm: bool = True
-    # the hidden layers' products of every network: "float32" or "bfloat16" (DreamerV3's compute dtype;
-    # parameters, LayerNorms, output layers, losses and the fused recurrent loops stay float32)
+    # the hidden layers' products of every network, the fused recurrent loops' included: "float32" or
+    # "bfloat16" (DreamerV3's compute dtype; parameters, LayerNorms, output layers and losses stay float32)
     compute_dtype: str = "float32"
     decoder_std: str | float = "learned"  # "learned" or a fixed σ (1.0: original Dreamer)
     decoder_min_std: float = 1e-3

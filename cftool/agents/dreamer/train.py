@@ -31,6 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cftool.agents.dreamer.config import DreamerConfig
+from cftool.tracking import native_bfloat16
 from cftool.training import EntryPoints, RunSession, Trainer
 from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG  # noqa: F401 - re-exported
 
@@ -195,16 +196,6 @@ def _details(config: DreamerConfig) -> str:
     dtype = ", bfloat16 products" if config.model.compute_dtype == "bfloat16" else ""
     ratio = f"train ratio {config.replay_ratio:g} (replayed steps per env step{every})"
     return f", prefill {config.prefill:,d}, {ratio}{dtype}"
-
-
-def native_bfloat16() -> bool:
-    """Whether this CPU multiplies bfloat16 natively (oneDNN's check: AVX-512 BF16 or AMX)."""
-    import torch
-
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 def _new_agent(session: RunSession):
