@@ -7,6 +7,9 @@ Both train on cftool's 8p4z environment built as ``cftool train-sac`` builds it
   — SB3's defaults, as :mod:`cftool.agents.sac` passes them;
 * **plain SB3**: ``SAC("MlpPolicy", env, seed=...)`` with every other argument at its default.
 
+``--compute-dtype bfloat16`` times cftool's step with bfloat16 products (``cftool train-sac --set
+compute_dtype=bfloat16``) and, as a third model in the same rounds, cftool's default float32 step.
+
 A training step is what ``model.learn`` does per environment step at SB3's defaults: one action
 from the policy, one environment step, storing the transition, one gradient step (batch 256).
 After the random warm-up (``learning_starts`` = 100 steps) and ``--warmup`` training steps each,
@@ -25,6 +28,9 @@ transition, callbacks, bookkeeping; noise can make it negative).
 The last line is machine-readable::
 
     8p4z sac_steps_per_s=<cftool> sb3_steps_per_s=<plain SB3> speedup=<ratio>
+
+(with ``--compute-dtype bfloat16``, ``<cftool>`` is the bfloat16 step, and the line before it gives
+the float32 step's figures the same way).
 
 Run (with nothing else training): ``/work/runs/quiet.sh .venv/bin/python benchmarks/sac_step.py
 [--rounds 5] [--steps 60] [--threads N] [--profile]``.
@@ -193,6 +199,9 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--profile", action="store_true", help="time each part of the step first")
     parser.add_argument("--profile-steps", type=int, default=60)
+    parser.add_argument(
+        "--compute-dtype", choices=("float32", "bfloat16"), default="float32", help="cftool's product dtype"
+    )
     args = parser.parse_args()
     for name in ("rounds", "steps", "profile_steps"):
         if getattr(args, name) < 1:
@@ -220,22 +229,33 @@ def main() -> None:
         f" {os.cpu_count()} CPUs; 8p4z obs {spec.obs_dim}, actions {spec.n_screws}"
     )
     hyper = SACHyperparams()
-    models = {
-        "cftool": FastSAC(
+
+    def fast_sac(compute_dtype: str):
+        model = FastSAC(
             "MlpPolicy", _make_env(spec, args.seed), seed=args.seed, device="cpu", verbose=0, **hyper.sb3_kwargs()
-        ),
+        )
+        model.compute_dtype = compute_dtype
+        return model
+
+    models = {
+        "cftool": fast_sac(args.compute_dtype),
         "sb3": SAC("MlpPolicy", _make_env(spec, args.seed), seed=args.seed),
     }
+    if args.compute_dtype != "float32":
+        models["cftool-float32"] = fast_sac("float32")
     for model in models.values():
         _quiet_logger(model)
         _learn(model, model.learning_starts + args.warmup)
-    if models["cftool"].fast_path != "fast":
-        raise SystemExit(f"FastSAC fell back to SB3's step: {models['cftool'].fast_path}")
+    for name, model in models.items():
+        if name != "sb3" and model.fast_path != "fast":
+            raise SystemExit(f"FastSAC fell back to SB3's step: {model.fast_path}")
 
     if args.profile:
         profiles = {
             "plain SB3 SAC": _profile(models["sb3"], _make_env(spec, args.seed + 1), args.profile_steps, fast=False),
-            "cftool FastSAC": _profile(models["cftool"], _make_env(spec, args.seed + 1), args.profile_steps, fast=True),
+            f"cftool FastSAC ({args.compute_dtype})": _profile(
+                models["cftool"], _make_env(spec, args.seed + 1), args.profile_steps, fast=True
+            ),
         }
         _print_profile(profiles)
         print()
@@ -243,7 +263,7 @@ def main() -> None:
     rates: dict[str, list[float]] = {k: [] for k in models}
     cpu: dict[str, list[float]] = {k: [] for k in models}
     for r in range(args.rounds):
-        order = list(models) if r % 2 == 0 else list(models)[::-1]
+        order = list(models) if r % 2 == 0 else list(models)[::-1]  # who goes first alternates
         row = []
         for name in order:
             wall, cpu_s = _learn(models[name], args.steps)
@@ -253,10 +273,18 @@ def main() -> None:
         print(f"round {r + 1}: " + ",  ".join(row), flush=True)
 
     med = {k: statistics.median(v) for k, v in rates.items()}
-    for name, label in (("cftool", "cftool FastSAC"), ("sb3", "plain SB3 SAC")):
+    labels = {"cftool": f"cftool FastSAC ({args.compute_dtype})", "sb3": "plain SB3 SAC"}
+    labels.update({"cftool-float32": "cftool FastSAC (float32)"} if "cftool-float32" in models else {})
+    for name, label in labels.items():
         print(
-            f"{label:15s} median {med[name]:6.2f} steps/s, best {max(rates[name]):6.2f},"
+            f"{label:26s} median {med[name]:6.2f} steps/s, best {max(rates[name]):6.2f},"
             f" {1000 * statistics.median(cpu[name]):6.1f} CPU ms/step"
+        )
+    if "cftool-float32" in med:
+        print(
+            f"8p4z float32 sac_steps_per_s={med['cftool-float32']:.2f} sb3_steps_per_s={med['sb3']:.2f}"
+            f" speedup={med['cftool-float32'] / med['sb3']:.2f}"
+            f" (bfloat16 against float32: {med['cftool'] / med['cftool-float32']:.2f}x)"
         )
     speedup = med["cftool"] / med["sb3"]
     print(f"8p4z sac_steps_per_s={med['cftool']:.2f} sb3_steps_per_s={med['sb3']:.2f} speedup={speedup:.2f}")

@@ -418,14 +418,14 @@ def test_a_bfloat16_run_says_so_and_warns_where_the_cpu_emulates_it(tmp_path, mo
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    monkeypatch.setattr(dtrain, "native_bfloat16", lambda: False)
+    monkeypatch.setattr(tracking, "native_bfloat16", lambda: False)
     cfg = tiny_config("6p2z", compute_dtype="bfloat16", total_steps=30, eval_every=30)
     result = dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     out = " ".join(capsys.readouterr().err.split())  # the run's console is stderr
     assert "bfloat16 products" in out and "no native bfloat16 products" in out
     assert "--set model.compute_dtype=float32" in out
     assert tracking.find_run(result.run_id, tracking_uri=uri).params["model.compute_dtype"] == "bfloat16"
-    monkeypatch.setattr(dtrain, "native_bfloat16", lambda: True)
+    monkeypatch.setattr(tracking, "native_bfloat16", lambda: True)
     dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     assert "no native bfloat16" not in capsys.readouterr().err
 

@@ -340,3 +340,74 @@ def test_unsupported_features_fall_back_to_sb3(spec, kwargs, reason):
     model.learn(13)
     assert model.fast_path.startswith("SB3") and reason in model.fast_path
     assert model._n_updates == 3
+
+
+# --- bfloat16 products -----------------------------------------------------------------------------
+
+
+def _fast_grads(model):
+    """Record the flat gradient each of the fast step's optimisers steps with (by parameter index)."""
+    seen = {}
+    step = model._fast_step()
+    for name, packed in (("actor", step.pa), ("critic", step.pc), ("ent", step.pe)):
+        original = packed.adam_step
+
+        def adam_step(name=name, packed=packed, original=original):
+            seen[name] = [packed.view(packed.grad, i).clone() for i in range(len(packed.params))]
+            return original()
+
+        packed.adam_step = adam_step
+    return seen
+
+
+def test_bfloat16_products_give_the_float32_update_within_bfloat16_rounding(spec):
+    """Same weights, rows and noise: the bfloat16 step's gradients are the float32 step's within a
+    few per cent (bfloat16 keeps 8 bits of mantissa), its losses within 1 %, and they do differ (the
+    products did run in bfloat16). Parameters, gradients and optimiser state stay float32."""
+    models = []
+    for dtype in ("float32", "bfloat16"):
+        model = _model(FastSAC, spec)
+        model.compute_dtype = dtype
+        model.learn(100)  # the random warm-up: no update yet, identical weights and buffers
+        models.append(model)
+    full, low = models
+    for a, b in zip(full.policy.parameters(), low.policy.parameters()):
+        assert torch.equal(a, b)
+    seen = [_fast_grads(m) for m in models]
+    assert low._fast_step().low is torch.bfloat16 and full._fast_step().low is None
+    rng = (np.random.get_state(), torch.get_rng_state())
+    full.train(1, full.batch_size)
+    np.random.set_state(rng[0])
+    torch.set_rng_state(rng[1])
+    low.train(1, low.batch_size)
+    assert low.fast_path == "fast"
+    worst = 0.0
+    for name in ("actor", "critic"):
+        for ga, gb in zip(seen[0][name], seen[1][name]):
+            assert gb.dtype == torch.float32
+            rel = ((ga - gb).norm() / ga.norm()).item()
+            worst = max(worst, rel)
+            assert rel < 0.08, (name, tuple(ga.shape), rel)  # measured: at most 0.036 (actor, first layer)
+    assert worst > 1e-4  # not the float32 arithmetic
+    for key in ("train/critic_loss", "train/actor_loss", "train/ent_coef_loss"):
+        assert low.logger.name_to_value[key] == pytest.approx(full.logger.name_to_value[key], rel=1e-2)
+    assert all(p.dtype == torch.float32 for p in low.policy.parameters())
+    assert all(v.dtype == torch.float32 for s in low.critic.optimizer.state.values() for v in s.values())
+
+
+def test_changing_compute_dtype_rebuilds_the_fast_step_and_is_not_saved(spec, tmp_path):
+    model = _model(FastSAC, spec)
+    model.learn(110)
+    assert model._fast_step().low is None
+    model.compute_dtype = "bfloat16"
+    assert model._fast_step().low is torch.bfloat16
+    model.learn(10, reset_num_timesteps=False)
+    assert model.fast_path == "fast"
+    model.save(tmp_path / "model.zip")
+    assert FastSAC.load(tmp_path / "model.zip", device="cpu").compute_dtype == "float32"
+    plain = SAC.load(tmp_path / "model.zip", device="cpu")  # still an SB3 checkpoint
+    for a, b in zip(plain.policy.parameters(), model.policy.parameters()):
+        assert torch.equal(a, b)
+    model.compute_dtype = "float16"
+    with pytest.raises(ValueError, match="compute_dtype"):
+        model.learn(1, reset_num_timesteps=False)

@@ -298,3 +298,39 @@ def test_usage_errors_exit_2(in_store):
     assert result.exit_code == 2 and "--net-arch" in result.output
     result = _train("--resume", "x", "--spec", "examples/custom_filter.yaml", "--tracking-uri", uri)
     assert result.exit_code == 2 and "drop --spec" in result.output
+
+
+def test_bfloat16_products_are_their_own_variant_and_survive_resume(in_store, monkeypatch):
+    """``--set compute_dtype=bfloat16``: the start line says so, the run is tagged
+    ``sb3-default-bf16`` (compare keeps it apart from SB3's arithmetic), its training steps run the
+    bfloat16 products, and a resume continues in them (model.zip does not carry the setting)."""
+    from cftool import tracking
+    from cftool.agents.sac.fast import FastSAC
+
+    _, uri = in_store
+    seen = []
+    original = FastSAC.train
+
+    def train(self, gradient_steps, batch_size=64):
+        original(self, gradient_steps, batch_size)
+        seen.append((self.fast_path, self._fast.compute_dtype if self._fast else None))
+
+    monkeypatch.setattr(FastSAC, "train", train)
+    args = ["--filter", "6p2z", "--seed", "1", "--eval-every", "150", "--tracking-uri", uri, *TINY]
+    result = _train(*args, "--steps", "150", "--set", "compute_dtype=bfloat16")
+    assert result.exit_code == 0, result.output
+    assert "bfloat16 products" in " ".join(result.output.split())
+    run = tracking.find_run("sac-seed1", "6p2z", uri)
+    assert run.tags["variant"] == "sb3-default-bf16" and run.params["compute_dtype"] == "bfloat16"
+    assert seen and set(seen) == {("fast", "bfloat16")}
+    seen.clear()
+    result = _train("--resume", run.run_id, "--steps", "300", "--tracking-uri", uri, "--no-progress")
+    assert result.exit_code == 0, result.output
+    assert seen and set(seen) == {("fast", "bfloat16")}
+    assert _eval_steps(tracking.find_run(run.run_id, tracking_uri=uri)) == [150, 300]
+
+
+def test_compute_dtype_is_validated(in_store):
+    _, uri = in_store
+    result = _train("--filter", "6p2z", "--set", "compute_dtype=float16", "--tracking-uri", uri)
+    assert result.exit_code == 2 and "compute_dtype must be 'float32' or 'bfloat16'" in result.output

@@ -21,10 +21,11 @@ from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG, Che
 from cftool.training.config import RunConfig
 from cftool.training.lifecycle import EntryPoints, RunSession, StopFlag, TrainResult, execute, resume_run, start_run
 from cftool.training.schedule import Every, next_multiple
-from cftool.training.torch_setup import auto_threads, setup_torch
+from cftool.training.torch_setup import auto_threads, bfloat16_note, setup_torch
 from cftool.training.trainer import Trainer
 
 __all__ = [
+    "bfloat16_note",
     "CHECKPOINT_STEP_TAG",
     "CHECKPOINT_TAG",
     "CheckpointStore",

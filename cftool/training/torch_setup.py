@@ -39,3 +39,18 @@ def setup_torch(threads: int | None = None) -> int:
     torch.set_num_threads(max(1, int(threads)))
     torch.set_flush_denormal(True)
     return torch.get_num_threads()
+
+
+def bfloat16_note(compute_dtype: str, setting: str) -> str | None:
+    """The one-line note for a run whose products are bfloat16 on a CPU that only emulates them
+    (slower than float32 there), naming the ``--set`` that turns it off; None otherwise. Imports torch."""
+    if compute_dtype != "bfloat16":
+        return None
+    from cftool.tracking import native_bfloat16
+
+    if native_bfloat16():
+        return None
+    return (
+        "Note: this CPU has no native bfloat16 products (AVX-512 BF16 or AMX), so "
+        f"{setting}=bfloat16 is emulated and slower than float32: --set {setting}=float32"
+    )

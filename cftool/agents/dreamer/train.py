@@ -31,8 +31,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cftool.agents.dreamer.config import DreamerConfig
-from cftool.tracking import native_bfloat16
-from cftool.training import EntryPoints, RunSession, Trainer
+from cftool.training import EntryPoints, RunSession, Trainer, bfloat16_note
 from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG  # noqa: F401 - re-exported
 
 AGENT_FILE = "agent.pt"
@@ -204,12 +203,9 @@ def _new_agent(session: RunSession):
     from cftool.agents.dreamer.agent import DreamerAgent
 
     config = session.config
-    if config.model.compute_dtype == "bfloat16" and not native_bfloat16():
-        session.console.print(
-            "[yellow]Note: this CPU has no native bfloat16 products (AVX-512 BF16 or AMX), so "
-            "model.compute_dtype=bfloat16 is emulated and slower than float32: "
-            "--set model.compute_dtype=float32[/yellow]"
-        )
+    note = bfloat16_note(config.model.compute_dtype, "model.compute_dtype")
+    if note:
+        session.console.print(f"[yellow]{note}[/yellow]")
     torch.manual_seed(config.seed)
     agent = DreamerAgent(config, session.spec.obs_dim, session.spec.n_screws, seed=config.seed, spec=session.spec)
     agent.threads = session.threads

@@ -48,9 +48,12 @@ def _load(model_file: Path, config: dict | None = None):
 
 
 def _variant(config) -> str:
-    """``sb3-default``; ``sb3-default-<suffix>`` for a run with ``variant_suffix`` (an ablation)."""
-    suffix = config.get("variant_suffix") if isinstance(config, dict) else getattr(config, "variant_suffix", None)
-    return f"{VARIANT}-{suffix}" if suffix else VARIANT
+    """``sb3-default``; ``sb3-default-bf16`` for bfloat16 products; then ``-<suffix>`` for a run with
+    ``variant_suffix`` (an ablation)."""
+    get = config.get if isinstance(config, dict) else lambda name: getattr(config, name, None)
+    variant = f"{VARIANT}-bf16" if get("compute_dtype") == "bfloat16" else VARIANT
+    suffix = get("variant_suffix")
+    return f"{variant}-{suffix}" if suffix else variant
 
 
 KIND = registry.register(

@@ -16,6 +16,8 @@ DEFAULT_EVAL_N = 500
 FALLBACK_STEPS = 100_000
 #: The ``variant`` tag of every SAC run (SB3's defaults).
 VARIANT = "sb3-default"
+#: ``compute_dtype`` values (the same names as :data:`cftool.agents.sac.fast.COMPUTE_DTYPES`, which imports torch).
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 
 @dataclass
@@ -54,6 +56,14 @@ class SACConfig(RunConfig):
     eval_n: int = DEFAULT_EVAL_N
     log_every: int = 1000  # training losses, episode statistics and steps/s
     sac: SACHyperparams = field(default_factory=SACHyperparams)
+    #: The hidden layers' products in the training step: "float32" (SB3's arithmetic) or "bfloat16"
+    #: (about 2.5x the update speed on a CPU with native bfloat16; its own variant, ``sb3-default-bf16``).
+    compute_dtype: str = "float32"
+
+    def validate(self) -> None:
+        super().validate()
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', not {self.compute_dtype!r}")
 
 
 def default_config(filter_name: str, **overrides: Any) -> SACConfig:

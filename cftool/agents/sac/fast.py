@@ -46,6 +46,16 @@ What differs from plain SB3, and why the algorithm is unchanged:
   ``mu + eps * std``, ``tanh``, ``unscale_action``) without the distribution objects and their
   argument checks: bit-identical actions.
 
+**Optional bfloat16 products** (``FastSAC.compute_dtype = "bfloat16"``; SB3 and the default are
+float32). The hidden layers of actor and critics then multiply in bfloat16, as DreamerV3 computes
+and as cftool's Dreamer does on 6p2z: their weights are cast to bfloat16 copies before each use
+(the critic's again after its Adam step), their activations and the products of their backward
+pass are bfloat16 (oneDNN accumulates each product in float32 and rounds the result). Parameters,
+gradients, Adam, the output layers (the Q-values, the actor's mean and log-std), the losses and the
+acting policy stay float32. It is not SB3's arithmetic (a test bounds the difference of one update),
+so a run in it is its own variant (``sb3-default-bf16``); on a CPU with native bfloat16 products
+(AVX-512 BF16, AMX) those products are about 4x faster than float32's.
+
 Anything else (gSDE, a network that is not a ReLU MLP, a shared features extractor, n-step or
 memory-optimised replay, ``VecNormalize``, an optimiser that is not plain Adam, a GPU) falls back to
 SB3's own ``train`` / ``predict``; :attr:`FastSAC.fast_path` says which path the last step took, or
@@ -78,6 +88,8 @@ from torch.nn import functional as F
 _LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))  # as torch.distributions.Normal.log_prob writes it
 _SQUASH_EPS = 1e-6  # SquashedDiagGaussianDistribution's epsilon
 _FUSED_ADAM = hasattr(torch, "_fused_adam_")  # torch's fused CPU Adam kernel (torch >= 2.4)
+#: ``FastSAC.compute_dtype`` names -> the hidden layers' product dtype (None: float32 throughout).
+COMPUTE_DTYPES = {"float32": None, "bfloat16": torch.bfloat16}
 
 
 def _no_mark(name: str) -> None:
@@ -308,6 +320,28 @@ class _FastStep:
         self.critic_w, self.critic_g = self.critic_layers(self.pc.flat), self.critic_layers(self.pc.grad)
         self.target_w = self.critic_layers(self.target_flat)
         self.critic_w_act = self.critic_w[0][0][:, self.D :]  # first-layer columns of the action
+        # bfloat16 products: low-precision copies of the hidden layers (the output layers are the
+        # float32 views themselves), refreshed from the float32 parameters before each use.
+        self.compute_dtype = getattr(model, "compute_dtype", "float32")
+        if self.compute_dtype not in COMPUTE_DTYPES:
+            raise ValueError(f"compute_dtype must be one of {sorted(COMPUTE_DTYPES)}, not {self.compute_dtype!r}")
+        self.low = COMPUTE_DTYPES[self.compute_dtype]
+        if self.low is not None:
+            self.actor_low = self._low_copies(self.actor_w)
+            self.critic_low = self._low_copies(self.critic_w)
+            self.target_low = self._low_copies(self.target_w)
+            self.critic_low_act = self.critic_low[0][0][:, self.D :]
+
+    def _low_copies(self, layers):
+        """``layers`` with every layer but the last as a copy in the low-precision dtype."""
+        return [(w.to(self.low), b.to(self.low)) for w, b in layers[:-1]] + [layers[-1]]
+
+    @staticmethod
+    def _refresh(low, layers) -> None:
+        """Copy the float32 weights of ``layers`` into their low-precision copies ``low``."""
+        for (lw, lb), (w, b) in zip(low[:-1], layers[:-1]):
+            lw.copy_(w)
+            lb.copy_(b)
 
     # -- layout views --
     def actor_layers(self, buf: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor]]:
@@ -367,6 +401,7 @@ class _FastStep:
             )
             and tuple(p.data_ptr() for p in self.target_params) == self._target_check
             and buf is self.buffer
+            and getattr(m, "compute_dtype", "float32") == self.compute_dtype
             and all(
                 getattr(buf, f) is a
                 for f, a in zip(
@@ -385,8 +420,11 @@ class _FastStep:
         self.timeout = torch.empty(B)
         self.d_heads = torch.empty(B, 2 * self.A)
         hidden = self.sizes[0][1]
-        self.gw_obs = torch.empty(self.C * hidden, self.D)
-        self.gw_act = torch.empty(self.C * hidden, self.A)
+        grad_dtype = self.low or torch.float32  # the first layer's weight-gradient products
+        self.gw_obs = torch.empty(self.C * hidden, self.D, dtype=grad_dtype)
+        self.gw_act = torch.empty(self.C * hidden, self.A, dtype=grad_dtype)
+        if self.low is not None:
+            self.obs2_low = torch.empty(2 * B, self.D, dtype=self.low)
 
     # -- one gradient step --
     def step(
@@ -426,16 +464,28 @@ class _FastStep:
         self.eps2[B:].normal_()
         mark("replay sample + noise")
 
+        low = self.low
+        if low is None:
+            alayers, clayers, tlayers, obs2 = self.actor_w, self.critic_w, self.target_w, self.obs2
+        else:  # bfloat16 products: this step's copies of the weights and the observations
+            alayers, clayers, tlayers = self.actor_low, self.critic_low, self.target_low
+            self._refresh(alayers, self.actor_w)
+            self._refresh(clayers, self.critic_w)
+            self._refresh(tlayers, self.target_w)
+            obs2 = self.obs2_low.copy_(self.obs2)
+            mark("bfloat16 copies")
+        obs_in, next_obs_in = obs2[:B], obs2[B:]
+        act_in = self.act if low is None else self.act.to(low)
+
         with torch.no_grad():
             # Actor forward on obs and next_obs at once (the actor's weights are the same for both).
-            alayers = self.actor_w
-            h = self.obs2
+            h = obs2
             acts = [h]
             for w, b in alayers[:-1]:
                 h = torch.addmm(b, h, w.t()).relu_()
                 acts.append(h)
             w, b = alayers[-1]
-            ms = torch.addmm(b, h, w.t())
+            ms = torch.addmm(b, h.to(w.dtype), w.t())
             mu, raw_log_std = ms[:, :A], ms[:, A:]
             log_std = raw_log_std.clamp(LOG_STD_MIN, LOG_STD_MAX)
             std = log_std.exp()
@@ -461,28 +511,30 @@ class _FastStep:
             mark("entropy coefficient (loss, Adam)")
 
             # Target: min over target critics at (next_obs, next action) minus the entropy term.
-            next_q = self._critic_forward(self.target_w, next_obs, next_a)[0]
+            next_q = self._critic_forward(tlayers, next_obs_in, next_a.to(obs2.dtype))[0]
             next_q = next_q.min(dim=0).values.view(B) - alpha * next_lp
             target_q = self.rew + (1 - dones) * gamma * next_q
             mark("target critics forward")
 
             # Critic loss and its gradient.
-            q, hidden = self._critic_forward(self.critic_w, obs, self.act, keep=True)
+            q, hidden = self._critic_forward(clayers, obs_in, act_in, keep=True)
             diff = q.view(C, B) - target_q
             critic_loss = 0.5 * (diff * diff).mean(dim=1).sum()
             mark("critics forward (critic loss)")
-            self._critic_backward(diff.view(C, 1, B) * (1.0 / B), hidden, obs, self.act)
+            self._critic_backward(clayers, diff.view(C, 1, B) * (1.0 / B), hidden, obs_in, act_in)
             mark("critics backward")
             self.pc.adam_step()
+            if low is not None:
+                self._refresh(clayers, self.critic_w)  # the actor loss reads the updated critics
             mark("critic Adam")
 
             # Actor loss: min over the updated critics at (obs, a_pi); gradient to the action only.
-            q_pi, hidden = self._critic_forward(self.critic_w, obs, a_pi, keep=True)
+            q_pi, hidden = self._critic_forward(clayers, obs_in, a_pi.to(obs2.dtype), keep=True)
             min_q, argmin = q_pi.min(dim=0)
             actor_loss = (alpha * lp_pi - min_q.view(B)).mean()
             mark("critics forward (actor loss)")
             dq = torch.zeros_like(q_pi).scatter_(0, argmin.unsqueeze(0), -1.0 / B)
-            d_action = self._critic_backward(dq, hidden)
+            d_action = self._critic_backward(clayers, dq, hidden)
             mark("critics backward to the action")
             self._actor_backward(d_action, alpha / B, acts, alayers, a_pi, self.eps2[:B], std[:B], raw_log_std[:B])
             mark("actor backward")
@@ -508,39 +560,51 @@ class _FastStep:
             h = torch.baddbmm(b, w, h).relu_()
             hidden.append(h)
         w, b = layers[-1]
-        return torch.baddbmm(b, w, h), (hidden if keep else None)
+        return torch.baddbmm(b, w, h.to(w.dtype)), (hidden if keep else None)
 
     def _critic_backward(
         self,
+        layers,
         dq: torch.Tensor,
         hidden: list[torch.Tensor],
         obs: torch.Tensor | None = None,
         actions: torch.Tensor | None = None,
     ):
-        """Back-propagate ``dq`` ``(C, 1, B)``. With the input ``(obs, actions)``: write the critic's
-        weight gradients. Without: return the gradient with respect to the action ``(B, A)`` only."""
-        layers = self.critic_w
+        """Back-propagate ``dq`` ``(C, 1, B)`` through ``layers`` (the critics, or their bfloat16
+        copies). With the input ``(obs, actions)``: write the critic's float32 weight gradients.
+        Without: return the float32 gradient with respect to the action ``(B, A)`` only."""
         grads = self.critic_g if obs is not None else None
         d = dq
         for k in range(len(layers) - 1, 0, -1):
             w = layers[k][0]
+            d = d.to(w.dtype)  # a no-op in float32; bfloat16 below the output layer
             h = hidden[k - 1]
+            h = h if h.dtype == d.dtype else h.to(d.dtype)
             if grads is not None:
-                torch.bmm(d, h.transpose(1, 2), out=grads[k][0])
-                torch.sum(d, dim=2, keepdim=True, out=grads[k][1])
+                if grads[k][0].dtype == d.dtype:
+                    torch.bmm(d, h.transpose(1, 2), out=grads[k][0])
+                    torch.sum(d, dim=2, keepdim=True, out=grads[k][1])
+                else:
+                    grads[k][0].copy_(torch.bmm(d, h.transpose(1, 2)))
+                    grads[k][1].copy_(d.sum(dim=2, keepdim=True, dtype=torch.float32))
             # The output layer (one unit): an outer product, cheaper as a broadcast than as a bmm.
             back = w.transpose(1, 2) * d if w.shape[1] == 1 else torch.bmm(w.transpose(1, 2), d)
             d = torch.ops.aten.threshold_backward(back, h, 0)
         d = d.view(-1, d.shape[-1])  # (C*H, B)
         if grads is not None:
+            d = d.to(obs.dtype)
             # Into contiguous products first: written straight into the (C*H, D + A) gradient,
             # whose rows are D + A = 987 floats apart on 8p4z, the product ran 1.5x slower.
             gw = grads[0][0]
             gw[:, : self.D] = torch.mm(d, obs, out=self.gw_obs)
             gw[:, self.D :] = torch.mm(d, actions, out=self.gw_act)
-            torch.sum(d, dim=1, keepdim=True, out=grads[0][1])
+            if d.dtype == grads[0][1].dtype:
+                torch.sum(d, dim=1, keepdim=True, out=grads[0][1])
+            else:
+                grads[0][1].copy_(d.sum(dim=1, keepdim=True, dtype=torch.float32))
             return None
-        return torch.mm(d.t(), self.critic_w_act)
+        w_act = self.critic_w_act if layers is self.critic_w else self.critic_low_act
+        return torch.mm(d.to(w_act.dtype).t(), w_act).to(torch.float32)
 
     def _actor_backward(self, d_action, c, acts, alayers, action, eps, std, raw_log_std) -> None:
         """Gradient of ``mean(alpha * log_prob - min_q)`` into the actor's flat gradient; ``c`` is
@@ -557,11 +621,18 @@ class _FastStep:
         grads = self.actor_g
         d = d_heads
         for k in range(len(alayers) - 1, -1, -1):
+            w = alayers[k][0]
+            d = d.to(w.dtype)  # a no-op in float32; bfloat16 below the heads
             x = acts[k][:B]
-            torch.mm(d.t(), x, out=grads[k][0])
-            torch.sum(d, dim=0, out=grads[k][1])
+            x = x if x.dtype == d.dtype else x.to(d.dtype)
+            if grads[k][0].dtype == d.dtype:
+                torch.mm(d.t(), x, out=grads[k][0])
+                torch.sum(d, dim=0, out=grads[k][1])
+            else:
+                grads[k][0].copy_(torch.mm(d.t(), x))
+                grads[k][1].copy_(d.sum(dim=0, dtype=torch.float32))
             if k > 0:
-                d = torch.ops.aten.threshold_backward(torch.mm(d, alayers[k][0]), x, 0)
+                d = torch.ops.aten.threshold_backward(torch.mm(d, w), x, 0)
 
     # -- acting --
     def act_forward(self, obs: torch.Tensor, deterministic: bool) -> torch.Tensor:
@@ -587,6 +658,9 @@ class FastSAC(SAC):
     _fast: _FastStep | None = None
     _fast_refused: tuple[int, int] | None = None  # (policy, replay buffer) the fast step refused
     fast_path: str = "not run yet"  # "fast", or "SB3 (<why the fast step does not apply>)"
+    #: The hidden layers' product dtype in the fast training step, a :data:`COMPUTE_DTYPES` name
+    #: (not saved: ``model.zip`` stays SB3's; cftool sets it from the run's config).
+    compute_dtype: str = "float32"
 
     def _setup_model(self) -> None:
         super()._setup_model()
@@ -594,7 +668,7 @@ class FastSAC(SAC):
         self._fast_refused = None
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_fast", "_fast_refused", "fast_path"]
+        return [*super()._excluded_save_params(), "_fast", "_fast_refused", "fast_path", "compute_dtype"]
 
     def _fast_step(self) -> _FastStep | None:
         """The packed fast step, (re)built when parameters, optimiser state or replay buffer were

@@ -33,7 +33,7 @@ from typing import Any, Callable
 import numpy as np
 
 from cftool.spec import FilterSpec
-from cftool.training import CheckpointStore, EntryPoints, RunSession, Trainer
+from cftool.training import CheckpointStore, EntryPoints, RunSession, Trainer, bfloat16_note
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 MODEL_FILE = "model.zip"
@@ -235,6 +235,10 @@ def _new_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
         config = session.config
         env = make_env(session.spec, config.num_envs, session.env_seed)
         model = FastSAC("MlpPolicy", env, seed=config.seed, device="cpu", verbose=0, **config.sac.sb3_kwargs())
+        model.compute_dtype = config.compute_dtype
+        note = bfloat16_note(config.compute_dtype, "compute_dtype")
+        if note:
+            session.console.print(f"[yellow]{note}[/yellow]")
         env.seed(session.env_seed)  # SAC(seed=...) re-seeds the env with the model seed; training seeds win
         return SACTrainer(session, model, Checkpointer(session.run), progress)
 
@@ -248,6 +252,7 @@ def _resumed_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
         store, folder = session.store, session.folder
         env = make_env(session.spec, session.config.num_envs, session.env_seed)
         model = FastSAC.load(store.fetch(f"{folder}/{MODEL_FILE}"), env=env, device="cpu")
+        model.compute_dtype = session.config.compute_dtype  # not in model.zip: the run's config says it
         env.seed(session.env_seed)
         checkpointer = Checkpointer.restore_buffer(session.run, model, session.state)
         with open(store.fetch(f"{folder}/rng.pkl"), "rb") as fh:
@@ -259,6 +264,10 @@ def _resumed_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
 
 
 #: The registry's entry points (cftool.agents.registry.AgentKind.training): train and resume.
-ENTRY_POINTS = EntryPoints("sac", _new_trainer, _resumed_trainer, describe=lambda config: ("SAC", ""))
+def _details(config) -> str:
+    return ", bfloat16 products" if config.compute_dtype == "bfloat16" else ""
+
+
+ENTRY_POINTS = EntryPoints("sac", _new_trainer, _resumed_trainer, describe=lambda config: ("SAC", _details(config)))
 train = train_sac = ENTRY_POINTS.train
 resume = resume_sac = ENTRY_POINTS.resume
