@@ -6,6 +6,7 @@ Heavy packages (torch, mlflow, stable-baselines3, matplotlib) are imported insid
 
 from __future__ import annotations
 
+import copy
 import sys
 from pathlib import Path
 from typing import Optional
@@ -593,6 +594,16 @@ def _report_training(command: str, result, tracking_uri: Optional[str]) -> None:
     )
 
 
+def _names_a_variant(kind, config, key: str, settings: list[str]) -> bool:
+    """Whether ``--set KEY=…`` alone gives ``config`` another variant tag (SAC's ``compute_dtype``,
+    Dreamer's ``model.decoder_std``): such a run does not join the variant of the defaults."""
+    from cftool.config import apply_overrides
+
+    alone = copy.deepcopy(config)
+    apply_overrides(alone, [text for text in settings if text.partition("=")[0].strip() == key])
+    return kind.variant_of(alone) != kind.variant_of(config)
+
+
 def _train_command(
     command: str,
     kind_name: str,
@@ -656,10 +667,16 @@ def _train_command(
                 for part in parents:
                     node = getattr(node, part)
                 setattr(node, leaf, value)
+            before = copy.deepcopy(config)
             changed = apply_overrides(config, settings or [])
-            if config.variant_suffix is None and any(key not in RUN_ONLY_FIELDS for key in changed):
+            mixed = [
+                key
+                for key in changed
+                if key not in RUN_ONLY_FIELDS and not _names_a_variant(kind, before, key, settings or [])
+            ]
+            if config.variant_suffix is None and mixed:
                 typer.echo(
-                    f"Note: --set changed {', '.join(changed)} without --set variant_suffix=NAME: "
+                    f"Note: --set changed {', '.join(mixed)} without --set variant_suffix=NAME: "
                     f"this run joins the '{kind.variant_of(config)}' runs, and 'cftool compare' compares "
                     "only those trained with the settings of the variant's newest run.",
                     err=True,

@@ -572,5 +572,9 @@ def test_train_dreamer_set_changes_config_fields_and_logs_them(uri, monkeypatch)
     assert params["model.discount"] == "0.5" and params["batch_length"] == "6" and run.tags["variant"] == "learned-g05"
     result = runner.invoke(app, [*args, "--set", "model.horizon=2"])
     assert result.exit_code == 0 and "this run joins the 'learned' runs" in result.stderr
+    # A setting that names its own variant (the decoder's σ) is not one that mixes runs.
+    result = runner.invoke(app, [*args, "--set", "model.decoder_std=1.0", "--set", "model.horizon=2"])
+    assert result.exit_code == 0 and "changed model.horizon without" in result.stderr
+    assert "joins the 'fixed1' runs" in result.stderr
     result = runner.invoke(app, [*args, "--set", "model.horizon=two"])
     assert result.exit_code == 2 and "--set model.horizon=two: expected int" in result.stderr

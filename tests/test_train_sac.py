@@ -320,6 +320,7 @@ def test_bfloat16_products_are_their_own_variant_and_survive_resume(in_store, mo
     result = _train(*args, "--steps", "150", "--set", "compute_dtype=bfloat16")
     assert result.exit_code == 0, result.output
     assert "bfloat16 products" in " ".join(result.output.split())
+    assert "variant_suffix" not in result.output  # compute_dtype names its own variant: no note
     run = tracking.find_run("sac-seed1", "6p2z", uri)
     assert run.tags["variant"] == "sb3-default-bf16" and run.params["compute_dtype"] == "bfloat16"
     assert seen and set(seen) == {("fast", "bfloat16")}
