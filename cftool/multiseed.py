@@ -217,8 +217,8 @@ def open_parent(
         },
     )
     kind = registry.get(algorithm)
-    in_name = variant and (kind is None or kind.variant_in_run_name)
-    name = "-".join([algorithm] + ([variant] if in_name else []) + [f"seeds{text}"])
+    part = variant if kind is None else kind.name_part(variant)
+    name = "-".join([algorithm] + ([part] if part else []) + [f"seeds{text}"])
     parent = tracking.start_run(filter_name, name, tags=tags, tracking_uri=uri)
     return parent, MultiSeedResult(parent.run_id, parent.name, uri, seeds)
 

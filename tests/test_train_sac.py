@@ -321,7 +321,7 @@ def test_bfloat16_products_are_their_own_variant_and_survive_resume(in_store, mo
     assert result.exit_code == 0, result.output
     assert "bfloat16 products" in " ".join(result.output.split())
     assert "variant_suffix" not in result.output  # compute_dtype names its own variant: no note
-    run = tracking.find_run("sac-seed1", "6p2z", uri)
+    run = tracking.find_run("sac-bf16-seed1", "6p2z", uri)  # the variant is in the name; SB3's is not
     assert run.tags["variant"] == "sb3-default-bf16" and run.params["compute_dtype"] == "bfloat16"
     assert seen and set(seen) == {("fast", "bfloat16")}
     seen.clear()

@@ -37,11 +37,20 @@ class AgentKind:
     config_class: type | None = None  # the RunConfig subclass of its training runs
     train_command: str | None = None  # the cftool command that trains it
     train_module: str | None = None  # module with train(config, spec_path, …) and resume(run_ref, …) (TrainResult)
-    variant_in_run_name: bool = True  # run names "dreamer-learned-seed0"; False: "sac-seed0"
+    #: A variant that run names leave out: None, every variant is in the name ("dreamer-learned-seed0");
+    #: SAC's "sb3-default": "sac-seed0", and what follows it for the others ("sac-bf16-seed0").
+    default_variant: str | None = None
     run_tags: Callable[[Any], dict[str, Any]] = field(default=lambda config: {})  # extra tags of a new run
 
     def variant_of_config(self, config: Any) -> str:
         return self.variant_of(config)
+
+    def name_part(self, variant: str | None) -> str | None:
+        """The part of a run name that says ``variant`` (None: the name leaves it out)."""
+        if not variant or variant == self.default_variant:
+            return None
+        prefix = f"{self.default_variant}-"
+        return variant[len(prefix) :] if self.default_variant and variant.startswith(prefix) else variant
 
     def training(self):
         """The module that trains this kind (imported on first use), or None for a kind that is only loaded."""

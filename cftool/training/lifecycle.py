@@ -169,7 +169,7 @@ def start_run(
             **(extra_tags or {}),
         },
     )
-    name = tracking.run_name(kind.name, config.seed, variant if kind.variant_in_run_name else None)
+    name = tracking.run_name(kind.name, config.seed, kind.name_part(variant))
     run = tracking.start_run(config.filter, name, tags=tags, config=config, tracking_uri=uri)
     if on_run is not None:
         on_run(run)

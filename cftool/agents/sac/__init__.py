@@ -67,7 +67,7 @@ KIND = registry.register(
         config_class=SACConfig,
         train_command="train-sac",
         train_module="cftool.agents.sac.trainer",
-        variant_in_run_name=False,
+        default_variant=VARIANT,
     )
 )
 
