@@ -350,6 +350,8 @@ def _fast_grads(model):
     seen = {}
     step = model._fast_step()
     for name, packed in (("actor", step.pa), ("critic", step.pc), ("ent", step.pe)):
+        if packed is None:  # a fixed entropy coefficient
+            continue
         original = packed.adam_step
 
         def adam_step(name=name, packed=packed, original=original):
@@ -360,13 +362,18 @@ def _fast_grads(model):
     return seen
 
 
-def test_bfloat16_products_give_the_float32_update_within_bfloat16_rounding(spec):
+@pytest.mark.parametrize(
+    "kwargs",
+    [{}, {"ent_coef": 0.1, "policy_kwargs": {"net_arch": [64], "n_critics": 3}}],
+    ids=["defaults", "fixed-alpha-one-layer-3critics"],
+)
+def test_bfloat16_products_give_the_float32_update_within_bfloat16_rounding(spec, kwargs):
     """Same weights, rows and noise: the bfloat16 step's gradients are the float32 step's within a
     few per cent (bfloat16 keeps 8 bits of mantissa), its losses within 1 %, and they do differ (the
     products did run in bfloat16). Parameters, gradients and optimiser state stay float32."""
     models = []
     for dtype in ("float32", "bfloat16"):
-        model = _model(FastSAC, spec)
+        model = _model(FastSAC, spec, **kwargs)
         model.compute_dtype = dtype
         model.learn(100)  # the random warm-up: no update yet, identical weights and buffers
         models.append(model)
@@ -389,7 +396,7 @@ def test_bfloat16_products_give_the_float32_update_within_bfloat16_rounding(spec
             worst = max(worst, rel)
             assert rel < 0.08, (name, tuple(ga.shape), rel)  # measured: at most 0.036 (actor, first layer)
     assert worst > 1e-4  # not the float32 arithmetic
-    for key in ("train/critic_loss", "train/actor_loss", "train/ent_coef_loss"):
+    for key in ("train/critic_loss", "train/actor_loss"):
         assert low.logger.name_to_value[key] == pytest.approx(full.logger.name_to_value[key], rel=1e-2)
     assert all(p.dtype == torch.float32 for p in low.policy.parameters())
     assert all(v.dtype == torch.float32 for s in low.critic.optimizer.state.values() for v in s.values())
