@@ -45,20 +45,26 @@ nominal:
   source_coupling: 1.0986
   load_coupling: 1.08915
   qu: 2500.0
-# Screw steps: not yet calibrated on SAC (6p2z's former 0.3 / 6 %). SAC (stable-baselines3 defaults,
-# seed 0, 1 env, 500 evaluation filters every 25k; `cftool train-sac --filter 8p4z --threads 1`):
-#   0.30 / 6 %: 0 % at 25k-125k (returns -82 ... -26), 100 % [99.2, 100] at 150k (5.1 steps),
-#               99.0 % at 175k, 100 % at 200k; on another machine 0 % at 25k-150k, 12.8 % at 175k
-# The paper's SAC needs 700k for 93 %: this setting is easier for SAC, so it is to be recalibrated
-# (larger steps, as 6p2z's 0.6 / 12 %) before Dreamer/SAC ratios on 8p4z mean what the paper's do.
+# Screw steps, calibrated on SAC (stable-baselines3 defaults, seed 0, 1 env, 500 evaluation filters
+# every 25k; `cftool train-sac --filter 8p4z --threads 1`) against the paper's SAC (93 % at 700k):
+#   0.30 / 6 %, end stops 4.0: 0 % at 25k-125k (returns -82 ... -26), 100 % [99.2, 100] at 150k
+#               (5.1 steps), 99.0 % at 175k, 100 % at 200k; on another machine 0 % at 25k-150k,
+#               12.8 % at 175k: passes 90 % well before 300k, easier for SAC than the paper's.
+#   0.60 / 12 %, end stops 2.0 (6p2z's steps, the same +-1.2 travel; the oracle tunes 100 % of 200 in
+#               1.97 steps): float32 0 % at 25k-125k (returns -417.5, -283.0, -177.3, -145.6, -95.0);
+#               bfloat16 products (`--set compute_dtype=bfloat16`) 0 % at 25k-400k (returns -447, -272,
+#               -228, -164, -150, -126, -104, -82, -68, -63, -57, -53, -50, -51, -50, -38.7).
+#   0.80 / 16 %, end stops 1.5 (oracle 100 % in 1.14 steps): bfloat16 0 % at 25k-200k, returns -614,
+#               -463, -422, -355, -309, -258, -250, -186: slower than 0.60 at every point.
+# Chosen: 0.60 / 12 % — not easier than the paper's up to 400k, and the steps 6p2z was calibrated to.
 screws:
-  resonator_step: 0.3
-  coupling_step: 0.06
+  resonator_step: 0.6
+  coupling_step: 0.12
   tunable_ports: true
-  port_step: 0.06
+  port_step: 0.12
   crosstalk: {coupling_to_resonator: 0.1, resonator_to_coupling: 0.02}
   nonlinearity: 0.05
-  end_stop: 4.0
+  end_stop: 2.0
 detuning: {resonator: 0.8, coupling: 0.15, port: 0.15}
 # Non-tunables, calibrated (benchmarks/env_calibration.py): parasitics ±0.01 and drift ±5 MHz make
 # θ* tune only 35 % of instances; the optimising oracle tunes 100 % (200/200, 3.0 steps).

@@ -223,7 +223,12 @@ def test_seeded_run_gives_sb3s_weights_after_20_updates(spec, kwargs):
 
     moved = 0.0
     for a, b, s in zip(plain.policy.parameters(), fast.policy.parameters(), start):
-        assert (a - b).abs().max().item() <= 0.1 * LR  # measured: 5.7e-6 = 0.02 of it
+        # Adam turns a rounding difference in a near-zero gradient into up to a whole step, so one
+        # entry in many may differ by more than a tenth of a step; a wrong update moves them all.
+        # Measured on 8p4z: 1 of the actor's 247 808 first-layer weights at 0.21 LR, the rest ≤ 0.02 LR.
+        difference = (a - b).abs()
+        assert difference.max().item() <= LR
+        assert (difference > 0.1 * LR).float().mean().item() <= 1e-4
         moved = max(moved, (b - s).abs().max().item())
     assert moved > 10 * LR  # the comparison is not between two untrained networks
     for opt_a, opt_b, mods in (
