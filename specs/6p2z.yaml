@@ -43,35 +43,16 @@ nominal:
   source_coupling: 1.1229
   load_coupling: 1.08741
   qu: 3000.0
-# Screw steps (the largest turn per unit action), calibrated on SAC (stable-baselines3 defaults,
-# seed 0, 1 env, 500 evaluation filters every 5k steps; `cftool train-sac --spec FILE --steps 100000
-# --eval-n 500`), detuning fixed at +-0.8 / +-15 %:
-#   0.30 / 6 %:  13 % at 15k, 100 % at 25k          (too easy: no sample complexity left to compare)
-#   0.35 / 7 %:  13 % at 15k, 99.8 % at 20k
-#   0.40 / 8 %:  1.4 % at 15k, 60 % at 20k
-#   0.60 / 12 %: 0 % up to 35k, 2 % at 40k, 57 % at 60k, 86 % at 65k, 98.6 % at 90k, 100 % at 95k and
-#                100k (3.4 steps a filter)   <- chosen: the paper's regime (SAC 99.93 % at 100k)
-#   0.80 / 16 %: 0 % up to 40k (return -126 at 40k, slowly rising)
+# Calibrated values (how and the measurements: docs/calibration.md):
 screws:
-  resonator_step: 0.6
-  coupling_step: 0.12
+  resonator_step: 0.6  # calibrated on SAC (SB3 defaults) to the paper's regime (SAC 99.93 % at 100k); docs/calibration.md
+  coupling_step: 0.12  # calibrated with resonator_step (0.30 / 6 % too easy for SAC); docs/calibration.md
   tunable_ports: false
   crosstalk: {coupling_to_resonator: 0.1, resonator_to_coupling: 0.02}
   nonlinearity: 0.05
-  end_stop: 2.0  # +-1.2 on M_ii, +-24 % on couplings: 8p4z's travel; see below
+  end_stop: 2.0  # +-1.2 on M_ii, +-24 % on couplings; at 4.0 Dreamer found an end-stop local optimum; docs/calibration.md
 detuning: {resonator: 0.8, coupling: 0.15}
-# End stops: at 4.0 unit actions (+-2.4 on M_ii, +-48 % on couplings) a Dreamer agent (discount 0.9,
-# 24k steps) learned to drive six of the seven coupling screws into their stops and re-centre the
-# resonators: a wide-band response that passes the insertion-loss mask and halves the S11 violation,
-# reward -1.41 against -3.78 for the detuned start -- a local optimum no engineer would use. At 2.0
-# the same policy gets -2.77; the travel still covers the detuning (max 1.33 unit actions) and the
-# oracle tunes 100 % [99.6, 100] of 1000 instances in 1.83 steps; zero and random 0 %, theta* 45.5 %.
-# SAC (same protocol as the screw steps above) at end stops 2.0: 0 % up to 35k (0.2 % at 15k),
-# 29.4 % at 40k, 0.4 % at 45k, 62 % at 50k, 99.6 % at 55k, 100 % at 60k-100k (2.3 steps at 100k).
-# Non-tunables, calibrated (benchmarks/env_calibration.py, seeds 0..): with Qu ±20 %, ports ±1 %,
-# parasitics 0.003 and drift ±0.1 MHz, returning every screw to θ* tuned 100 % of instances, so the
-# agent had nothing to infer. Ports ±3 %, parasitics ±0.01 and drift ±0.5 MHz: θ* tunes 44 %,
-# the optimising oracle still 100 % (200/200, 2.9 steps).
+# ports, parasitics and drift calibrated so that returning the screws to theta* tunes 44 %, the oracle 100 %; docs/calibration.md
 non_tunable: {qu_rel: 0.2, port_rel: 0.03, parasitic: 0.01, drift_mhz: 0.5}
 noise: {measurement: 0.001, qu_jitter_rel: 0.002, port_jitter_rel: 0.0002, drift_jitter_mhz: 0.005}
 episode: {horizon: 100, success_bonus: 100.0}

@@ -45,35 +45,18 @@ nominal:
   source_coupling: 1.0986
   load_coupling: 1.08915
   qu: 2500.0
-# Screw steps, calibrated on SAC (stable-baselines3 defaults, seed 0, 1 env, 500 evaluation filters
-# every 25k; `cftool train-sac --filter 8p4z --threads 1`) against the paper's SAC (93 % at 700k):
-#   0.30 / 6 %, end stops 4.0: 0 % at 25k-125k (returns -82 ... -26), 100 % [99.2, 100] at 150k
-#               (5.1 steps), 99.0 % at 175k, 100 % at 200k; on another machine 0 % at 25k-150k,
-#               12.8 % at 175k: passes 90 % well before 300k, easier for SAC than the paper's.
-#   0.60 / 12 %, end stops 2.0 (6p2z's steps, the same +-1.2 travel; the oracle tunes 100 % of 200 in
-#               1.97 steps): float32 0 % at 25k-125k (returns -417.5, -283.0, -177.3, -145.6, -95.0);
-#               bfloat16 products (`--set compute_dtype=bfloat16`) 0 % at 25k-400k (returns -447, -272,
-#               -228, -164, -150, -126, -104, -82, -68, -63, -57, -53, -50, -51, -50, -38.7); its rerun
-#               (run 5b7fea69, resumed to 858k) repeated that to 400k, then 0 % to 525k (returns to
-#               -14.8), 0-0.4 % at 550k-650k, 85.8 % at 675k, 98.8 % at 700k, 53.8 / 83.2 / 18.2 % at
-#               725k-775k, 100 % at 800k-850k, 99.7 % [99.1, 99.9] of 1000 at 858k. Seed 1 (run
-#               1724986d): 0 % at 25k-500k, returns -448 ... -55.1, flat near -56 from 400k.
-#   0.80 / 16 %, end stops 1.5 (oracle 100 % in 1.14 steps): bfloat16 0 % at 25k-200k, returns -614,
-#               -463, -422, -355, -309, -258, -250, -186: slower than 0.60 at every point.
-# Chosen: 0.60 / 12 % — SAC seed 0 passes 93 % at 700k, as the paper's SAC does, and 6p2z has the same steps.
+# Calibrated values (how and the measurements: docs/calibration.md; SAC's curves: docs/results-8p4z.md):
 screws:
-  resonator_step: 0.6
-  coupling_step: 0.12
+  resonator_step: 0.6  # calibrated on SAC (SB3 defaults): seed 0 98.8 % at 700k, as the paper's SAC (93 %); docs/calibration.md
+  coupling_step: 0.12  # calibrated with resonator_step (0.30 / 6 % was easier for SAC than the paper's); docs/calibration.md
   tunable_ports: true
-  port_step: 0.12
+  port_step: 0.12  # calibrated with coupling_step; docs/calibration.md
   crosstalk: {coupling_to_resonator: 0.1, resonator_to_coupling: 0.02}
   nonlinearity: 0.05
-  end_stop: 2.0
+  end_stop: 2.0  # +-1.2 travel, as 6p2z's (the former 4.0 with 0.3 steps gave the same travel); docs/calibration.md
 detuning: {resonator: 0.8, coupling: 0.15, port: 0.15}
-# Non-tunables, calibrated (benchmarks/env_calibration.py): parasitics ±0.01 and drift ±5 MHz make
-# θ* tune only 35 % of instances; the optimising oracle tunes 100 % (200/200, 3.0 steps).
+# parasitics and drift calibrated so that returning the screws to theta* tunes 35 %, the oracle 100 %; docs/calibration.md
 non_tunable: {qu_rel: 0.2, parasitic: 0.01, drift_mhz: 5.0}
-# Measurement noise 1e-4 (-80 dB): at 1e-3 (-60 dB) the noise alone (|n| > 1.8e-3 for ~20 % of
-# points) crosses the -55 dB rejection mask, so no instance could ever be measured as tuned.
+# measurement noise 1e-4 (-80 dB): at 1e-3 the noise alone crosses the -55 dB rejection mask; docs/calibration.md
 noise: {measurement: 0.0001, qu_jitter_rel: 0.002, drift_jitter_mhz: 0.05}
 episode: {horizon: 100, success_bonus: 100.0}
