@@ -456,11 +456,12 @@ def figure_steps(length: int) -> list[int]:
 def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = None, title: str | None = None):
     """The paper's Figure 3 for a few episodes: one row per episode (``records``: EpisodeRecords,
     ``labels``: a name per row), one panel per drawn step (:func:`figure_steps`) showing |S11| and
-    |S21| in dB of the measured response against MHz, with the masks. Returns a matplotlib figure."""
+    |S21| in dB of the measured response against MHz, with the masks and its failed masks marked
+    (:mod:`cftool.plotting`). Returns a matplotlib figure."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    from cftool.plotting import add_legend, mask_legend_label, plot_response
+    from cftool.plotting import FAILED_PANEL_LABEL, add_legend, plot_response
     from cftool.sim.masks import MaskEvaluator
 
     if not records:
@@ -483,7 +484,9 @@ def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = N
             sparams = observation_sparams(spec, record.observations[t])
             met = bool(evaluator.evaluate(sparams).tuned[0])
             when = "initial" if t == 0 else f"after {t} step{'s' if t > 1 else ''}"
-            plot_response(spec, sparams, ax=ax, title=f"{when}{' — tuned' if met else ''}")
+            plot_response(
+                spec, sparams, ax=ax, title=f"{when}{' — tuned' if met else ''}", fail_label=FAILED_PANEL_LABEL
+            )
             if col == 0:
                 ax.set_ylabel(f"{label} ({outcome})\nS-parameter (dB)")
             else:
@@ -492,8 +495,7 @@ def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = N
     low, high = min(ax.get_ylim()[0] for ax in drawn_axes), max(ax.get_ylim()[1] for ax in drawn_axes)
     for ax in drawn_axes:  # one scale for every panel, from all their data and the masks
         ax.set_ylim(low, high)
-    entries = 2 + len({mask_legend_label(m) for m in spec.masks})  # S11, S21 and the masks, in one row
-    add_legend(fig, axes[0][0], loc="outside lower center", ncols=entries)
+    add_legend(fig, drawn_axes, loc="outside lower center", ncols=0)  # traces, masks, failed: one row
     if title:
         fig.suptitle(f"{title} on {spec.name}")
     return fig
