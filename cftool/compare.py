@@ -1155,6 +1155,39 @@ def _group_colors(comparison: Comparison) -> dict[str, str]:
     return {group: f"C{i % 10}" for i, group in enumerate(training)}
 
 
+#: Per training group, in the table's order (cycled): line style and marker, so that two groups whose
+#: lines coincide (both at 100 %) stay told apart by more than their colour.
+GROUP_LINESTYLES = ("-", (0, (5, 2)), (0, (1, 1.2)), (0, (6, 2, 1.5, 2)))
+GROUP_MARKERS = ("o", "s", "^", "D", "v", "P")
+#: Baselines (random, oracle, ...): line styles, and their ``zorder`` above the curves and bands.
+BASELINE_LINESTYLES = ((0, (1, 1.5)), (0, (6, 2, 1.5, 2)), (0, (5, 2, 1, 2, 1, 2)), (0, (8, 3)))
+BASELINE_ZORDER = 4
+
+
+def _group_styles(comparison: Comparison) -> dict[str, dict[str, Any]]:
+    """Per training group: ``color`` (:func:`_group_colors`), ``linestyle``, ``marker`` and, for
+    lines drawn one over another, ``linewidth`` (the first widest) and ``zorder`` (the first lowest),
+    so a later, thinner line runs inside an earlier, wider one and both stay visible."""
+    styles = {}
+    for i, (group, color) in enumerate(_group_colors(comparison).items()):
+        styles[group] = {
+            "color": color,
+            "linestyle": GROUP_LINESTYLES[i % len(GROUP_LINESTYLES)],
+            "marker": GROUP_MARKERS[i % len(GROUP_MARKERS)],
+            "linewidth": max(1.2, 3.4 - 0.7 * i),
+            "zorder": 3 + 0.01 * i,
+        }
+    return styles
+
+
+def _baseline_rows_drawn(comparison: Comparison) -> list[dict[str, Any]]:
+    """The summary's baseline rows with a final success (the horizontal lines of :func:`curves_figure`)."""
+    summary = comparison.summary
+    if summary.empty:
+        return []
+    return summary[(summary["kind"] == "baseline") & (summary["final_n"] > 0)].to_dict("records")
+
+
 def _steps_axis(ax) -> None:
     from matplotlib.ticker import FuncFormatter
 
@@ -1162,8 +1195,10 @@ def _steps_axis(ax) -> None:
 
 
 def curves_figure(comparison: Comparison, log_x: bool = False):
-    """Mean success curve (%) with its 95 % band per training group, the targets, and every baseline
-    (random, oracle, extract, ...) as a labelled horizontal line (matplotlib Figure, Agg canvas).
+    """Mean success curve (%) with its 95 % band per training group (solid, in the colour and with
+    the marker of :func:`_group_styles`), the targets, and every baseline (random, oracle, extract,
+    ...) as a labelled dashed horizontal line over the curves and bands (matplotlib Figure, Agg
+    canvas); the title says when there is none.
 
     The y axis reaches below 0 % so a curve that stays at 0 is drawn above the x axis, not on it; the
     legend sits outside the axes, so it covers no band."""
@@ -1172,37 +1207,35 @@ def curves_figure(comparison: Comparison, log_x: bool = False):
 
     fig = Figure(figsize=(9, 4.8))
     ax = fig.add_subplot()
-    colors = _group_colors(comparison)
+    styles = _group_styles(comparison)
     for group, curve in comparison.curves.groupby("group", sort=False):
         curve = curve.sort_values("step")
         seeds = int(curve["seeds"].iloc[0])
-        color = colors.get(group)
+        style = styles.get(group, {"color": None, "linestyle": "-", "marker": "o", "linewidth": 1.6, "zorder": 3})
         ax.plot(
             curve["step"],
             100 * curve["mean"],
-            color=color,
-            marker="o",
-            markersize=3,
-            linewidth=1.6,
-            zorder=3,
+            **{**style, "linestyle": "-", "linewidth": min(style["linewidth"], 2.2)},  # dashes: baselines
+            markersize=4,
             label=f"{group} ({seeds} seed{'s' if seeds != 1 else ''})",
         )
         ax.fill_between(
-            curve["step"], 100 * curve["low"], 100 * curve["high"], color=color, alpha=0.2, linewidth=0, zorder=2
+            curve["step"],
+            100 * curve["low"],
+            100 * curve["high"],
+            color=style["color"],
+            alpha=0.2,
+            linewidth=0,
+            zorder=2,
         )
-    baselines = (
-        comparison.summary[(comparison.summary["kind"] == "baseline") & (comparison.summary["final_n"] > 0)]
-        if not comparison.summary.empty
-        else []
-    )
-    styles = [":", "-.", (0, (5, 2, 1, 2)), (0, (1, 3))]
-    for i, row in enumerate(baselines.to_dict("records") if len(baselines) else []):
+    baselines = _baseline_rows_drawn(comparison)
+    for i, row in enumerate(baselines):
         ax.axhline(
             100 * row["final_success"],
-            color=f"C{(len(colors) + i) % 10}",
-            linestyle=styles[i % len(styles)],
-            linewidth=1.4,
-            zorder=1,
+            color=f"C{(len(styles) + i) % 10}",
+            linestyle=BASELINE_LINESTYLES[i % len(BASELINE_LINESTYLES)],
+            linewidth=1.8,
+            zorder=BASELINE_ZORDER,
             label=f"{row['group']}: {_percent(row['final_success'])} % of {int(row['final_n']):,d} filters",
         )
     for target in comparison.targets:
@@ -1225,9 +1258,12 @@ def curves_figure(comparison: Comparison, log_x: bool = False):
     ax.set_ylabel("success rate")
     ax.yaxis.set_major_formatter(PercentFormatter(100, decimals=0))
     ax.set_ylim(-4, 104)
-    ax.set_title(
-        f"{comparison.filter_name}: mean success over seeds, 95 % interval; baselines as horizontal lines", fontsize=10
+    lines = (
+        "baselines as horizontal lines"
+        if baselines
+        else "no baseline evaluation in the store (cftool evaluate --policy random)"
     )
+    ax.set_title(f"{comparison.filter_name}: mean success over seeds, 95 % interval; {lines}", fontsize=10)
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
         ax.legend(loc="upper left", bbox_to_anchor=(1.06, 1.0), fontsize=8, frameon=False)
@@ -1266,19 +1302,23 @@ def performance_profiles(comparison: Comparison) -> "pd.DataFrame":
 
 
 def profiles_figure(comparison: Comparison, profiles: "pd.DataFrame"):
-    """The performance profiles (rliable's ``plot_performance_profiles``) on a matplotlib Figure."""
+    """The performance profiles (rliable's ``plot_performance_profiles``) on a matplotlib Figure, one
+    style per group (:func:`_group_styles`: colour, line style, marker, the first drawn widest and
+    lowest), markers staggered along τ so that coinciding profiles (every seed above 98 %) show each
+    group's line and marks."""
     from matplotlib.figure import Figure
     from matplotlib.ticker import PercentFormatter
 
     _, _, plot_utils = _rliable()
     fig = Figure(figsize=(8, 4.5))
     ax = fig.add_subplot()
-    colors = _group_colors(comparison)
-    curves, bands, names = {}, {}, {}
+    styles = _group_styles(comparison)
+    default = {"color": "C0", "linestyle": "-", "marker": "o", "linewidth": 2.0, "zorder": 3}
+    curves, bands, named = {}, {}, {}
     for group, frame in profiles.groupby("group", sort=False):
         seeds = int(frame["seeds"].iloc[0])
         name = f"{group} ({seeds} seed{'s' if seeds != 1 else ''})"
-        names[name] = colors.get(group, "C0")
+        named[name] = styles.get(group, default)
         curves[name] = frame["fraction"].to_numpy(dtype=float)
         bands[name] = (frame["low"].to_numpy(dtype=float), frame["high"].to_numpy(dtype=float))
     plot_utils.plot_performance_profiles(
@@ -1286,7 +1326,8 @@ def profiles_figure(comparison: Comparison, profiles: "pd.DataFrame"):
         np.asarray(PROFILE_TAUS),
         performance_profile_cis=bands,
         ax=ax,
-        colors=names,
+        colors={name: style["color"] for name, style in named.items()},
+        linestyles={name: style["linestyle"] for name, style in named.items()},
         xticks=[0, 20, 40, 60, 80, 90, 100],
         xlabel="final success rate τ",
         ylabel="fraction of seeds with final success > τ",
@@ -1294,6 +1335,19 @@ def profiles_figure(comparison: Comparison, profiles: "pd.DataFrame"):
         ticklabelsize="small",
         alpha=0.2,
     )
+    step = max(1, len(PROFILE_TAUS) // 10)
+    lines = {line.get_label(): line for line in ax.get_lines()}
+    for i, (name, style) in enumerate(named.items()):
+        offset = (i * step) // max(1, len(named))  # each group's markers at other τ
+        lines[name].set(
+            marker=style["marker"],
+            markevery=slice(offset, None, step),
+            markersize=6,
+            markeredgecolor="white",
+            markeredgewidth=0.6,
+            linewidth=style["linewidth"],
+            zorder=style["zorder"],
+        )
     ax.xaxis.set_major_formatter(PercentFormatter(100, decimals=0))
     ax.set_xlim(0, 100)
     ax.set_ylim(-0.03, 1.03)
