@@ -46,7 +46,7 @@ FAIL_COLOUR = "#d000d0"
 #: The one legend label of the failure marks in a figure of several panels (``evaluate --figure``).
 FAILED_PANEL_LABEL = "failed mask: shaded, ▼/▲ at the worst point"
 #: Narrowest failure shade, as a fraction of the frequency axis (so a one-point violation shows).
-FAIL_MIN_WIDTH = 0.012
+FAIL_MIN_WIDTH = 0.015
 #: Height (dB) of the hatched strip on a mask's forbidden side.
 FORBIDDEN_STRIP_DB = 2.5
 #: Artist gids, so a test (or a user) can find the masks and the failure marks in a figure.
