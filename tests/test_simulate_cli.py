@@ -221,7 +221,10 @@ def test_plot_response_into_given_axes():
     ax = fig.add_subplot()
     assert plot_response(spec, simulate(spec).sparams, ax=ax, title="x") is fig
     assert ax.get_title() == "x"
-    assert len(ax.lines) == 2 and len(ax.collections) == len(spec.masks)
+    from cftool.plotting import MASK_GID
+
+    assert [line.get_label() for line in ax.lines if line.get_gid() is None] == ["S11", "S21"]
+    assert len([line for line in ax.lines if line.get_gid() == MASK_GID]) == len(spec.masks)  # tuned: no failures
 
 
 def test_cli_import_stays_light():
