@@ -8,9 +8,10 @@ a trace on its limit stays visible. A mask the response fails (:class:`~cftool.s
 verdict, the environment's) is marked in :data:`FAIL_COLOUR`: the frequencies where the trace is on
 the wrong side are shaded over the whole height (so a one-point violation at a band edge shows), the
 area between trace and level is filled, that part of the limit line is redrawn, and a triangle marks
-the worst point. The legend names the traces, the masks (``S21 mask ≤ −55 dB``) and each failure
-(``failed: S21 ≤ −55 dB @ 5050–5200 MHz, by 1.6 dB``); the y axis spans the data and every mask
-(:func:`response_limits`).
+the worst point with the excess beside it (``1.6 dB over``; not in small panels). The legend names
+the traces, the masks (``S21 mask ≤ −55 dB``) and each failure (``failed: S21 ≤ −55 dB`` /
+``@ 5050–5200 MHz, by 1.6 dB``, two lines; in a figure of several panels one entry,
+:data:`FAILED_PANEL_LABEL`); the y axis spans the data and every mask (:func:`response_limits`).
 
 * :func:`plot_response` draws one instance into a new figure (or a given axes) and returns the figure.
 * :func:`render_rgb` returns the same picture as an ``uint8 [H, W, 3]`` array (masks, no failure
@@ -30,7 +31,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cftool.sim.network import SParameters
-from cftool.spec import FilterSpec
+from cftool.spec import FilterSpec, Mask
 
 #: Colours of the paper's Figure 1.
 CURVE_COLOURS = {"S11": "tab:green", "S21": "tab:red"}
@@ -116,7 +117,7 @@ class MaskFailure:
     points of its band on the wrong side of its level, ``excess_db`` (> 0) is the worst distance
     to it, at ``worst_mhz``."""
 
-    mask: object
+    mask: Mask
     violating: np.ndarray
     excess_db: float
     worst_mhz: float
