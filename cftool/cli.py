@@ -171,11 +171,28 @@ def simulate(
         None, "--touchstone", help="Write the response as a Touchstone .s2p file.", dir_okay=False
     ),
     json_output: bool = typer.Option(False, "--json", help="Print the results as JSON instead of a table."),
+    measured: bool = typer.Option(
+        False,
+        "--measured",
+        help="The environment's noisy measurement (what the agent observes) instead of the noise-free response; "
+        "needs --detuned.",
+    ),
+    apply_turns: Optional[Path] = typer.Option(
+        None,
+        "--apply-turns",
+        help="Turn the detuned filter's screws first: a turns file or a cftool tune session (degrees per screw, "
+        "one entry per step); the measurement after them, as the environment's episode sees it. Implies --measured.",
+        dir_okay=False,
+    ),
+    touchstone_format: str = typer.Option(
+        "ri", "--touchstone-format", help="--touchstone data format: ri, ma (magnitude/angle) or db (dB/angle)."
+    ),
 ) -> None:
     """Simulate a filter's response and check it against its masks."""
     spec = load_filter_spec(filter_name, spec_file)
     if seed is not None and not detuned:
         fail("--seed selects a detuned instance: add --detuned (the nominal filter has no seed)")
+    turns = _simulate_turns(spec, detuned, measured, apply_turns, touchstone_format)
     if touchstone is not None and touchstone.suffix.lower() != ".s2p":
         fail(f"--touchstone {touchstone}: a two-port Touchstone file must end in .s2p")
     if plot is not None and plot.suffix.lower().lstrip(".") not in _PLOT_FORMATS:
@@ -183,9 +200,13 @@ def simulate(
 
     from cftool import simulate as sim
 
-    result = sim.simulate(spec, detuned=detuned, seed=seed)
+    if turns is None:
+        result = sim.simulate(spec, detuned=detuned, seed=seed)
+    else:
+        result = sim.measure_after_turns(spec, sim.DEFAULT_SEED if seed is None else seed, turns)
     if touchstone is not None:
-        _write_output("Touchstone file", touchstone, lambda: sim.write_touchstone(result, touchstone))
+        write = lambda: sim.write_touchstone(result, touchstone, touchstone_format.lower())  # noqa: E731
+        _write_output("Touchstone file", touchstone, write)
     if plot is not None:
         _write_output("plot", plot, lambda: sim.write_plot(result, plot))
 
@@ -200,6 +221,29 @@ def simulate(
         typer.echo(json.dumps(result.to_dict(tolerances), allow_nan=False))
         return
     _print_mask_table(result, written=[p for p in (touchstone, plot) if p is not None])
+
+
+def _simulate_turns(spec, detuned: bool, measured: bool, apply_turns: Optional[Path], form: str):
+    """``simulate --measured/--apply-turns``: the turns (unit actions per step) to apply, None for the
+    noise-free response; exits 2 with one line on a bad option or turns file."""
+    from cftool.sim.network import TOUCHSTONE_FORMS
+
+    if form.lower() not in TOUCHSTONE_FORMS:
+        fail(f"--touchstone-format {form}: expected one of {', '.join(TOUCHSTONE_FORMS)}")
+    if not (measured or apply_turns is not None):
+        return None
+    if not detuned:
+        fail(
+            f"{'--apply-turns' if apply_turns is not None else '--measured'} simulates a detuned filter: add --detuned"
+        )
+    if apply_turns is None:
+        return []
+    from cftool.bench import BenchError, load_turns
+
+    try:
+        return load_turns(apply_turns, spec)
+    except BenchError as exc:
+        fail(str(exc))
 
 
 #: Image formats ``--plot`` writes (all handled by matplotlib's Agg canvas).
@@ -1177,6 +1221,113 @@ def compare(
             f"cannot log the comparison run to {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1
         )
     typer.echo(f"Logged comparison run {run.run_id} in experiment {tracking.experiment_name(filter_name)}")
+
+
+# --- cftool tune: the next screw turns from a measured Touchstone file (cftool.bench) --------------------
+@app.command()
+def tune(
+    run: Optional[str] = typer.Option(
+        None, "--run", metavar="RUN", help="The training run (id or name) whose agent tunes."
+    ),
+    checkpoint: Optional[Path] = typer.Option(
+        None,
+        "--checkpoint",
+        help="A checkpoint file or folder instead of --run (its filter: stored with it, or --filter/--spec).",
+    ),
+    filter_name: Optional[str] = typer.Option(
+        None, "--filter", "-f", help="With --checkpoint: the filter, when none is stored with it."
+    ),
+    spec_file: Optional[Path] = SpecOption,
+    touchstone: Path = typer.Option(
+        ..., "--touchstone", help="The measured two-port Touchstone file (.s2p).", dir_okay=False
+    ),
+    state: Path = typer.Option(
+        Path("tune-session.json"),
+        "--state",
+        help="The session file: the agent's state between measurements.",
+        dir_okay=False,
+    ),
+    new: bool = typer.Option(
+        False, "--new", help="Start a new session (the measurement is the first of a new filter)."
+    ),
+    plot: Optional[Path] = typer.Option(
+        None, "--plot", help="Draw the measurement, the masks and the turns (PNG).", dir_okay=False
+    ),
+    port_delay: Optional[list[float]] = typer.Option(
+        None,
+        "--port-delay",
+        metavar="PS",
+        help="Connector delay to remove, one way, in ps: once (both ports) or twice (port 1, port 2).",
+    ),
+    force: bool = typer.Option(
+        False, "--force", help="Tune a first measurement far outside the training distribution anyway."
+    ),
+    json_output: bool = typer.Option(False, "--json", help="Print the answer as one JSON object on stdout."),
+    tracking_uri: Optional[str] = typer.Option(
+        None, "--tracking-uri", help="MLflow tracking URI (default: as evaluate)."
+    ),
+) -> None:
+    """Propose the next screw turns for a measured filter, with a trained agent (one call per measurement)."""
+    import json
+
+    from cftool import bench
+
+    if (run is None) == (checkpoint is None):
+        fail("give the agent with --run or --checkpoint (one of them)")
+    if plot is not None and plot.suffix.lower().lstrip(".") not in _PLOT_FORMATS:
+        fail(f"--plot {plot}: unsupported image format; use one of {', '.join('.' + f for f in _PLOT_FORMATS)}")
+    try:
+        delays = bench.port_delays(port_delay)
+        measured = bench.read_touchstone(touchstone)
+        if run is not None:
+            check_tracking_store(tracking_uri)
+            tuner = bench.Tuner.from_run(run, tracking_uri)
+        else:
+            tuner = bench.Tuner.from_checkpoint(checkpoint, filter_name, spec_file, tracking_uri)
+        if state.exists() and not new:
+            tuner.load(state)
+        answer = tuner.step(measured, delays, force=force)
+    except bench.BenchError as exc:
+        fail(str(exc))
+    for warning in answer.warnings:
+        typer.echo(f"Warning: {warning}", err=True)
+    written = [state]
+    _write_output("session file", state, lambda: tuner.save(state))
+    if plot is not None:
+        _write_output("plot", plot, lambda: bench.write_plot(answer, tuner, plot))
+        written.append(plot)
+    if json_output:
+        typer.echo(json.dumps(answer.to_dict(), allow_nan=False))
+    else:
+        bench.print_answer(answer, tuner, written)
+
+
+# --- cftool design: a spec's nominal design (cftool.design) ----------------------------------------------
+@app.command()
+def design(
+    filter_name: Optional[str] = FilterOption,
+    spec_file: Optional[Path] = SpecOption,
+    return_loss: float = typer.Option(26.0, "--return-loss", help="Target passband return loss, dB."),
+    write: bool = typer.Option(False, "--write", help="Rewrite the spec file's nominal block and design comment."),
+) -> None:
+    """Design a filter's nominal coupling values against its masks and report them (--write stores them)."""
+    spec = load_filter_spec(filter_name, spec_file)
+    if not 0 < return_loss < 100:
+        fail(f"--return-loss {return_loss:g}: give a return loss in dB between 0 and 100")
+    from cftool import design as dsg
+    from cftool.spec import SPEC_DIR
+
+    path = spec_file if spec_file is not None else SPEC_DIR / f"{spec.name}.yaml"
+    if write and not path.is_file():
+        fail(f"--write: no spec file {path} to rewrite")
+    result, tolerances, report = dsg.design_report(spec, return_loss)
+    typer.echo(report)
+    if write:
+        source = f"--spec {spec_file}" if spec_file is not None else f"--filter {spec.name}"
+        _write_output(
+            "spec file", path, lambda: dsg.write_design(path, result, tolerances, f"cftool design {source} --write")
+        )
+        typer.echo(f"wrote {path}")
 
 
 def main() -> None:

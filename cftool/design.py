@@ -1120,6 +1120,14 @@ def _report(result: DesignResult, tolerances: list[ScrewTolerance] | None) -> st
     return "\n".join(out)
 
 
+def design_report(spec: FilterSpec, return_loss_db: float = 26.0) -> tuple[DesignResult, list[ScrewTolerance], str]:
+    """The nominal design of ``spec`` as the spec file stores it (values rounded, re-measured), its
+    single-screw tolerances and the printed report (``cftool design``, ``python -m cftool.design``)."""
+    result = _rounded(spec, design_nominal(spec, return_loss_db))
+    tolerances = screw_tolerance_table(spec_with_design(spec, result))
+    return result, tolerances, _report(result, tolerances)
+
+
 def main(argv: list[str] | None = None) -> int:
     """``python -m cftool.design --filter NAME|--spec FILE [--write]``; returns the exit status."""
     parser = argparse.ArgumentParser(prog="python -m cftool.design", description=__doc__.split("\n")[0])
@@ -1134,9 +1142,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"Error: {exc}", file=sys.stderr)
         return 2
     path = Path(args.spec_file) if args.spec_file else SPEC_DIR / f"{spec.name}.yaml"
-    result = _rounded(spec, design_nominal(spec, args.return_loss))
-    tolerances = screw_tolerance_table(spec_with_design(spec, result))
-    print(_report(result, tolerances))
+    result, tolerances, report = design_report(spec, args.return_loss)
+    print(report)
     if args.write:
         source = f"--spec {args.spec_file}" if args.spec_file else f"--filter {spec.name}"
         write_design(path, result, tolerances, f"python -m cftool.design {source} --write")

@@ -52,6 +52,7 @@ class SimulationResult:
     detuned: bool
     seed: int | None  # None for the nominal filter
     offsets: np.ndarray  # [m] screw offsets from the tuned angles, unit actions (zeros for nominal)
+    turns: int | None = None  # the environment's noisy measurement after this many turns (None: noise-free)
 
     @property
     def tuned(self) -> bool:
@@ -59,7 +60,10 @@ class SimulationResult:
 
     @property
     def status(self) -> str:
-        return ("detuned" if self.detuned else "nominal") + (f", seed {self.seed}" if self.seed is not None else "")
+        status = ("detuned" if self.detuned else "nominal") + (f", seed {self.seed}" if self.seed is not None else "")
+        if self.turns is not None:
+            status += f", measured after {self.turns} turn{'' if self.turns == 1 else 's'}"
+        return status
 
     def mask_rows(self) -> list[dict[str, Any]]:
         """One dict per mask requirement, in spec order."""
@@ -107,6 +111,24 @@ def simulate(spec: FilterSpec, detuned: bool = False, seed: int | None = None) -
     return SimulationResult(spec, sparams, report, detuned, seed if detuned else None, offsets[0])
 
 
+def measure_after_turns(spec: FilterSpec, seed: int, actions: list[np.ndarray]) -> SimulationResult:
+    """The environment's measurement of the detuned instance of ``seed`` after the screw turns
+    ``actions`` (one ``[m]`` array of unit actions per step, in order): the episode of
+    ``env.reset(seed=seed)`` replayed with those actions, noise and jitter included (they are
+    functions of the episode key and the step count), so the response is the one the environment
+    observes at that step, bit for bit — a simulated bench for ``cftool tune``. No actions: the
+    measurement after the reset."""
+    from cftool.envs.core import TuningCore
+
+    core = TuningCore(spec, num_envs=1)
+    core.seed(0, int(seed))
+    _, report = core.reset()
+    for action in actions:
+        report = core.step(np.asarray(action, dtype=np.float64).reshape(1, spec.n_screws)).report
+    sparams = core.current_measured()
+    return SimulationResult(spec, sparams, report, True, int(seed), core.offsets[0].copy(), turns=len(actions))
+
+
 def single_screw_tolerances(spec: FilterSpec) -> dict[str, float]:
     """Screw name → smallest offset (unit actions) at which that screw alone fails the spec.
 
@@ -128,9 +150,9 @@ def tolerances_to_dict(tolerances: dict[str, float] | None) -> dict[str, dict[st
     return out
 
 
-def write_touchstone(result: SimulationResult, path: str | Path) -> Path:
-    """Write the simulated instance as a Touchstone ``.s2p`` file."""
-    return result.sparams.write_touchstone(path, index=0)
+def write_touchstone(result: SimulationResult, path: str | Path, form: str = "ri") -> Path:
+    """Write the simulated instance as a Touchstone ``.s2p`` file (``form``: ri, ma or db)."""
+    return result.sparams.write_touchstone(path, index=0, form=form)
 
 
 def write_plot(result: SimulationResult, path: str | Path, dpi: int = 120) -> Path:

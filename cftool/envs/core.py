@@ -183,6 +183,32 @@ class TuningCore:
         self.last_report, self._last_measurement = report, measured
         return StepResult(obs, reward, tuned.copy(), truncated, report, measured)
 
+    def current_measured(self) -> SParameters:
+        """The measured response of every sub-env at its current step, with the noise its last
+        reset/step drew (the counter-based noise makes the recomputation exact): what a network
+        analyser on the simulated filter would show, for writing it as a Touchstone file."""
+        return self._measure(None)[2].get()
+
+    def observe(self, measured: SParameters) -> tuple[np.ndarray, MaskReport]:
+        """(observations ``[K, obs_dim]`` float32, mask report) of responses measured elsewhere (a
+        network analyser), ``[K, F]`` on the spec's grid: the environment's own measurement kernel
+        (:func:`cftool.sim.measurement.measure_rows`) with no noise added — the measurement already
+        carries its own — so a response equal to the one an episode measured gives the same
+        observation and masks bit for bit."""
+        clean = np.ascontiguousarray(measured.stacked().transpose(2, 0, 1), dtype=np.complex128)  # [4, K, F]
+        if clean.shape[2] != self.n_freq:
+            raise ValueError(f"responses have {clean.shape[2]} grid points, the spec {self.n_freq}")
+        k = clean.shape[1]
+        obs = np.empty((k, self.obs_dim), dtype=np.float32)
+        worst = np.empty((k, self.masks.n_masks))
+        violation = np.empty((k, self.masks.n_masks))
+        keys, counters = np.zeros(k, dtype=np.uint64), np.zeros(k, dtype=np.int64)
+        rows = np.arange(k, dtype=np.int64)
+        measurement.measure_rows(
+            clean, rows, keys, counters, 0.0, self.masks.tables, obs, np.empty((0, self.obs_dim)), worst, violation
+        )
+        return obs, self.masks.report(worst, violation)
+
     @property
     def last_measured(self) -> SParameters | None:
         """The measured response of the last step (computed on first access)."""

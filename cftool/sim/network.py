@@ -9,6 +9,8 @@ import numpy as np
 
 #: Order of the four S-parameters along the last axis of :attr:`SParameters.s`.
 PARAMETERS = ("S11", "S12", "S21", "S22")
+#: The Touchstone data formats :meth:`SParameters.write_touchstone` writes.
+TOUCHSTONE_FORMS = ("ri", "ma", "db")
 
 
 @dataclass(frozen=True)
@@ -63,11 +65,15 @@ class SParameters:
         s[:, 1, 0], s[:, 1, 1] = self.s21[index], self.s22[index]
         return skrf.Network(frequency=skrf.Frequency.from_f(self.freq_hz, unit="hz"), s=s, name=name)
 
-    def write_touchstone(self, path: str | Path, index: int = 0) -> Path:
-        """Write one instance as a Touchstone ``.s2p`` file; returns the path written."""
+    def write_touchstone(self, path: str | Path, index: int = 0, form: str = "ri") -> Path:
+        """Write one instance as a Touchstone ``.s2p`` file; returns the path written. ``form``: ``ri``
+        (real/imaginary), ``ma`` (magnitude/angle) or ``db`` (dB/angle), as network analysers export;
+        every number is written in full (``repr``), so an RI file reads back bit for bit."""
         path = Path(path)
         if path.suffix.lower() != ".s2p":
             raise ValueError(f"{path}: a two-port Touchstone file must end in .s2p")
+        if form not in TOUCHSTONE_FORMS:
+            raise ValueError(f"Touchstone format {form!r}: expected one of {', '.join(TOUCHSTONE_FORMS)}")
         network = self.to_skrf(index, name=path.stem)
-        network.write_touchstone(filename=path.stem, dir=str(path.parent or "."), form="ri")
+        network.write_touchstone(filename=path.stem, dir=str(path.parent or "."), form=form)
         return path
