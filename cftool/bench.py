@@ -243,7 +243,9 @@ class Tuner:
         uri = tracking.resolve_tracking_uri(tracking_uri)
         store = tracking.sqlite_store_path(uri)
         if store is not None and not store.is_file():  # do not create a store to look in it
-            raise BenchError(f"--run {run}: no tracking store {uri}")
+            raise BenchError(
+                f"--run {run}: no tracking store {uri} (give --tracking-uri, or run where the training's mlflow.db is)"
+            )
         try:
             return cls(from_run(tracking.find_run(run, tracking_uri=uri, require_checkpoint=True)))
         except (TargetError, tracking.TrackingError) as exc:

@@ -1264,7 +1264,9 @@ def tune(
     ),
     json_output: bool = typer.Option(False, "--json", help="Print the answer as one JSON object on stdout."),
     tracking_uri: Optional[str] = typer.Option(
-        None, "--tracking-uri", help="MLflow tracking URI (default: as evaluate)."
+        None,
+        "--tracking-uri",
+        help="MLflow tracking URI of --run (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db here).",
     ),
 ) -> None:
     """Propose the next screw turns for a measured filter, with a trained agent (one call per measurement)."""

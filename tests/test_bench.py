@@ -364,3 +364,59 @@ def test_simulate_apply_turns_is_the_episode_measurement(tmp_path):
         np.testing.assert_allclose(
             sparams.stacked(), result.measured.stacked(), rtol=0, atol=0 if form == "ri" else 1e-12
         )
+
+
+def small_spec(path):
+    """A three-pole, one-zero triplet (designs in seconds), with a placeholder nominal to design."""
+    import yaml
+
+    raw = yaml.safe_load((SPEC_DIR / "6p2z.yaml").read_text())
+    raw.update(name="3p1z", description="Three-pole, one-zero triplet (a test filter).")
+    raw["grid"] = {"start_mhz": 860.0, "stop_mhz": 940.0, "step_mhz": 2.0}
+    raw["masks"] = [
+        {"parameter": "S11", "band_mhz": [890.0, 910.0], "bound": "<=", "level_db": -20.0},
+        {"parameter": "S21", "band_mhz": [890.0, 910.0], "bound": ">=", "level_db": -1.5},
+        {"parameter": "S21", "band_mhz": [920.0, 940.0], "bound": "<=", "level_db": -20.0},
+    ]
+    raw["topology"] = {"couplings": [[1, 2], [2, 3], [1, 3]], "source": 1, "load": 3}
+    raw["nominal"] = {
+        "resonators": [0.0, 0.0, 0.0],
+        "couplings": [1.0, 1.0, 0.1],
+        "source_coupling": 1.0,
+        "load_coupling": 1.0,
+        "qu": 3000.0,
+    }
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+def test_design_command_reports_and_writes_a_nominal_that_meets_the_masks(tmp_path):
+    from cftool.simulate import simulate as simulate_spec
+    from cftool.spec import load_spec
+
+    path = small_spec(tmp_path / "3p1z.yaml")
+    assert not simulate_spec(load_spec(path)).tuned  # the placeholder nominal
+    result = runner.invoke(app, ["design", "--spec", str(path), "--write"])
+    assert result.exit_code == 0, result.output
+    assert result.stdout.startswith("3p1z: generalised Chebyshev synthesis (3 poles, 1 transmission zeros, 26 dB)")
+    assert "single-screw tolerances" in result.stdout and f"wrote {path}" in result.stdout
+    spec = load_spec(path)
+    printed = result.stdout.split("resonators  ")[1].splitlines()[0]
+    assert printed == "[" + ", ".join(f"{v:g}" for v in spec.nominal.resonators) + "]"
+    assert simulate_spec(spec).tuned and f"cftool design --spec {path} --write" in path.read_text()
+
+
+def test_design_bad_inputs_exit_2_with_one_line(tmp_path):
+    for args, message in (
+        (["design", "--filter", "9p9z"], "9p9z"),
+        (["design", "--filter", "6p2z", "--return-loss", "-3"], "--return-loss -3: give a return loss in dB"),
+    ):
+        result = runner.invoke(app, args)
+        assert result.exit_code == 2 and message in result.output, result.output
+        assert "Traceback" not in result.output and len(result.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("command", ["tune", "design"])
+def test_help_shows_no_bool_type_for_flags(command):
+    result = runner.invoke(app, [command, "--help"], env={"COLUMNS": "200"})
+    assert result.exit_code == 0 and "<bool>" not in result.stdout and "--help" in result.stdout
