@@ -112,6 +112,11 @@ def test_closed_loop_through_files_equals_the_environment(kind, store, uri, tmp_
     seed = 11
     expected, success = env_episode(tuner.policy, seed)
     actions, tuned = file_loop(tuner, seed, tmp_path)
+    session = json.loads((tmp_path / "session-ri-False.json").read_text())
+    if kind == "dreamer":  # the recurrent state and the planning draws go through the session file
+        assert tuner.policy.config.plan_candidates == 4 and session["plan_generator"] and session["recurrent_state"]
+    else:
+        assert session["recurrent_state"] is None
     assert actions.shape == expected.shape  # the same number of steps (to tuned, or the horizon)
     assert np.array_equal(actions, expected) and tuned == success
     for form, fine in (("ma", False), ("db", False), ("ri", True)):
@@ -255,7 +260,9 @@ def test_far_outside_is_a_warning_with_force_and_after_the_first_measurement(sto
     result = tune("--run", store["sac"], "--touchstone", str(_open_circuit(tmp_path)), "--force", uri=uri)
     assert result.exit_code == 0 and "Warning: far outside the training distribution" in result.stderr
     tuner = Tuner.from_run(store["sac"], tracking_uri=uri)
-    assert not tuner.step(network()).warnings  # a detuned start
+    from cftool.simulate import measure_after_turns
+
+    assert not tuner.step(measure_after_turns(SPEC, 11, []).sparams).warnings  # a detuned start, as SParameters
     answer = tuner.step(read_touchstone(_open_circuit(tmp_path)))  # after a turn: warned, not refused
     assert any("far outside" in w for w in answer.warnings) and answer.turns
 
