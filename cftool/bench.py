@@ -178,6 +178,20 @@ def training_range(spec: FilterSpec) -> tuple[np.ndarray, float]:
     return _CALIBRATION[key]
 
 
+def far_outside(spec: FilterSpec, margins: np.ndarray, total_violation_db: float) -> str | None:
+    """Why a response (its mask margins ``[n_masks]`` and total violation, dB) is far outside the detuned
+    filters the agent was trained on (:func:`training_range`), or None when it is not."""
+    lowest, largest = training_range(spec)
+    if not (np.all(margins < lowest) or total_violation_db > largest):
+        return None
+    return (
+        f"mask margins {', '.join(f'{m:+.1f}' for m in margins)} dB, total violation {total_violation_db:.0f} dB "
+        f"(the detuned filters it was trained on: at most {largest:.0f} dB, and per mask no worse than "
+        f"{', '.join(f'{m:+.1f}' for m in lowest)} dB); is this the right filter, are the cables and the "
+        "calibration right?"
+    )
+
+
 def spec_digest(spec: FilterSpec) -> str:
     """A short hash of the filter's whole spec: a session refuses another filter with the same name."""
     return hashlib.sha256(spec.model_dump_json().encode()).hexdigest()[:16]
@@ -279,8 +293,9 @@ class Tuner:
     def step(self, measurement, port_delay_ps=(0.0, 0.0), force: bool = False) -> TuneStep:
         """The turns for the filter as ``measurement`` (a :class:`skrf.Network` or :class:`SParameters`)
         shows it now, and the masks' margins. Raises :class:`BenchError` for an unusable measurement,
-        and for a first measurement that fails every mask by more than any detuned training instance
-        does (another filter, a cable off) unless ``force``."""
+        and for a first measurement far outside the detuned filters the agent was trained on
+        (:func:`far_outside`: another filter, a cable off) unless ``force``; later, that is a warning
+        (the agent's own turns may have led there)."""
         from cftool.envs.core import TuningCore
 
         sparams, warnings = to_grid(measurement, self.spec, port_delay_ps)
@@ -289,23 +304,16 @@ class Tuner:
         obs, report = self._core.observe(sparams)
         margins = report.margin_db[0]
         labels = [m.label for m in self.spec.masks]
-        lowest, largest = training_range(self.spec)
-        total = float(report.total_violation_db[0])
-        if np.all(margins < lowest) or total > largest:
-            text = (
-                f"mask margins {', '.join(f'{m:+.1f}' for m in margins)} dB, total violation {total:.0f} dB "
-                f"(the detuned filters it was trained on: at most {largest:.0f} dB, and per mask no worse than "
-                f"{', '.join(f'{m:+.1f}' for m in lowest)} dB); is this the right filter, are the cables and the "
-                "calibration right?"
-            )
+        outside = far_outside(self.spec, margins, float(report.total_violation_db[0]))
+        if outside is not None:
             if self.steps == 0 and not force:
                 raise BenchError(
-                    f"the measurement is far outside the training distribution: {text} (--force to tune anyway)"
+                    f"the measurement is far outside the training distribution: {outside} (--force to tune anyway)"
                 )
-            warnings.append(f"far outside the training distribution: {text}")
+            warnings.append(f"far outside the training distribution: {outside}")
         if self.steps >= self.spec.episode.horizon:
             warnings.append(
-                f"measurement {self.steps} is past the agent's training episodes of {self.spec.episode.horizon} "
+                f"measurement {self.steps + 1} is past the agent's training episodes of {self.spec.episode.horizon} "
                 "turns: its proposals there are untested"
             )
         answer = TuneStep(
