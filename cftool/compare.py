@@ -66,6 +66,7 @@ What is computed, per group (algorithm, variant)
 
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 import warnings
@@ -75,6 +76,9 @@ from typing import TYPE_CHECKING, Any, Iterable, Sequence
 
 import numpy as np
 
+from cftool import compare_stats
+from cftool.compare_stats import BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED, CONFIDENCE  # the bootstrap's settings
+
 if TYPE_CHECKING:  # pragma: no cover
     import pandas as pd
     from rich.table import Table
@@ -83,10 +87,6 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: Success-rate targets of the paper's tables.
 DEFAULT_TARGETS = (0.9, 0.99)
-#: Seed of the bootstrap resampling (so the intervals are reproducible).
-BOOTSTRAP_SEED = 0
-BOOTSTRAP_RESAMPLES = 9999
-CONFIDENCE = 0.95
 #: Resamples of rliable's stratified bootstrap (the IQM interval and the performance-profile band):
 #: rliable's own default for profiles. Its bootstrap calls the statistic once per resample in Python
 #: (measured here: 0.7 s of CPU for 2000 IQM resamples of 3 seeds), so 50 000 would add ~20 s per group.
@@ -109,9 +109,20 @@ OUTPUT_FILES = (
 )
 _EPS = 1e-12
 
-RUN_COLUMNS = ["run_id", "algorithm", "variant", "seed", "status", "start_time", "eval_n", "settings"]
+RUN_COLUMNS = ["run_id", "algorithm", "variant", "seed", "status", "start_time", "eval_n", "settings", "eval_seed"]
 CURVE_COLUMNS = ["run_id", "step", "success_rate", "ci_low", "ci_high", "n"]
-EVAL_COLUMNS = ["run_id", "training_run_id", "algorithm", "variant", "seed", "step", "n", "success_rate", "start_time"]
+EVAL_COLUMNS = [
+    "run_id",
+    "training_run_id",
+    "algorithm",
+    "variant",
+    "seed",
+    "step",
+    "n",
+    "success_rate",
+    "start_time",
+    "eval_seed",
+]
 #: Per-seed final success of the training groups (:attr:`Comparison.finals`).
 FINAL_COLUMNS = ["group", "seed", "run_id", "step", "n", "successes", "success_rate", "source"]
 #: Per-seed rows of :func:`seed_table` before the per-target columns ``steps_to_T``.
@@ -193,9 +204,20 @@ def target_label(target: float) -> str:
     return f"{round(target * 100, 6):g}"
 
 
-def group_label(algorithm: str, variant: str) -> str:
-    """``sac/sb3-default``, ``dreamer/learned``; a ``default`` variant is left out (``random``)."""
-    return algorithm if variant in ("", "default") else f"{algorithm}/{variant}"
+def group_label(algorithm: str, variant: str, eval_seed: int = 0) -> str:
+    """``sac/sb3-default``, ``dreamer/learned``; a ``default`` variant is left out (``random``); runs
+    evaluated on validation filters (an evaluation seed other than 0) are another group,
+    ``dreamer/learned [eval seed 1]``."""
+    label = algorithm if variant in ("", "default") else f"{algorithm}/{variant}"
+    return label if int(eval_seed) == 0 else f"{label} [eval seed {int(eval_seed)}]"
+
+
+def with_eval_seed(frame: "pd.DataFrame") -> "pd.DataFrame":
+    """``frame`` with an integer ``eval_seed`` column (0, the test filters, where it is missing: the
+    default of every run that did not log one)."""
+    if "eval_seed" not in frame:
+        return frame.assign(eval_seed=0)
+    return frame.assign(eval_seed=frame["eval_seed"].fillna(0).astype(int))
 
 
 def _seed_key(seed: str) -> tuple[int, Any]:
@@ -212,28 +234,33 @@ def select_training_runs(runs: "pd.DataFrame", evaluated: set[str] | None = None
     Returns the selected rows (sorted by group and seed) and a note per run left out or unfinished.
     """
     notes: list[str] = []
+    runs = with_eval_seed(runs)
     if runs.empty:
         return runs.copy(), notes
     has_evals = runs["run_id"].isin(evaluated) if evaluated is not None else True
     ordered = runs.assign(_evaluated=has_evals, _finished=runs["status"] == "FINISHED")
     ordered = ordered.sort_values(["_evaluated", "_finished", "start_time"], ascending=[False, False, False])
-    keep = ordered.drop_duplicates(["algorithm", "variant", "seed"], keep="first")
+    key = ["algorithm", "variant", "eval_seed", "seed"]  # a seed evaluated on other filters is another group's
+    keep = ordered.drop_duplicates(key, keep="first")
     dropped = ordered.loc[~ordered.index.isin(keep.index)]
-    used = {(r.algorithm, r.variant, r.seed): r.run_id for r in keep.itertuples()}
+    used = {(r.algorithm, r.variant, r.eval_seed, r.seed): r.run_id for r in keep.itertuples()}
     for row in dropped.itertuples():
         notes.append(
-            f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} ({row.status}) left out; "
-            f"run {used[(row.algorithm, row.variant, row.seed)]} of the same seed is used"
+            f"{group_label(row.algorithm, row.variant, row.eval_seed)} seed {row.seed}: run {row.run_id} "
+            f"({row.status}) left out; run {used[(row.algorithm, row.variant, row.eval_seed, row.seed)]} of the "
+            "same seed is used"
         )
     for row in keep.itertuples():
         if row.status != "FINISHED":
             notes.append(
-                f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} is {row.status}; "
-                "its evaluations so far are used"
+                f"{group_label(row.algorithm, row.variant, row.eval_seed)} seed {row.seed}: run {row.run_id} is "
+                f"{row.status}; its evaluations so far are used"
             )
     keep = keep.drop(columns=["_evaluated", "_finished"])
     keep = (
-        keep.assign(_key=keep["seed"].map(_seed_key)).sort_values(["algorithm", "variant", "_key"]).drop(columns="_key")
+        keep.assign(_key=keep["seed"].map(_seed_key))
+        .sort_values(["algorithm", "variant", "eval_seed", "_key"])
+        .drop(columns="_key")
     )
     return keep.reset_index(drop=True), notes
 
@@ -504,13 +531,16 @@ def _successes(rate: float, n: float) -> int:
 
 
 def _final_per_run(runs: "pd.DataFrame", curves: "pd.DataFrame", evaluations: "pd.DataFrame") -> "pd.DataFrame":
-    """Per selected training run: the final step, n, successes, rate and where it came from."""
+    """Per selected training run: the final step, n, successes, rate and where it came from, from
+    evaluation runs on the run's own filter set (its ``eval_seed``) only."""
     import pandas as pd
 
     rows = []
-    evals = evaluations[evaluations["training_run_id"].astype(str) != ""]
-    for run in runs.itertuples():
-        mine = evals[evals["training_run_id"] == run.run_id].dropna(subset=["n", "success_rate"])
+    evals = with_eval_seed(evaluations)
+    evals = evals[evals["training_run_id"].astype(str) != ""]
+    for run in with_eval_seed(runs).itertuples():
+        mine = evals[(evals["training_run_id"] == run.run_id) & (evals["eval_seed"] == run.eval_seed)]
+        mine = mine.dropna(subset=["n", "success_rate"])
         mine = mine[mine["n"] > 0]
         if not mine.empty:
             last = mine.sort_values(["step", "n", "start_time"]).iloc[-1]
@@ -546,32 +576,31 @@ def _final_per_run(runs: "pd.DataFrame", curves: "pd.DataFrame", evaluations: "p
 
 
 def _final_stats(finals: "pd.DataFrame") -> dict[str, Any]:
-    from cftool.evaluation import wilson_interval
-
+    """The final success of a group's seeds (``finals``: per seed ``n``, ``successes``, ``step``,
+    ``source``): the mean of the per-seed rates with :func:`cftool.compare_stats.seed_mean_interval`
+    (never a Wilson interval of successes summed over the seeds: they share the filters), and the
+    filters per seed (``final_n`` the fewest, ``final_n_max`` the most)."""
+    nan = float("nan")
     if finals.empty:
-        nan = float("nan")
         return {
             "final_source": "",
             "final_n": 0,
-            "final_successes": 0,
+            "final_n_max": 0,
             "final_success": nan,
             "final_ci_low": nan,
             "final_ci_high": nan,
-            "final_seed_mean": nan,
             "final_step_min": nan,
             "final_step_max": nan,
         }
-    n, k = int(finals["n"].sum()), int(finals["successes"].sum())
-    low, high = wilson_interval(k, n)
+    mean, low, high = compare_stats.seed_mean_interval(finals["successes"].to_numpy(), finals["n"].to_numpy())
     sources = sorted(set(finals["source"]))
     return {
         "final_source": sources[0] if len(sources) == 1 else "mixed",
-        "final_n": n,
-        "final_successes": k,
-        "final_success": k / n,
+        "final_n": int(finals["n"].min()),
+        "final_n_max": int(finals["n"].max()),
+        "final_success": mean,
         "final_ci_low": low,
         "final_ci_high": high,
-        "final_seed_mean": float((finals["successes"] / finals["n"]).mean()),
         "final_step_min": float(finals["step"].min()),
         "final_step_max": float(finals["step"].max()),
     }
@@ -606,11 +635,50 @@ def reference_group(groups: Sequence[tuple[str, str]]) -> tuple[str, str] | None
     return sac[0] if len(sac) == 1 else None
 
 
+def evaluated_policy(algorithm: str, settings: Sequence[tuple[str, str]] | None) -> str:
+    """What a training run's evaluations play: ``planner (16)`` where it acts with the best of 16
+    candidate actions scored by its world model (``plan_candidates`` > 1, from its params, else the
+    config's default), else ``actor`` (the actor's deterministic action)."""
+    known = dict(settings) if isinstance(settings, tuple) else {}
+    value = known.get("plan_candidates", _default_plan_candidates(algorithm))
+    try:
+        candidates = int(value) if value is not None else 1
+    except ValueError:
+        candidates = 1
+    return f"planner ({candidates})" if candidates > 1 else "actor"
+
+
+@functools.lru_cache(maxsize=None)
+def _default_plan_candidates(algorithm: str) -> str | None:
+    return config_defaults(algorithm).get("plan_candidates")
+
+
+def _group_policy(algorithm: str, members: "pd.DataFrame") -> str:
+    settings = members["settings"] if "settings" in members else [None] * len(members)
+    return ", ".join(sorted({evaluated_policy(algorithm, s) for s in settings}))
+
+
 def _selected_runs(data: CompareData) -> "pd.DataFrame":
     """The training runs a comparison uses: one per group and seed, and only those that evaluated."""
     evaluated = set(data.curves["run_id"])
     runs, _ = select_training_runs(data.runs, evaluated)
     return runs[runs["run_id"].isin(evaluated)]
+
+
+def _groups(runs: "pd.DataFrame") -> tuple[list[tuple[str, str, int]], dict[int, tuple[str, str]]]:
+    """The training groups (algorithm, variant, eval_seed), test filters first and each filter set's
+    SAC reference first within it, and the reference of each filter set (:func:`reference_group`)."""
+    keys = list(dict.fromkeys(zip(runs["algorithm"], runs["variant"], runs["eval_seed"].astype(int))))
+    ordered, references = [], {}
+    for eval_seed in sorted({k[2] for k in keys}):
+        mine = [k for k in keys if k[2] == eval_seed]
+        ref = reference_group([k[:2] for k in mine])
+        if ref is not None:
+            references[eval_seed] = ref
+            mine.remove((*ref, eval_seed))
+            mine.insert(0, (*ref, eval_seed))
+        ordered += mine
+    return ordered, references
 
 
 def final_per_seed(data: CompareData) -> "pd.DataFrame":
@@ -619,13 +687,32 @@ def final_per_seed(data: CompareData) -> "pd.DataFrame":
 
     runs = _selected_runs(data)
     finals = _final_per_run(runs, data.curves, data.evaluations)
-    labels = {r.run_id: (group_label(r.algorithm, r.variant), r.seed) for r in runs.itertuples()}
+    labels = {r.run_id: (group_label(r.algorithm, r.variant, r.eval_seed), r.seed) for r in runs.itertuples()}
     finals = finals.assign(
         group=[labels[i][0] for i in finals["run_id"]],
         seed=[labels[i][1] for i in finals["run_id"]],
         success_rate=finals["successes"] / finals["n"].where(finals["n"] > 0),
     )
     return pd.DataFrame(finals, columns=FINAL_COLUMNS).reset_index(drop=True)
+
+
+def _target_columns(label: str, per_seed: list[float], last_steps: list[float]) -> dict[str, Any]:
+    """The ``steps_to_T_*`` columns of one group from its seeds' steps (NaN: not reached by ``last_steps``)."""
+    reached = int(sum(not math.isnan(v) for v in per_seed))
+    if reached == len(per_seed):
+        median, low, high = median_interval(per_seed)
+        bound = float("nan")
+    else:  # each unreached seed needs more than its last evaluated step
+        median = low = high = float("nan")
+        bound = float(np.median([last if math.isnan(v) else v for v, last in zip(per_seed, last_steps)]))
+    return {
+        f"steps_to_{label}_median": median,
+        f"steps_to_{label}_ci_low": low,
+        f"steps_to_{label}_ci_high": high,
+        f"steps_to_{label}_lower_bound": bound,
+        f"steps_to_{label}_reached": reached,
+        f"steps_to_{label}_per_seed": _format_seed_steps(per_seed, last_steps),
+    }
 
 
 def summarize(
@@ -636,35 +723,42 @@ def summarize(
 ) -> "pd.DataFrame":
     """One row per group: seeds, final success, its IQM, steps to each target and the ratio against SAC.
 
-    Columns: ``group, algorithm, variant, kind`` (training | baseline), ``seeds`` (count),
-    ``seed_list``, ``final_*`` (see :func:`_final_stats`), ``final_iqm``, ``final_iqm_ci_low``,
-    ``final_iqm_ci_high`` (rliable, over the seeds' final rates; NaN for baselines), and per target
-    label ``T`` (``90``): ``steps_to_T_median``, ``_ci_low``, ``_ci_high`` (NaN unless every seed
-    reached it), ``steps_to_T_lower_bound`` (NaN when every seed reached it), ``_reached`` (seeds
-    that reached it), ``_per_seed`` (``40000;50000;>100000``), ``ratio_vs_sac_T`` and
-    ``ratio_vs_sac_T_bound`` (``exact``, ``lower``, ``upper`` or empty; see :func:`ratio_against`).
-    ``finals``: :func:`final_per_seed` of ``data``, and ``seeds``: :func:`seed_table` of ``data`` and
-    ``targets``, if already computed (each seed's steps to a target come from the latter).
+    Columns: ``group, algorithm, variant, kind`` (training | baseline | evaluation: a training
+    group's evaluation runs on another filter set), ``eval_seed``, ``filters`` (test | validation),
+    ``policy`` (:func:`evaluated_policy`), ``seeds`` (count), ``seed_list``, ``final_*`` (see
+    :func:`_final_stats`), ``final_iqm``, ``final_iqm_ci_low``, ``final_iqm_ci_high`` (rliable, over
+    the seeds' final rates; NaN for baselines), and per target label ``T`` (``90``):
+    ``steps_to_T_median``, ``_ci_low``, ``_ci_high`` (NaN unless every seed reached it),
+    ``steps_to_T_lower_bound`` (NaN when every seed reached it), ``_reached`` (seeds that reached
+    it), ``_per_seed`` (``40000;50000;>100000``), ``ratio_vs_sac_T``, ``ratio_vs_sac_T_bound``
+    (``exact``, ``lower``, ``upper`` or empty) and ``ratio_vs_sac_T_ci_low``/``_ci_high`` (95 %
+    bootstrap over seeds, :func:`cftool.compare_stats.ratio_interval`; inf / 0 at an open end),
+    against the SAC group on the same filter set. ``finals``: :func:`final_per_seed` of ``data``,
+    and ``seeds``: :func:`seed_table` of ``data`` and ``targets``, if already computed.
     """
     import pandas as pd
+
+    from cftool.evaluation import filter_set
 
     runs = _selected_runs(data)
     finals = final_per_seed(data) if finals is None else finals
     seeds = seed_table(data, targets, finals) if seeds is None else seeds
     per_run = seeds.set_index("run_id")
     rows: list[dict[str, Any]] = []
-    groups = list(dict.fromkeys(zip(runs["algorithm"], runs["variant"])))
-    ref = reference_group(groups)
-    if ref is not None:
-        groups.remove(ref)
-        groups.insert(0, ref)
-    for algorithm, variant in groups:
-        members = runs[(runs["algorithm"] == algorithm) & (runs["variant"] == variant)]
+    steps: dict[tuple[str, str, int], dict[str, tuple[list[float], list[float]]]] = {}
+    groups, references = _groups(runs)
+    for algorithm, variant, eval_seed in groups:
+        members = runs[
+            (runs["algorithm"] == algorithm) & (runs["variant"] == variant) & (runs["eval_seed"] == eval_seed)
+        ]
         row: dict[str, Any] = {
-            "group": group_label(algorithm, variant),
+            "group": group_label(algorithm, variant, eval_seed),
             "algorithm": algorithm,
             "variant": variant,
             "kind": "training",
+            "eval_seed": eval_seed,
+            "filters": filter_set(eval_seed),
+            "policy": _group_policy(algorithm, members),
             "seeds": len(members),
             "seed_list": ";".join(members["seed"].astype(str)),
         }
@@ -672,49 +766,31 @@ def summarize(
         row.update(_final_stats(mine))
         iqm, low, high = iqm_interval(mine["success_rate"].to_numpy())
         row.update({"final_iqm": iqm, "final_iqm_ci_low": low, "final_iqm_ci_high": high})
+        mine_steps = per_run.loc[list(members["run_id"])]
+        last_steps = [float(v) for v in mine_steps["last_step"]]
+        steps[(algorithm, variant, eval_seed)] = {}
         for target in targets:
             label = target_label(target)
-            mine_steps = per_run.loc[list(members["run_id"])]
             per_seed = [float(v) for v in mine_steps[f"steps_to_{label}"]]
-            last_steps = [float(v) for v in mine_steps["last_step"]]
-            reached = int(sum(not math.isnan(v) for v in per_seed))
-            if reached == len(per_seed):
-                median, low, high = median_interval(per_seed)
-                bound = float("nan")
-            else:  # each unreached seed needs more than its last evaluated step
-                median = low = high = float("nan")
-                bound = float(np.median([last if math.isnan(v) else v for v, last in zip(per_seed, last_steps)]))
-            row.update(
-                {
-                    f"steps_to_{label}_median": median,
-                    f"steps_to_{label}_ci_low": low,
-                    f"steps_to_{label}_ci_high": high,
-                    f"steps_to_{label}_lower_bound": bound,
-                    f"steps_to_{label}_reached": reached,
-                    f"steps_to_{label}_per_seed": _format_seed_steps(per_seed, last_steps),
-                }
-            )
+            steps[(algorithm, variant, eval_seed)][label] = (per_seed, last_steps)
+            row.update(_target_columns(label, per_seed, last_steps))
         rows.append(row)
-    for target in targets:
-        label = target_label(target)
-        median, bound = f"steps_to_{label}_median", f"steps_to_{label}_lower_bound"
-        reference = rows[0] if ref is not None else None
-        for row in rows:
-            if reference is None:
-                ratio, kind = float("nan"), ""
+    for row, key in zip(rows, groups):
+        ref = references.get(key[2])
+        for target in targets:
+            label = target_label(target)
+            if ref is None:
+                estimate = compare_stats.RatioEstimate(float("nan"), "", float("nan"), float("nan"))
             else:
-                ref_exact, exact = not math.isnan(reference[median]), not math.isnan(row[median])
-                ratio, kind = ratio_against(
-                    reference[median] if ref_exact else reference[bound],
-                    ref_exact,
-                    row[median] if exact else row[bound],
-                    exact,
-                )
-            row[f"ratio_vs_sac_{label}"], row[f"ratio_vs_sac_{label}_bound"] = ratio, kind
+                estimate = compare_stats.ratio_interval(*steps[(*ref, key[2])][label], *steps[key][label])
+                if key[:2] == ref and estimate.kind == "exact":  # the reference against itself
+                    estimate = compare_stats.RatioEstimate(1.0, "exact", 1.0, 1.0)
+            row[f"ratio_vs_sac_{label}"], row[f"ratio_vs_sac_{label}_bound"] = estimate.ratio, estimate.kind
+            row[f"ratio_vs_sac_{label}_ci_low"], row[f"ratio_vs_sac_{label}_ci_high"] = estimate.low, estimate.high
     trained = {row["group"] for row in rows}
-    for row in _baseline_rows(data.evaluations, targets):
+    for row in _baseline_rows(data.evaluations, targets) + _other_filter_rows(runs, data.evaluations, targets):
         if row["group"] in trained:  # e.g. `cftool evaluate --checkpoint FILE` of a run not in the store
-            row["group"] += " (checkpoints)"
+            row["group"] += " (checkpoints)" if row["kind"] == "baseline" else " (evaluations)"
         rows.append(row)
     return pd.DataFrame(rows)
 
@@ -735,7 +811,7 @@ def seed_table(data: CompareData, targets: Sequence[float], finals: "pd.DataFram
         curve = data.curves[data.curves["run_id"] == row.run_id]
         steps, rates = curve["step"].to_numpy(), curve["success_rate"].to_numpy()
         record: dict[str, Any] = {
-            "group": group_label(row.algorithm, row.variant),
+            "group": group_label(row.algorithm, row.variant, row.eval_seed),
             "seed": row.seed,
             "run_id": row.run_id,
             "last_step": float(steps.max()),
@@ -759,62 +835,90 @@ def seed_table(data: CompareData, targets: Sequence[float], finals: "pd.DataFram
     return pd.DataFrame(rows, columns=columns)
 
 
+def _final_only_row(
+    key: tuple[str, str, int], kind: str, finals: "pd.DataFrame", targets: Sequence[float], policy: str = ""
+) -> dict[str, Any]:
+    """A summary row with a final success and no steps (``finals``: one row per seed, in order)."""
+    from cftool.evaluation import filter_set
+
+    algorithm, variant, eval_seed = key
+    nan = float("nan")
+    row: dict[str, Any] = {
+        "group": group_label(algorithm, variant, eval_seed),
+        "algorithm": algorithm,
+        "variant": variant,
+        "kind": kind,
+        "eval_seed": eval_seed,
+        "filters": filter_set(eval_seed),
+        "policy": policy,
+        "seeds": len(finals),
+        "seed_list": ";".join(finals["seed"].astype(str)),
+    }
+    row.update(_final_stats(finals))
+    row.update({"final_iqm": nan, "final_iqm_ci_low": nan, "final_iqm_ci_high": nan})
+    if kind == "baseline":
+        row.update({"final_step_min": nan, "final_step_max": nan})
+    for target in targets:
+        label = target_label(target)
+        row.update({f"steps_to_{label}_{k}": nan for k in ("median", "ci_low", "ci_high", "lower_bound")})
+        row.update({f"steps_to_{label}_reached": 0, f"steps_to_{label}_per_seed": ""})
+        row.update({f"ratio_vs_sac_{label}{k}": nan for k in ("", "_ci_low", "_ci_high")})
+        row[f"ratio_vs_sac_{label}_bound"] = ""
+    return row
+
+
+def _as_finals(members: "pd.DataFrame") -> "pd.DataFrame":
+    members = members.assign(_key=members["seed"].map(_seed_key)).sort_values("_key")
+    return members.assign(
+        n=members["n"].astype(int),
+        successes=[_successes(r, n) for r, n in zip(members["success_rate"], members["n"])],
+        source="evaluate",
+    )
+
+
 def _baseline_rows(evaluations: "pd.DataFrame", targets: Sequence[float]) -> list[dict[str, Any]]:
-    """Rows of the evaluation runs of baseline policies (no training run): final success only, from
-    the largest evaluation of each seed (most filters; the newest among equals)."""
-    base = evaluations[evaluations["training_run_id"].astype(str) == ""].dropna(subset=["n", "success_rate"])
+    """Rows of the evaluation runs of baseline policies (no training run), one per policy and filter
+    set: final success only, from the largest evaluation of each seed (most filters; the newest among
+    equals)."""
+    base = with_eval_seed(evaluations)
+    base = base[base["training_run_id"].astype(str) == ""].dropna(subset=["n", "success_rate"])
     base = base[base["n"] > 0]
     rows = []
-    nan = float("nan")
-    for (algorithm, variant), members in base.groupby(["algorithm", "variant"], sort=True):
+    for key, members in base.groupby(["algorithm", "variant", "eval_seed"], sort=True):
         largest = members.sort_values(["n", "start_time"]).drop_duplicates("seed", keep="last")
-        largest = largest.assign(_key=largest["seed"].map(_seed_key)).sort_values("_key")
-        finals = largest.assign(
-            n=largest["n"].astype(int),
-            successes=[_successes(r, n) for r, n in zip(largest["success_rate"], largest["n"])],
-            source="evaluate",
-        )
-        row: dict[str, Any] = {
-            "group": group_label(algorithm, variant),
-            "algorithm": algorithm,
-            "variant": variant,
-            "kind": "baseline",
-            "seeds": len(largest),
-            "seed_list": ";".join(largest["seed"].astype(str)),
-        }
-        row.update(_final_stats(finals))
-        row.update(
-            {
-                "final_step_min": nan,
-                "final_step_max": nan,
-                "final_iqm": nan,
-                "final_iqm_ci_low": nan,
-                "final_iqm_ci_high": nan,
-            }
-        )
-        for target in targets:
-            label = target_label(target)
-            row.update(
-                {
-                    f"steps_to_{label}_median": nan,
-                    f"steps_to_{label}_ci_low": nan,
-                    f"steps_to_{label}_ci_high": nan,
-                    f"steps_to_{label}_lower_bound": nan,
-                    f"steps_to_{label}_reached": 0,
-                    f"steps_to_{label}_per_seed": "",
-                    f"ratio_vs_sac_{label}": nan,
-                    f"ratio_vs_sac_{label}_bound": "",
-                }
-            )
-        rows.append(row)
+        rows.append(_final_only_row((key[0], key[1], int(key[2])), "baseline", _as_finals(largest), targets))
     return rows
+
+
+def _other_filter_rows(
+    runs: "pd.DataFrame", evaluations: "pd.DataFrame", targets: Sequence[float]
+) -> list[dict[str, Any]]:
+    """Rows (kind ``evaluation``) of the evaluation runs of selected training runs on another filter
+    set than the one they trained with (e.g. test-filter checkpoints on validation filters): per
+    group and filter set, each training run's evaluation at its highest step (most filters, then the
+    newest). They are never pooled with the group's own evaluations."""
+    evals = with_eval_seed(evaluations).dropna(subset=["n", "success_rate"])
+    own = dict(zip(runs["run_id"], runs["eval_seed"].astype(int)))
+    evals = evals[evals["training_run_id"].isin(own.keys()) & (evals["n"] > 0)]
+    evals = evals[evals["eval_seed"] != evals["training_run_id"].map(own)]
+    policies = dict(zip(runs["run_id"], [evaluated_policy(r.algorithm, r.settings) for r in _settings_rows(runs)]))
+    rows = []
+    for key, members in evals.groupby(["algorithm", "variant", "eval_seed"], sort=True):
+        last = members.sort_values(["step", "n", "start_time"]).drop_duplicates("training_run_id", keep="last")
+        policy = ", ".join(sorted({policies[i] for i in last["training_run_id"]}))
+        rows.append(_final_only_row((key[0], key[1], int(key[2])), "evaluation", _as_finals(last), targets, policy))
+    return rows
+
+
+def _settings_rows(runs: "pd.DataFrame"):
+    return (runs if "settings" in runs else runs.assign(settings=None)).itertuples()
 
 
 def curve_summary(data: CompareData) -> "pd.DataFrame":
     """The mean success curve of each training group with its 95 % band over seeds.
 
-    Columns ``group, algorithm, variant, step, seeds, mean, low, high, band`` (``t`` over seeds, or
-    ``wilson`` for a group of one seed); only the steps every seed of the group evaluated.
+    Columns ``group, algorithm, variant, eval_seed, step, seeds, mean, low, high, band`` (``t`` over
+    seeds, or ``wilson`` for a group of one seed); only the steps every seed of the group evaluated.
     """
     import pandas as pd
 
@@ -822,7 +926,7 @@ def curve_summary(data: CompareData) -> "pd.DataFrame":
 
     runs = _selected_runs(data)
     rows = []
-    for (algorithm, variant), members in runs.groupby(["algorithm", "variant"], sort=False):
+    for (algorithm, variant, eval_seed), members in runs.groupby(["algorithm", "variant", "eval_seed"], sort=False):
         ids = list(members["run_id"])
         curves = data.curves[data.curves["run_id"].isin(ids)].drop_duplicates(["run_id", "step"], keep="last")
         wide = curves.pivot(index="step", columns="run_id", values="success_rate").dropna()
@@ -844,9 +948,10 @@ def curve_summary(data: CompareData) -> "pd.DataFrame":
                 band = "t"
             rows.append(
                 {
-                    "group": group_label(algorithm, variant),
+                    "group": group_label(algorithm, variant, eval_seed),
                     "algorithm": algorithm,
                     "variant": variant,
+                    "eval_seed": int(eval_seed),
                     "step": int(step),
                     "seeds": len(ids),
                     "mean": mean,
@@ -855,11 +960,14 @@ def curve_summary(data: CompareData) -> "pd.DataFrame":
                     "band": band,
                 }
             )
-    return pd.DataFrame(rows, columns=["group", "algorithm", "variant", "step", "seeds", "mean", "low", "high", "band"])
+    columns = ["group", "algorithm", "variant", "eval_seed", "step", "seeds", "mean", "low", "high", "band"]
+    return pd.DataFrame(rows, columns=columns)
 
 
 def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Comparison:
     """The whole comparison of one filter's runs. Raises CompareError when there are no training runs."""
+    from cftool.evaluation import filter_set_label
+
     if data.runs.empty:
         raise CompareError(f"no training runs of filter {data.filter_name!r}")
     evaluated = set(data.curves["run_id"])
@@ -867,8 +975,8 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
     for row in runs.itertuples():
         if row.run_id not in evaluated:
             notes.append(
-                f"{group_label(row.algorithm, row.variant)} seed {row.seed}: run {row.run_id} has no evaluations yet; "
-                "left out"
+                f"{group_label(row.algorithm, row.variant, row.eval_seed)} seed {row.seed}: run {row.run_id} has no "
+                "evaluations yet; left out"
             )
     if not evaluated & set(runs["run_id"]):
         raise CompareError(f"no training run of filter {data.filter_name!r} has evaluated yet (no eval/success_rate)")
@@ -884,16 +992,19 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
     finals = final_per_seed(data)
     seeds = seed_table(data, targets, finals)
     summary = summarize(data, targets, finals, seeds)
-    ref = reference_group(
-        list(
-            zip(
-                summary.loc[summary["kind"] == "training", "algorithm"],
-                summary.loc[summary["kind"] == "training", "variant"],
-            )
+    groups, references = _groups(_selected_runs(data))
+    sets = sorted({g[2] for g in groups})
+    for eval_seed in sets:
+        if eval_seed not in references:
+            where = "" if len(sets) == 1 else f" on the {filter_set_label(eval_seed)} filters"
+            notes.append(f"no SAC training runs{where}: their ratios against SAC are left empty")
+    if len(set(summary["eval_seed"])) > 1:
+        named = ", ".join(filter_set_label(s) for s in sorted(set(summary["eval_seed"])))
+        notes.append(
+            f"runs were evaluated on {named} filters: each filter set has its own groups (never pooled), "
+            "and ratios are taken against SAC on the same filters"
         )
-    )
-    if ref is None:
-        notes.append("no SAC training runs: the ratios against SAC are left empty")
+    ref = references.get(sets[0]) if sets else None
     curves = curve_summary(data)
     order = {group: i for i, group in enumerate(summary["group"])}  # the table's order: SAC first
     curves = curves.sort_values(
@@ -905,7 +1016,7 @@ def compare(data: CompareData, targets: Sequence[float] = DEFAULT_TARGETS) -> Co
         tuple(targets),
         summary,
         curves,
-        None if ref is None else group_label(*ref),
+        None if ref is None else group_label(*ref, sets[0]),
         data.notes + notes,
         finals=finals,
         seeds=seeds,
@@ -946,7 +1057,29 @@ def _percent(x: float) -> str:
 
 
 #: The columns before the per-target ones (the final success part of the table).
-_FINAL_HEADERS = ["Group", "Seeds", "Final success % [95 % CI]", "IQM % [95 % CI]", "n", "at step"]
+_FINAL_HEADERS = ["Group", "Seeds", "Filters", "Policy", "Final success % [95 % CI]", "IQM % [95 % CI]", "n", "at step"]
+
+
+def _filters_cell(r: dict[str, Any]) -> str:
+    """``test (0)``, ``validation (1)``: the filter set and evaluation seed of a summary row."""
+    eval_seed = int(r.get("eval_seed", 0))
+    return f"{r.get('filters', 'test' if eval_seed == 0 else 'validation')} ({eval_seed})"
+
+
+def _n_cell(r: dict[str, Any]) -> str:
+    """Filters per seed: ``1,000``, or ``250–1,000`` where the seeds' final evaluations differ."""
+    low, high = int(r["final_n"]), int(r.get("final_n_max", r["final_n"]) or r["final_n"])
+    return f"{low:,d}" if high == low else f"{low:,d}–{high:,d}"
+
+
+def _ratio_cell(r: dict[str, Any], label: str) -> str:
+    estimate = compare_stats.RatioEstimate(
+        r[f"ratio_vs_sac_{label}"],
+        r[f"ratio_vs_sac_{label}_bound"],
+        r.get(f"ratio_vs_sac_{label}_ci_low", float("nan")),
+        r.get(f"ratio_vs_sac_{label}_ci_high", float("nan")),
+    )
+    return compare_stats.format_ratio_interval(estimate)
 
 
 def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
@@ -962,7 +1095,7 @@ def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
             final = f"{_percent(r['final_success'])} [{_percent(r['final_ci_low'])}, {_percent(r['final_ci_high'])}]"
             if r["final_source"] in ("training", "mixed"):
                 final += " *"
-            n = f"{int(r['final_n']):,d}"
+            n = _n_cell(r)
         else:
             final, n = "–", "–"
         iqm = (
@@ -976,7 +1109,8 @@ def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
             at = format_steps(r["final_step_min"])
         else:
             at = f"{format_steps(r['final_step_min'])}–{format_steps(r['final_step_max'])}"
-        cells = [r["group"], str(r["seeds"]), final, iqm, n, at]
+        policy = r.get("policy") or "–"
+        cells = [r["group"], str(r["seeds"]), _filters_cell(r), policy, final, iqm, n, at]
         for target in comparison.targets:
             label = target_label(target)
             if r["kind"] != "training":
@@ -989,7 +1123,7 @@ def table_rows(comparison: Comparison) -> tuple[list[str], list[list[str]]]:
             else:
                 low, high = r[f"steps_to_{label}_ci_low"], r[f"steps_to_{label}_ci_high"]
                 steps = f"{format_steps(median)} [{format_steps(low)}, {format_steps(high)}]"
-            cells += [steps, format_ratio(r[f"ratio_vs_sac_{label}"], r[f"ratio_vs_sac_{label}_bound"])]
+            cells += [steps, _ratio_cell(r, label)]
         rows.append(cells)
     return headers, rows
 
@@ -1043,8 +1177,14 @@ def rich_seed_table(comparison: Comparison) -> "Table":
 def table_caption(comparison: Comparison) -> str:
     """The legend under the table."""
     text = (
-        f"Filter {comparison.filter_name}. Final success: successes pooled over seeds, 95 % Wilson interval, from the "
-        "evaluation runs (* marks a group where some seed has none and its last in-training evaluation is used). "
+        f"Filter {comparison.filter_name}. Filters: the evaluation filters each row's numbers come from, test "
+        "(evaluation seed 0) or validation (another evaluation seed); rows of different filter sets are never "
+        "pooled. Policy: what was evaluated, the actor or the planner (best of N candidate actions scored by the "
+        "world model). Final success: the mean of the seeds' final success rates, from the evaluation runs (* marks "
+        "a group where some seed has none and its last in-training evaluation is used); 95 % interval: a "
+        f"percentile bootstrap over seeds ({BOOTSTRAP_RESAMPLES} resamples, fixed seed), widened where narrower to "
+        "the mean of the seeds' Wilson intervals (the seeds share the filters, so their successes are not pooled); "
+        "n: filters per seed. "
         f"IQM: interquartile mean of the seeds' final success rates, 95 % stratified-bootstrap interval (rliable, "
         f"{RLIABLE_RESAMPLES} resamples). "
         "Steps to a target: first evaluation step at or above it, median over seeds with a 95 % bootstrap interval "
@@ -1053,9 +1193,10 @@ def table_caption(comparison: Comparison) -> str:
     )
     if comparison.reference:
         text += (
-            f' vs SAC: median steps of {comparison.reference} / median steps of the group; "≥" where '
-            f"{comparison.reference} has only a lower bound (it did not reach the target within its steps), "
-            '"≤" where the group has only one, "–" where both have.'
+            f" vs SAC: median steps of {comparison.reference} (SAC on the same filters) / median steps of the group, "
+            'with a 95 % bootstrap interval over the seeds of both; "≥ x [l, ∞)" where SAC has seeds that did not '
+            "reach the target within their steps (their last step stands in: the ratio and the interval's lower "
+            'end are lower bounds), "≤ x [0, h]" where the group has such seeds, "–" where both have.'
         )
     return text
 
@@ -1145,6 +1286,18 @@ def markdown_table(comparison: Comparison) -> str:
     return "\n".join(lines)
 
 
+def filters_note(comparison: Comparison) -> str:
+    """Which evaluation filters a figure shows, for its title: ``test filters (eval seed 0)``, or,
+    when groups of several filter sets are drawn, how their labels say which."""
+    from cftool.evaluation import filter_set
+
+    summary = comparison.summary
+    sets = sorted({int(s) for s in summary["eval_seed"]}) if "eval_seed" in summary and len(summary) else [0]
+    if len(sets) == 1:
+        return f"{filter_set(sets[0])} filters (eval seed {sets[0]})"
+    return "test filters (eval seed 0) unless the label says [eval seed s]: validation filters"
+
+
 def _group_colors(comparison: Comparison) -> dict[str, str]:
     """One colour per training group (matplotlib's default cycle, in the table's order), shared by both figures."""
     training = (
@@ -1226,7 +1379,9 @@ def curves_figure(comparison: Comparison, log_x: bool = False):
     ax.yaxis.set_major_formatter(PercentFormatter(100, decimals=0))
     ax.set_ylim(-4, 104)
     ax.set_title(
-        f"{comparison.filter_name}: mean success over seeds, 95 % interval; baselines as horizontal lines", fontsize=10
+        f"{comparison.filter_name}: mean success over seeds, 95 % interval; baselines as horizontal lines"
+        f"\n{filters_note(comparison)}",
+        fontsize=10,
     )
     ax.grid(True, alpha=0.3)
     if ax.get_legend_handles_labels()[0]:
@@ -1298,7 +1453,8 @@ def profiles_figure(comparison: Comparison, profiles: "pd.DataFrame"):
     ax.set_xlim(0, 100)
     ax.set_ylim(-0.03, 1.03)
     ax.set_title(
-        f"{comparison.filter_name}: performance profiles over seeds (rliable), 95 % stratified-bootstrap bands",
+        f"{comparison.filter_name}: performance profiles over seeds (rliable), 95 % stratified-bootstrap bands"
+        f"\n{filters_note(comparison)}",
         fontsize=10,
     )
     if curves:
@@ -1334,6 +1490,13 @@ def write_outputs(comparison: Comparison, out_dir: Path, log_x: bool = False) ->
 
 
 # --- the store -----------------------------------------------------------------------------------
+
+
+def _int_or(value: Any, default: int) -> int:
+    try:
+        return int(value)
+    except (TypeError, ValueError):
+        return default
 
 
 def _float_or_nan(value: Any) -> float:
@@ -1394,6 +1557,7 @@ def load_store(
                     "status": status,
                     "eval_n": _float_or_nan(params.get("eval_n")),
                     "settings": training_settings(params),
+                    "eval_seed": _int_or(params.get("eval_seed"), 0),
                 }
             )
         elif kind == tracking.RUN_KIND_EVALUATION and run.info.status == "FINISHED":
@@ -1462,6 +1626,7 @@ def load_store(
                 "step": float(step),
                 "n": float(n),
                 "success_rate": float(rate),
+                "eval_seed": _int_or(run.data.tags.get("eval_seed", run.data.params.get("seed")), 0),
             }
         )
     for (training_run_id, plan), count in other_policy.items():  # one line per training run, not per evaluation

@@ -7,8 +7,11 @@ draws its filter from ``np.random.default_rng(evaluation_seeds(s, n)[j])`` — t
 ``CavityFilterEnv.reset(seed=...)`` would draw — so results do not depend on ``num_envs`` and the
 same seed gives the same evaluation filters for every agent.
 
-Seed ranges: training environments are seeded below 2**31 (:func:`training_seeds`), evaluation
-episodes at 2**31 and above (:func:`evaluation_seeds`), so they never overlap.
+Seed ranges: training environments are seeded below 2**31 (:func:`training_seeds`: training seed t
+owns the 10 million seeds from t·10**7), evaluation episodes at 2**31 and above
+(:func:`evaluation_seeds`: evaluation seed s owns the 10 million from 2**31 + s·10**7), so they never
+overlap. Evaluation seed 0 draws the *test* filters results are reported on; every other evaluation
+seed draws *validation* filters, for choosing settings (:func:`filter_set`).
 """
 
 from __future__ import annotations
@@ -37,6 +40,27 @@ def evaluation_seeds(seed: int, n: int) -> np.ndarray:
     if seed < 0 or n > _SEEDS_PER_RUN:
         raise ValueError("evaluation seed must be >= 0 and n <= 1e7")
     return _EVAL_BASE + seed * _SEEDS_PER_RUN + np.arange(n, dtype=np.int64)
+
+
+#: The evaluation seed of the test filters; any other evaluation seed draws validation filters.
+TEST_EVAL_SEED = 0
+
+
+def filter_set(eval_seed: int) -> str:
+    """``"test"`` for the evaluation seed of the test filters (0), ``"validation"`` for any other."""
+    return "test" if int(eval_seed) == TEST_EVAL_SEED else "validation"
+
+
+def filter_set_label(eval_seed: int) -> str:
+    """``"test (eval seed 0)"``, ``"validation (eval seed 1)"``: which filters a number comes from."""
+    return f"{filter_set(eval_seed)} (eval seed {int(eval_seed)})"
+
+
+def successes_artifact(eval_seed: int, step: int) -> str:
+    """Artifact path of the per-filter successes of an in-training evaluation at ``step`` env steps
+    (a bool ``.npy`` of shape ``[n]``: entry j is the filter of ``evaluation_seeds(eval_seed, n)[j]``),
+    which paired comparisons of two runs on the same filters read."""
+    return f"evaluations/eval-seed-{int(eval_seed)}/step-{int(step)}.npy"
 
 
 def is_evaluation_seed(seed: int) -> bool:

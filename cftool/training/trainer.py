@@ -194,8 +194,9 @@ class Trainer:
             self.policy(), self.spec, n=n or c.eval_n, seed=c.eval_seed, num_envs=c.eval_num_envs
         )
         seconds = time.perf_counter() - t
-        self._exclude(seconds)
         self.run.log_metrics({**result.metrics(), "eval/n": result.n, "time/eval_seconds": seconds}, step)
+        self._save_successes(step, result)
+        self._exclude(time.perf_counter() - t)
         self.evaluations.append((step, result.success_rate))
         self.last_eval, self.last_success = result, result.success_rate
         steps_text = "–" if result.mean_steps != result.mean_steps else f"{result.mean_steps:.1f}"  # NaN: no success
@@ -209,6 +210,22 @@ class Trainer:
         )
         self._tick(step, force=True)
         return result
+
+    def _save_successes(self, step: int, result) -> None:
+        """The evaluation's per-filter successes as an artifact (:func:`cftool.evaluation.successes_artifact`,
+        ~1 KB per 1000 filters), written atomically, for paired comparisons on the same filters."""
+        import os
+
+        import numpy as np
+
+        from cftool.evaluation import successes_artifact
+
+        name = successes_artifact(result.seed, step)
+        target = self.run.path(name)
+        tmp = target.with_name(f".tmp{os.getpid()}-{target.name}")
+        np.save(tmp, np.asarray(result.success, dtype=bool))
+        os.replace(tmp, target)
+        self.run.commit(name)
 
     def checkpoint(self, step: int) -> str:
         """A complete checkpoint at ``step``: the agent's files, ``state.json``, then the pointer tag."""
