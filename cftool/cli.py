@@ -9,7 +9,7 @@ from __future__ import annotations
 import copy
 import sys
 from pathlib import Path
-from typing import Optional
+from typing import Optional, Tuple
 
 import typer
 from typer.core import TyperGroup
@@ -1115,9 +1115,24 @@ def compare(
         help="Pool every run of a variant whatever its settings (default: only the runs trained with the "
         "settings of the variant's newest run; the others are listed as notes).",
     ),
+    paired: Optional[Tuple[str, str]] = typer.Option(
+        None,
+        "--paired",
+        metavar="RUN_A RUN_B",
+        help="Compare two runs (ids or names; training or evaluation runs) filter by filter on the same "
+        "evaluation filters: McNemar's exact test. Prints the paired table only.",
+    ),
+    step: Optional[int] = typer.Option(
+        None, "--step", help="With --paired: the env step of both evaluations (default: the highest both have)."
+    ),
 ) -> None:
     """Sample-complexity tables and learning curves from the tracked runs."""
     from cftool import compare as cmp
+
+    if step is not None and paired is None:
+        fail("--step picks the evaluations of --paired RUN_A RUN_B: give --paired too")
+    if step is not None and step < 0:
+        fail("--step must be >= 0")
 
     if filter_name is not None and spec_file is not None:
         fail("give either --filter or --spec, not both")
@@ -1146,6 +1161,9 @@ def compare(
     from cftool import tracking
 
     uri = check_tracking_store(tracking_uri)
+    if paired is not None:
+        _compare_paired(filter_name, paired, step, uri)
+        return
     try:
         data = cmp.load_store(filter_name, uri, spec_sha256=spec_sha256, pool_settings=pool_settings)
         comparison = cmp.compare(data, target_values)
@@ -1158,7 +1176,7 @@ def compare(
     for note in comparison.notes:
         typer.echo(f"Note: {note}", err=True)
     wide = not sys.stdout.isatty() and not os.environ.get("COLUMNS")  # a file or pipe: do not wrap the table at 80
-    console = Console(width=200 if wide else None)
+    console = Console(width=cmp.PIPE_WIDTH if wide else None)
     console.print(cmp.rich_table(comparison))
     if comparison.seeds is not None and len(comparison.seeds):
         console.print(cmp.rich_seed_table(comparison))
@@ -1177,6 +1195,21 @@ def compare(
             f"cannot log the comparison run to {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1
         )
     typer.echo(f"Logged comparison run {run.run_id} in experiment {tracking.experiment_name(filter_name)}")
+
+
+def _compare_paired(filter_name: str, runs: tuple[str, str], step: int | None, uri: str) -> None:
+    """``compare --paired``: print the paired table of two runs (:mod:`cftool.compare_paired`)."""
+    from rich.console import Console
+
+    from cftool import compare_paired, tracking
+
+    try:
+        result = compare_paired.paired_comparison(filter_name, runs[0], runs[1], step, uri)
+    except (compare_paired.PairedError, tracking.RunNotFound) as exc:
+        fail(str(exc))
+    except tracking.TrackingError as exc:
+        fail(str(exc), code=1)
+    Console().print(compare_paired.rich_paired_table(result))
 
 
 def main() -> None:

@@ -97,6 +97,9 @@ PROFILE_TAUS = tuple(t / 10 for t in range(1001))
 #: Variants of SAC that are the reference of the ratios.
 REFERENCE_ALGORITHM = "sac"
 REFERENCE_VARIANTS = ("sb3-default", "default")
+#: Console width of the table written to a file or a pipe (no terminal to fit): one table, not parts,
+#: for three targets with their ratio intervals.
+PIPE_WIDTH = 320
 #: Files written to ``--out`` and logged to the comparison run.
 OUTPUT_FILES = (
     "summary.csv",

@@ -358,7 +358,9 @@ def test_lower_bounds_where_sac_or_a_group_never_reached_a_target(bounds):
     assert cells["sac/sb3-default"]["Steps to 90 % [95 % CI]"] == "≥ 300k (0/1 reached)"
     assert cells["sac/sb3-default"]["vs SAC (90 %)"] == "–"
     assert cells["dreamer/learned"]["Steps to 90 % [95 % CI]"] == "70k [60k, 90k]"
-    assert cells["dreamer/learned"]["vs SAC (90 %)"] == "≥ 4.28×"  # 4.2857 rounded down: a bound never overstated
+    # 4.2857 rounded down: a bound never overstated; its interval's lower end 300k / 90k (the resampled median
+    # of 60k, 70k, 90k is 90k in 7/27 of the resamples), open above
+    assert cells["dreamer/learned"]["vs SAC (90 %)"] == "≥ 4.28× [3.33, ∞)"
     assert cells["dreamer/learned"]["Steps to 99 % [95 % CI]"] == "≥ 100k (2/3 reached)"
     assert cells["dreamer/learned"]["vs SAC (99 %)"] == "–"
     assert cells["dreamer/fixed1"]["Steps to 90 % [95 % CI]"] == "≥ 100k (0/1 reached)"
@@ -376,7 +378,10 @@ def test_bounds_in_summary_csv_and_markdown_and_the_cli(in_store, bounds, tmp_pa
     )
     assert summary.loc["sac/sb3-default", "steps_to_90_per_seed"] == ">300000"
     markdown = paths[1].read_text()
-    assert "| dreamer/learned | 3 |" in markdown and "| 70k [60k, 90k] | ≥ 4.28× |" in markdown
+    assert (
+        "| dreamer/learned | 3 | test (0) | actor |" in markdown
+        and "| 70k [60k, 90k] | ≥ 4.28× [3.33, ∞) |" in markdown
+    )
     assert "≥ 300k (0/1 reached)" in markdown and "a lower bound" in markdown
     result = runner.invoke(
         app, ["compare", "--filter", BOUNDS_FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "cli"), "--no-log"]
@@ -449,7 +454,8 @@ def test_partial_sac_seeds_give_a_lower_bound_from_the_median_of_reached_and_las
     assert sac["steps_to_90_per_seed"] == "250000;>300000" and sac["steps_to_90_reached"] == 1
     assert sac["steps_to_90_lower_bound"] == 275_000  # the median of 250k and (more than) 300k
     assert dreamer["ratio_vs_sac_90"] == pytest.approx(275 / 70) and dreamer["ratio_vs_sac_90_bound"] == "lower"
-    assert cmp.table_rows(result)[1][1][-1] == "≥ 3.92×"
+    # the resampled SAC median is 250k (both draws of seed 0) in 1/4 of the resamples: the lower end 250k / 70k
+    assert cmp.table_rows(result)[1][1][-1] == "≥ 3.92× [3.57, ∞)"
 
 
 def test_ratio_kinds_and_bound_formats():
@@ -478,22 +484,30 @@ def test_bootstrap_interval_is_reproducible(in_store):
     pd.testing.assert_frame_equal(first, second)
 
 
-def test_final_success_pools_the_latest_evaluation_of_each_seed(comparison):
+def _envelope(successes, n):
+    """The interval :func:`cftool.compare_stats.seed_mean_interval` gives, from the exact bootstrap
+    quantiles of the mean over seeds and the mean of the seeds' Wilson intervals."""
+    rates = [k / m for k, m in zip(successes, n)]
+    low, high = _exact_quantiles(rates, np.mean)
+    wilson = np.array([wilson_interval(k, m) for k, m in zip(successes, n)])
+    return min(low, wilson[:, 0].mean()), max(high, wilson[:, 1].mean())
+
+
+def test_final_success_is_the_mean_of_each_seeds_latest_evaluation(comparison):
     sac = _row(comparison, "sac/sb3-default")
-    k = sum(
-        SAC_FINAL.values()
-    )  # the 50k evaluation of seed 0 (9 000), and seed 1's newer 20-filter one, are not the final ones
-    assert (sac["final_successes"], sac["final_n"]) == (k, 30_000)
-    assert sac["final_success"] == pytest.approx(0.999)
-    ci = stats.binomtest(k, 30_000).proportion_ci(method="wilson")
-    assert (sac["final_ci_low"], sac["final_ci_high"]) == pytest.approx((ci.low, ci.high))
-    assert sac["final_seed_mean"] == pytest.approx(np.mean([v / 10_000 for v in SAC_FINAL.values()]))
+    # the 50k evaluation of seed 0 (9 000), and seed 1's newer 20-filter one, are not the final ones
+    successes = list(SAC_FINAL.values())
+    assert sac["final_success"] == pytest.approx(np.mean(successes) / 10_000) and sac["final_n"] == 10_000
+    assert (sac["final_ci_low"], sac["final_ci_high"]) == pytest.approx(_envelope(successes, [10_000] * 3))
+    pooled = stats.binomtest(sum(successes), 30_000).proportion_ci(method="wilson")
+    assert sac["final_ci_low"] < pooled.low and sac["final_ci_high"] > pooled.high  # not 30 000 independent trials
     assert sac["final_source"] == "evaluate" and sac["final_step_min"] == sac["final_step_max"] == 100_000
 
     learned = _row(comparison, "dreamer/learned")  # seed 2: its last training evaluation, 0.984 of 250
-    assert (learned["final_successes"], learned["final_n"]) == (9950 + 9900 + 246, 20_250)
+    assert (learned["final_n"], learned["final_n_max"]) == (250, 10_000)
+    assert learned["final_success"] == pytest.approx(np.mean([0.995, 0.99, 0.984]))
     assert learned["final_source"] == "mixed"
-    low, high = wilson_interval(20_096, 20_250)
+    low, high = _envelope([9950, 9900, 246], [10_000, 10_000, 250])
     assert (learned["final_ci_low"], learned["final_ci_high"]) == pytest.approx((low, high))
 
     original = _row(comparison, "dreamer/fixed1")
@@ -509,12 +523,12 @@ def test_final_success_pools_the_latest_evaluation_of_each_seed(comparison):
 def test_baseline_evaluations_are_rows_without_steps(comparison):
     random = _row(comparison, "random")
     assert random["kind"] == "baseline" and random["seeds"] == 2
-    assert (random["final_successes"], random["final_n"]) == (20, 20_000)
+    assert (random["final_success"], random["final_n"]) == (pytest.approx(0.001), 10_000)  # 12 and 8 of 10 000
     assert math.isnan(random["steps_to_90_median"]) and math.isnan(random["final_step_min"])
     assert math.isnan(random["final_iqm"]) and random["ratio_vs_sac_90_bound"] == ""
     checkpoint = _row(comparison, "sac/sb3-default (checkpoints)")  # not pooled into the SAC training group
-    assert checkpoint["kind"] == "baseline" and (checkpoint["final_successes"], checkpoint["final_n"]) == (
-        9_999,
+    assert checkpoint["kind"] == "baseline" and (checkpoint["final_success"], checkpoint["final_n"]) == (
+        pytest.approx(0.9999),
         10_000,
     )
     assert (comparison.curves["group"] != "random").all()
@@ -522,8 +536,10 @@ def test_baseline_evaluations_are_rows_without_steps(comparison):
 
 def test_baseline_rows_take_the_largest_evaluation_not_the_newest(comparison):
     oracle = _row(comparison, "oracle")  # 198 of 200, then a newer 20-filter check (20 of 20)
-    assert (oracle["final_successes"], oracle["final_n"], oracle["seeds"]) == (198, 200, 1)
-    assert (_row(comparison, "extract")["final_successes"], _row(comparison, "extract")["final_n"]) == (150, 200)
+    assert (oracle["final_success"], oracle["final_n"], oracle["seeds"]) == (pytest.approx(0.99), 200, 1)
+    assert (oracle["final_ci_low"], oracle["final_ci_high"]) == pytest.approx(wilson_interval(198, 200))  # one seed
+    extract = _row(comparison, "extract")
+    assert (extract["final_success"], extract["final_n"]) == (pytest.approx(0.75), 200)
 
 
 def test_curve_mean_and_band(comparison):
@@ -550,7 +566,9 @@ def test_files_are_written_and_logged_to_a_comparison_run(in_store, comparison, 
     assert summary.loc[summary["group"] == "dreamer/learned", "ratio_vs_sac_90"].item() == pytest.approx(5.0)
     markdown = paths[1].read_text()
     assert (
-        "| dreamer/learned | 3 |" in markdown and "≥ 30k (2/3 reached) | ≤ 2.34× |" in markdown and "5.00×" in markdown
+        "| dreamer/learned | 3 | test (0) | actor |" in markdown
+        and "≥ 30k (2/3 reached) | ≤ 2.34× [0, 4.00] |" in markdown
+        and "5.00× [2.00, 6.00]" in markdown
     )
     curves = pd.read_csv(paths[2])
     assert set(curves["group"]) == {"sac/sb3-default", "dreamer/learned", "dreamer/fixed1"}
@@ -586,7 +604,8 @@ def _drawn(fig):
 def test_curves_figure_shows_zero_curves_baselines_and_an_outside_legend(comparison, bounds):
     ax, renderer = _drawn(cmp.curves_figure(comparison))
     lines = {line.get_label(): line for line in ax.get_lines()}
-    for group, successes, n in (("oracle", 198, 200), ("extract", 150, 200), ("random", 20, 20_000)):
+    # random: the mean of its two seeds (12 and 8 of 10 000 each)
+    for group, successes, n in (("oracle", 198, 200), ("extract", 150, 200), ("random", 10, 10_000)):
         label = f"{group}: {100 * successes / n:.2f} % of {n:,d} filters"
         assert label in lines, sorted(lines)
         assert np.allclose(lines[label].get_ydata(), 100 * successes / n)  # a horizontal line, in %
@@ -629,12 +648,14 @@ def test_table_fits_80_columns(in_store, comparison, tmp_path):
 
     from rich.console import Console
 
-    wide = Console(width=200, file=io.StringIO())  # what the command uses for a file or a pipe: one table
+    wide = Console(width=cmp.PIPE_WIDTH, file=io.StringIO())  # what the command uses for a file or a pipe: one table
     wide.print(cmp.rich_table(comparison))
     text = wide.file.getvalue()
     assert text.count("Group") == 1, text
     row = next(line for line in text.splitlines() if "dreamer/learned" in line)
-    assert "10k [10k, 20k]" in row and "≤ 2.34×" in row and "98.97 [98.40, 99.50]" in row  # the whole row on one line
+    learned = _row(comparison, "dreamer/learned")
+    final = f"98.97 [{100 * learned['final_ci_low']:.2f}, {100 * learned['final_ci_high']:.2f}]"
+    assert "10k [10k, 20k]" in row and "≤ 2.34×" in row and final in row  # the whole row on one line
 
 
 # --- the command ---------------------------------------------------------------------------------
@@ -662,7 +683,7 @@ def test_cli_prints_the_table_writes_and_logs(in_store, tmp_path):
         "5.00×",
         "≥ 30k (2/3 reached)",
         "99.90 [",
-        "30,000",
+        "10,000",
         "50k [40k, 60k]",
         "IQM",
     ):
@@ -678,11 +699,11 @@ def test_runs_of_other_spec_versions_are_left_out_unless_asked_for(in_store, tmp
     kept = cmp.compare(cmp.load_store(FILTER, uri, spec_sha256=SPEC_SHA))
     assert not any(g.startswith("ppo") for g in kept.summary["group"])
     random_row = _row(kept, "random")
-    assert random_row["final_n"] == 20_000  # seeds 0 and 1; seed 3 was evaluated on the old spec
+    assert random_row["seed_list"] == "0;1"  # seed 3 was evaluated on the old spec
     assert any("left out 1 training and 2 evaluation run(s) of other versions" in note for note in kept.notes)
     pooled = cmp.compare(cmp.load_store(FILTER, uri))
     assert _row(pooled, "ppo")["final_n"] == 10_000
-    assert _row(pooled, "random")["final_n"] == 30_000
+    assert _row(pooled, "random")["seed_list"] == "0;1;3"
     # the CLI selects the packaged spec's runs by default and all of them with --all-specs
     default = runner.invoke(
         app, ["compare", "--filter", FILTER, "--tracking-uri", uri, "--out", str(tmp_path / "a"), "--no-log"]
@@ -786,7 +807,7 @@ def test_evaluations_acting_otherwise_than_their_training_run_are_left_out_in_on
     ]
     assert data.evaluations["success_rate"].tolist() == [0.99]  # only the evaluation acting as trained
     row = _row(cmp.compare(data, (0.9,)), "dreamer/learned")
-    assert (row["final_successes"], row["final_success"]) == (990, pytest.approx(0.99))
+    assert (row["final_n"], row["final_success"]) == (1000, pytest.approx(0.99))
 
 
 def test_cli_default_out_folder_and_no_log(in_store):
@@ -892,7 +913,7 @@ def test_iqm_and_its_stratified_bootstrap_interval_of_a_known_case(monkeypatch):
     )
     row = cmp.compare(cmp.CompareData("toy", runs, curves, cmp.empty_frames()[2]), (0.9,)).summary.iloc[0]
     assert (row["final_iqm"], row["final_iqm_ci_low"], row["final_iqm_ci_high"]) == pytest.approx((0.96, 0.90, 0.99))
-    assert row["final_seed_mean"] == pytest.approx(0.954)
+    assert row["final_success"] == pytest.approx(0.954)  # the mean of the seeds' rates
     monkeypatch.setattr(cmp, "RLIABLE_RESAMPLES", FAST_RESAMPLES)
     assert cmp.iqm_interval(rates) == pytest.approx(
         (0.96, 0.90, 0.99)
@@ -1018,7 +1039,7 @@ def test_reference_is_sac_and_missing_sac_leaves_ratios_empty():
     result = cmp.compare(cmp.CompareData("toy", runs, curves, evaluations), (0.9,))
     row = result.summary.iloc[0]
     assert result.reference is None and math.isnan(row["ratio_vs_sac_90"]) and row["steps_to_90_median"] == 2000
-    assert row["final_source"] == "training" and (row["final_successes"], row["final_n"]) == (190, 200)  # eval_n param
+    assert row["final_source"] == "training" and (row["final_success"], row["final_n"]) == (0.95, 100)  # eval_n param
     assert any("no SAC" in note for note in result.notes)
     assert cmp.reference_group([("sac", "tuned"), ("dreamer", "learned")]) == ("sac", "tuned")
     assert cmp.reference_group([("sac", "a"), ("sac", "b")]) is None
