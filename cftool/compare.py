@@ -6,62 +6,73 @@ tested without MLflow; :func:`load_store` is the one function that reads the sto
 
 What is read (the run contract of :mod:`cftool.tracking`)
     *Training runs* (``run_kind`` training, or no ``run_kind`` tag) are grouped by their ``algorithm``
-    and ``variant`` tags; their ``eval/success_rate`` history (step = environment steps) is the
-    learning curve of one seed. When several training runs share a group and a seed (a rerun), the
-    newest finished one that has evaluated is used, else the newest one that has evaluated; the
-    others are listed as notes. Runs that have not evaluated yet are left out (a note says so).
-    Within a group, only the runs trained with the settings of its newest evaluated run are used
-    (their params, less those of how a run is evaluated, logged and named): a variant name made under
-    a former default would otherwise pool two configurations into one curve; a note names each run
-    left out and the settings that differ (``pool_settings`` / ``--pool-settings`` keeps them all).
-    *Evaluation runs* (``run_kind`` evaluation) with a ``training_run_id`` give the final success
-    rate of that training run: the evaluation at the highest training step evaluated (among
-    evaluations of the same step the largest, most filters, then the newest), with its ``eval/n``
-    filters. A training run without an evaluation run falls back to its last in-training evaluation
-    (``eval/n``, else the ``eval_n`` param, filters); the ``final from`` column says which.
-    Evaluation runs without a training run (baseline policies: random, oracle, extract, ...) are
-    rows of their own, with a final success and no steps: per ``seed`` tag the largest evaluation
-    (most filters; the newest among equals, so a quick 20-filter check does not replace a 200-filter
-    one), pooled over seeds (an evaluation of a checkpoint file outside the store is such a row too,
-    labelled ``<group> (checkpoints)``).
-    *Parent* runs of multi-seed trainings and earlier *comparison* runs are ignored. Runs of another
-    version of the filter's spec file (``spec_sha256`` tag) are left out unless asked for: a
-    recalibrated spec is another task.
+    and ``variant`` tags and by the filters they were evaluated on (the ``eval_seed`` param: 0 the test
+    filters, another the validation filters, :func:`cftool.evaluation.filter_set`; a group on validation
+    filters is labelled ``dreamer/learned [eval seed 1]``: filter sets are never pooled); their
+    ``eval/success_rate`` history (step = environment steps) is the learning curve of one seed. When
+    several training runs share a group and a seed (a rerun), the newest finished one that has evaluated
+    is used, else the newest one that has evaluated; the others are listed as notes. Runs that have not
+    evaluated yet are left out (a note says so). Within a group, only the runs trained with the settings
+    of its newest evaluated run are used (their params, less those of how a run is evaluated, logged and
+    named): a variant name made under a former default would otherwise pool two configurations into one
+    curve; a note names each run left out and the settings that differ (``pool_settings`` /
+    ``--pool-settings`` keeps them all). *Evaluation runs* (``run_kind`` evaluation) with a
+    ``training_run_id`` on the training run's own filter set (``eval_seed`` tag) give the final success
+    rate of that training run (those on another filter set are rows of their own, kind ``evaluation``):
+    the evaluation at the highest training step evaluated (among evaluations of the same step the
+    largest, most filters, then the newest), with its ``eval/n`` filters. A training run without an
+    evaluation run falls back to its last in-training evaluation (``eval/n``, else the ``eval_n`` param,
+    filters); the ``final from`` column says which. Evaluation runs without a training run (baseline
+    policies: random, oracle, extract, ...) are rows of their own, with a final success and no steps:
+    per ``seed`` tag the largest evaluation (most filters; the newest among equals, so a quick 20-filter
+    check does not replace a 200-filter one), one row per policy and filter set, the mean over its seeds
+    as for training groups (an evaluation of a checkpoint file outside the store is such a row too,
+    labelled ``<group> (checkpoints)``). *Parent* runs of multi-seed trainings and earlier *comparison*
+    runs are ignored. Runs of another version of the filter's spec file (``spec_sha256`` tag) are left
+    out unless asked for: a recalibrated spec is another task.
 
-What is computed, per group (algorithm, variant)
-    Final success: successes and filters pooled over the seeds (``round(rate · n)`` per seed) with a
-    95 % Wilson interval (:func:`cftool.evaluation.wilson_interval`), and the mean of the per-seed
-    rates. Beside them, the field's aggregate (Agarwal et al. 2021, the ``rliable`` package): the
-    interquartile mean (IQM) of the seeds' final success rates with a 95 % stratified-bootstrap
-    interval (one task, so the strata are the seeds; :data:`RLIABLE_RESAMPLES` resamples, fixed seed),
-    and a performance profile (fraction of seeds whose final success exceeds τ, with its bootstrap
-    band) in ``profiles.png``/``profiles.csv``. Training groups only: a baseline's seeds are
-    evaluation seeds, not training runs.
+What is computed, per group (algorithm, variant, filter set)
+    Final success: the mean of the per-seed rates with a 95 % interval over seeds
+    (:func:`cftool.compare_stats.seed_mean_interval`: a percentile bootstrap over seeds, never narrower
+    than the mean of the seeds' own Wilson intervals). Successes are not pooled over seeds: the seeds
+    share the evaluation filters, so 3 × 1000 episodes are not 3000 independent trials. The evaluated
+    policy (``policy``: ``actor``, or ``planner (N)`` where a Dreamer acts with the best of N candidate
+    actions, from its ``plan_candidates`` param) is named. Beside them, the field's aggregate (Agarwal
+    et al. 2021, the ``rliable`` package): the interquartile mean (IQM) of the seeds' final success
+    rates with a 95 % stratified-bootstrap interval (one task, so the strata are the seeds;
+    :data:`RLIABLE_RESAMPLES` resamples, fixed seed), and a performance profile (fraction of seeds whose
+    final success exceeds τ, with its bootstrap band) in ``profiles.png``/``profiles.csv``. Training
+    groups only: a baseline's seeds are evaluation seeds, not training runs.
 
     Steps to a target: per seed, the first evaluation step whose success rate is at least the target
-    (the in-training evaluations only, not the 10 000-filter evaluation runs). A seed that never
-    reaches it is censored at its last evaluated step L: it needs more than L steps (``>L`` in
-    ``_per_seed``). The group's median and its interval are reported **only when every seed reached
-    it**: a median over the seeds that reached it would be biased low (it drops exactly the slow
-    seeds). Otherwise the group has a **lower bound**, the median of the per-seed values with each
-    unreached seed at its L (each true value is at least its entry, and a median cannot fall when
-    its values rise), printed "≥ 300k (k/N reached)" and never as a median.
-    The interval is a percentile bootstrap over seeds of the median (``scipy.stats.bootstrap``,
-    9 999 resamples, fixed seed :data:`BOOTSTRAP_SEED`: reproducible, and always within the seeds'
-    minimum and maximum; BCa is unstable for the few, tied values of 10 seeds); with one seed, or
-    seeds that all agree, the interval is the value itself.
+    (the in-training evaluations only, not the 10 000-filter evaluation runs). A seed that never reaches
+    it is censored at its last evaluated step L: it needs more than L steps (``>L`` in ``_per_seed``).
+    The group's median and its interval are reported **only when every seed reached it**: a median over
+    the seeds that reached it would be biased low (it drops exactly the slow seeds). Otherwise the group
+    has a **lower bound**, the median of the per-seed values with each unreached seed at its L (each
+    true value is at least its entry, and a median cannot fall when its values rise), printed "≥ 300k
+    (k/N reached)" and never as a median. The interval is a percentile bootstrap over seeds of the
+    median (``scipy.stats.bootstrap``, 9 999 resamples, fixed seed :data:`BOOTSTRAP_SEED`: reproducible,
+    and always within the seeds' minimum and maximum; BCa is unstable for the few, tied values of 10
+    seeds); with one seed, or seeds that all agree, the interval is the value itself.
 
-    Ratio against SAC: the reference group's median steps divided by the group's (the paper's
-    "4× fewer steps"); the reference is algorithm ``sac`` with variant ``sb3-default`` or
-    ``default`` (else the only SAC group there is). Where SAC only has a lower bound (it did not
-    reach the target within its steps) and the group a median, the ratio is a lower bound,
-    "≥ 4.28×" (rounded down); where the group only has a lower bound and SAC a median, an upper
-    bound, "≤ 0.72×" (rounded up); where both have only bounds, nothing is known ("–", NaN).
-    ``ratio_vs_sac_T_bound`` says which: ``exact``, ``lower``, ``upper`` or empty.
+    Ratio against SAC: the reference group's median steps divided by the group's (the paper's "4× fewer
+    steps"), with a 95 % percentile bootstrap over the seeds of both
+    (:func:`cftool.compare_stats.ratio_interval`); the reference is the SAC group on the same filter
+    set, algorithm ``sac`` with variant ``sb3-default`` or ``default`` (else the only SAC group there
+    is). Where SAC only has a lower bound (it did not reach the target within its steps) and the group a
+    median, the ratio is a lower bound, "≥ 4.28×" (rounded down); where the group only has a lower bound
+    and SAC a median, an upper bound, "≤ 0.72×" (rounded up); where both have only bounds, nothing is
+    known ("–", NaN). ``ratio_vs_sac_T_bound`` says which: ``exact``, ``lower``, ``upper`` or empty. A
+    lower bound's interval is open above (``[l, ∞)``: every resampled ratio is a lower bound too), an
+    upper bound's starts at 0.
+
+    Paired comparisons of two runs on the same filters (McNemar's exact test): ``--paired``,
+    :mod:`cftool.compare_paired`.
 
     Curve: at every evaluation step common to the group's seeds, the mean success rate over the seeds
-    and a 95 % t-interval over seeds (``scipy.stats.t``; clipped to [0, 1]); with one seed the band
-    is that evaluation's own 95 % Wilson interval.
+    and a 95 % t-interval over seeds (``scipy.stats.t``; clipped to [0, 1]); with one seed the band is
+    that evaluation's own 95 % Wilson interval.
 """
 
 from __future__ import annotations

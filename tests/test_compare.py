@@ -458,6 +458,132 @@ def test_partial_sac_seeds_give_a_lower_bound_from_the_median_of_reached_and_las
     assert cmp.table_rows(result)[1][1][-1] == "≥ 3.92× [3.57, ∞)"
 
 
+def test_ratio_intervals_over_seeds_and_their_bounds(comparison, bounds):
+    """The bootstrap interval over seeds of the ratio of median steps (SAC's resampled independently
+    of the group's): exact where every seed of both reached the target, [l, ∞) where SAC has only a
+    lower bound, [0, h] where the group has, nothing where both have."""
+
+    def exact(reference, group):
+        a, b = _distribution(reference), _distribution(group)  # the resampled medians and their probabilities
+        ratio: Counter = Counter()
+        for (x, p), (y, q) in itertools.product(a.items(), b.items()):
+            ratio[round(x / y, 9)] += p * q
+        return _quantiles_of(ratio)
+
+    learned = _row(comparison, "dreamer/learned")
+    low, high = exact([40_000, 50_000, 60_000], [10_000, 10_000, 20_000])
+    assert (low, high) == (2.0, 6.0)
+    assert (learned["ratio_vs_sac_90_ci_low"], learned["ratio_vs_sac_90_ci_high"]) == pytest.approx((low, high))
+    # 99 %: seed 2 at > 50k, so the group's steps are lower bounds and the ratio an upper one: [0, h]
+    _, high = exact([60_000, 70_000, 80_000], [20_000, 30_000, 50_000])
+    assert learned["ratio_vs_sac_99_bound"] == "upper" and high == 4.0
+    assert (learned["ratio_vs_sac_99_ci_low"], learned["ratio_vs_sac_99_ci_high"]) == (0.0, pytest.approx(high))
+    sac = _row(comparison, "sac/sb3-default")
+    assert (sac["ratio_vs_sac_90"], sac["ratio_vs_sac_90_ci_low"], sac["ratio_vs_sac_90_ci_high"]) == (1.0, 1.0, 1.0)
+
+    # 8p4z: SAC's one seed at > 300k: a lower bound, open above; nothing where both only have bounds
+    learned = _row(bounds, "dreamer/learned")
+    low, _ = exact([300_000], [60_000, 70_000, 90_000])
+    assert learned["ratio_vs_sac_90_bound"] == "lower" and low == pytest.approx(300 / 90)
+    assert (learned["ratio_vs_sac_90_ci_low"], learned["ratio_vs_sac_90_ci_high"]) == (pytest.approx(low), math.inf)
+    assert math.isnan(learned["ratio_vs_sac_99_ci_low"]) and math.isnan(learned["ratio_vs_sac_99_ci_high"])
+    summary = bounds.summary.set_index("group")
+    assert summary.loc["dreamer/fixed1", "ratio_vs_sac_90_bound"] == "" and math.isnan(
+        summary.loc["dreamer/fixed1", "ratio_vs_sac_90_ci_low"]
+    )
+
+
+def _distribution(values) -> dict[float, float]:
+    """The exact bootstrap distribution {median: probability} over every resample of ``values``."""
+    distinct, counts, n = sorted(set(values)), Counter(values), len(values)
+    mass: Counter = Counter()
+    for draw in itertools.combinations_with_replacement(range(len(distinct)), n):
+        k = Counter(draw)
+        probability = math.factorial(n)
+        for i, c in k.items():
+            probability *= (counts[distinct[i]] / n) ** c / math.factorial(c)
+        mass[float(np.median([distinct[i] for i in draw]))] += probability
+    return dict(mass)
+
+
+def _quantiles_of(mass, levels=(0.025, 0.975), margin=0.01) -> list[float]:
+    support = sorted(mass)
+    cdf = np.cumsum([mass[v] for v in support])
+    out = []
+    for level in levels:
+        i = int(np.searchsorted(cdf, level))
+        assert (cdf[i - 1] if i else 0.0) <= level - margin and cdf[i] >= level + margin
+        out.append(support[i])
+    return out
+
+
+def test_filter_sets_are_separate_groups_and_the_evaluated_policy_is_named(tmp_path, monkeypatch):
+    """Issue 39: runs evaluated on validation filters (eval_seed 1) are groups of their own, never
+    pooled with test-filter runs of the same variant (nor their evaluation runs on another filter set
+    with the run's own); ratios are taken against SAC on the same filters; tables, curves and figures
+    say which filters each number comes from. A Dreamer that plans (plan_candidates > 1) is named
+    the planner."""
+    monkeypatch.chdir(tmp_path)
+    uri = f"sqlite:///{tmp_path}/mlflow.db"
+    monkeypatch.setenv(tracking.TRACKING_URI_ENV, uri)
+    steps = [10_000, 20_000]
+    _training_run("sac", "sb3-default", "0", steps, [0.5, 0.95], 1000, params={"eval_seed": 0})
+    test_runs = [
+        _training_run("dreamer", "learned", seed, steps, [0.95, 1.0], 1000, params={"eval_seed": 0})
+        for seed in ("0", "1")
+    ]
+    for seed in ("0", "1"):
+        _training_run("dreamer", "learned", seed, steps, [0.2, 0.5], 250, params={"eval_seed": 1})
+    _training_run("dreamer", "plan", "0", steps, [0.6, 0.99], 1000, params={"eval_seed": 0, "plan_candidates": 16})
+    _evaluation_run(test_runs[0], "dreamer", "learned", "0", 20_000, 990, n=1000, params={"seed": 0})
+    _evaluation_run(test_runs[0], "dreamer", "learned", "0", 20_000, 800, n=1000, params={"seed": 1})
+    result = cmp.compare(cmp.load_store(FILTER, uri), (0.9,))
+    summary = result.summary.set_index("group")
+    assert list(summary.index) == [
+        "sac/sb3-default",
+        "dreamer/learned",
+        "dreamer/plan",
+        "dreamer/learned [eval seed 1]",
+        "dreamer/learned [eval seed 1] (evaluations)",
+    ]
+    test, validation = summary.loc["dreamer/learned"], summary.loc["dreamer/learned [eval seed 1]"]
+    assert (test["filters"], test["eval_seed"], validation["filters"], validation["eval_seed"]) == (
+        "test",
+        0,
+        "validation",
+        1,
+    )
+    assert test["seeds"] == validation["seeds"] == 2 and validation["steps_to_90_per_seed"] == ">20000;>20000"
+    # seed 0's final is its evaluation on the test filters (990 of 1000), not the one on validation filters
+    assert test["final_success"] == pytest.approx((0.99 + 1.0) / 2) and test["final_n"] == 1000
+    cross = summary.loc["dreamer/learned [eval seed 1] (evaluations)"]
+    assert (cross["kind"], cross["final_success"], cross["final_n"], cross["filters"]) == (
+        "evaluation",
+        0.8,
+        1000,
+        "validation",
+    )
+    assert test["ratio_vs_sac_90"] == 2.0 and math.isnan(validation["ratio_vs_sac_90"])  # no SAC on validation
+    assert "no SAC training runs on the validation (eval seed 1) filters" in " ".join(result.notes)
+    assert any("never pooled" in note for note in result.notes)
+    assert (summary.loc["dreamer/plan", "policy"], test["policy"], summary.loc["sac/sb3-default", "policy"]) == (
+        "planner (16)",
+        "actor",
+        "actor",
+    )
+    headers, rows = cmp.table_rows(result)
+    cells = {row[0]: dict(zip(headers, row)) for row in rows}
+    assert cells["dreamer/learned [eval seed 1]"]["Filters"] == "validation (1)"
+    assert cells["dreamer/learned"]["Filters"] == "test (0)" and cells["dreamer/plan"]["Policy"] == "planner (16)"
+    assert set(result.curves["eval_seed"]) == {0, 1}
+    assert cmp.filters_note(result).startswith("test filters (eval seed 0) unless the label says [eval seed s]")
+    ax = cmp.curves_figure(result).axes[0]
+    assert "[eval seed s]" in ax.get_title()
+    only_test = cmp.compare(cmp.load_store(FILTER, uri), (0.9,))
+    only_test.summary = only_test.summary[only_test.summary["eval_seed"] == 0]
+    assert cmp.filters_note(only_test) == "test filters (eval seed 0)"
+
+
 def test_ratio_kinds_and_bound_formats():
     assert cmp.ratio_against(50_000, True, 10_000, True) == (5.0, "exact")
     assert cmp.ratio_against(300_000, False, 70_000, True) == (pytest.approx(300 / 70), "lower")

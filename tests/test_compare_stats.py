@@ -187,6 +187,7 @@ def test_training_validation_and_test_filters_are_pairwise_disjoint():
 # --- per-filter successes of training, and --paired ----------------------------------------------
 
 
+@pytest.mark.slow  # a tiny Dreamer training: ~15 s alone, a minute on a loaded machine
 def test_training_stores_each_evaluations_per_filter_successes(tmp_path, monkeypatch):
     from cftool import tracking
     from cftool.agents.dreamer.config import tiny_config
