@@ -11,6 +11,8 @@ Modules, composed by :class:`~cftool.agents.dreamer.agent.DreamerAgent`:
   slow target, λ-returns, entropy bonus)
 * :mod:`.replay`   sequence replay on numpy (one stream per sub-environment), warm start from an
   HDF5 dataset
+* :mod:`.accel`    how the update runs faster (``model.backend = "fused"``): hand-written backward
+  passes, overlapped updates, allocator tuning; the same maths
 * :mod:`.train`    the training loop on the batched environment (tracking, evaluation, checkpoints)
 
 Torch is imported by the submodules, not here.
@@ -21,9 +23,12 @@ from __future__ import annotations
 from pathlib import Path
 
 from cftool.agents import registry
+from cftool.agents.dreamer.accel import backend_used
 from cftool.agents.dreamer.config import DreamerConfig, default_config, tiny_config
 
 AGENT_FILE = "agent.pt"
+#: The run tag naming the backend that ran ("fused" or "reference"; ``model.backend`` is the one asked for).
+BACKEND_TAG = "dreamer_backend_used"
 
 
 def _is_model_file(path: Path) -> bool:
@@ -64,8 +69,8 @@ KIND = registry.register(
         config_class=DreamerConfig,
         train_command="train-dreamer",
         train_module="cftool.agents.dreamer.train",
-        run_tags=lambda config: {"decoder_std": config.model.decoder_std},
+        run_tags=lambda config: {"decoder_std": config.model.decoder_std, BACKEND_TAG: backend_used(config.model)},
     )
 )
 
-__all__ = ["KIND", "DreamerConfig", "default_config", "tiny_config"]
+__all__ = ["BACKEND_TAG", "KIND", "DreamerConfig", "default_config", "tiny_config"]

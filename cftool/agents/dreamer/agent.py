@@ -4,7 +4,8 @@
 :class:`cftool.agents.base.Policy` protocol (SB3's signature), so the shared evaluation engine runs
 it: ``state`` carries the RSSM state and the previous action of each of the K filters and is reset
 where ``episode_start`` is true. :meth:`DreamerAgent.update` is one training update (world model,
-then actor and critic on imagination started from the batch's posterior states).
+then actor and critic on imagination started from the batch's posterior states); :attr:`backend`
+says how it runs (``model.backend``, :mod:`.accel`).
 
 Checkpoints (:meth:`state_dict` / :meth:`load_state_dict`): networks, the three optimisers, the
 update counter; the replay is saved separately in chunks (:mod:`.replay`). The optimisers take
@@ -15,13 +16,15 @@ the fused step (:func:`_load_optimizer`).
 
 from __future__ import annotations
 
-import copy
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from cftool.agents.dreamer.accel import backend_used
+from cftool.agents.dreamer.accel.allocator import keep_freed_memory
+from cftool.agents.dreamer.accel.overlap import OverlappedUpdates
 from cftool.agents.dreamer.behavior import ActorCritic
 from cftool.agents.dreamer.config import DreamerConfig
 from cftool.agents.dreamer.networks import set_compute_dtype
@@ -65,6 +68,8 @@ class DreamerAgent:
             if spec is None:
                 spec = resolve_spec(None, config.spec_file) if config.spec_file else resolve_spec(config.filter)
             mask_reward = MaskReward(spec)
+        #: "fused" or "reference": ``model.backend`` where the fused one covers the model (:func:`.accel.supports`)
+        self.backend = backend_used(config.model)
         self.wm = WorldModel(self.obs_dim, self.action_dim, config.model, mask_reward)
         self.ac = ActorCritic(self.wm.rssm.feat_dim, self.action_dim, config.model)
         for module in (self.wm, self.ac):
@@ -73,6 +78,7 @@ class DreamerAgent:
         self.rng = np.random.default_rng(seed)
         self.updates = 0
         self._plan_generator: torch.Generator | None = None
+        self._overlap = OverlappedUpdates(self)
 
     # --- acting (the Policy protocol) -------------------------------------------------------------
     @torch.no_grad()
@@ -135,30 +141,19 @@ class DreamerAgent:
         return {k: torch.as_tensor(v) for k, v in data.items()}
 
     def update(self, batch: dict[str, torch.Tensor] | None = None) -> dict[str, float]:
-        """One update of world model, actor and critic; returns the metrics.
-
-        Overlapped (:attr:`overlaps`: ``overlap_updates`` and two or more :attr:`threads`), the
-        actor–critic half of update k runs on a second thread while the world model takes step
-        k + 1. It imagines on a copy of the world model as step k left it (:meth:`_stage`), from the
-        same start states and with its normal draws made beforehand in the sequential order, so
-        every update computes what it computes sequentially and the random generators advance alike.
-        Until the next call (or :meth:`flush`) the actor is one update behind; the metrics are the
-        world model's of this update and the actor–critic's of the previous one."""
+        """One update of world model, actor and critic; returns the metrics. Overlapped
+        (:attr:`overlaps`), the actor–critic half runs beside the next update's world-model half
+        (:class:`.accel.overlap.OverlappedUpdates`: the same updates; the metrics are the world model's
+        of this update and the actor–critic's of the previous one)."""
         self._pin_threads()
         keep_freed_memory()
         batch = self.sample_batch() if batch is None else batch
-        if not self.overlaps:
+        if self.overlaps:
+            metrics = self._overlap.update(batch)
+        else:
             self.flush()  # a held half from an overlapped stretch first (the order of the updates)
             post, metrics = self.wm.update(batch)
             metrics.update(self.ac.update(self.wm, self._imagination_starts(post)))
-            self.updates += 1
-            return metrics
-        pending, self._pending = self._pending, None
-        running = self._pool().submit(self._behaviour_update, *pending) if pending is not None else None
-        post, metrics = self.wm.update(batch)
-        if running is not None:
-            metrics.update(running.result())
-        self._stage(self._imagination_starts(post))
         self.updates += 1
         return metrics
 
@@ -172,49 +167,21 @@ class DreamerAgent:
             start = {k: v[idx] for k, v in start.items()}
         return start
 
-    # --- overlapped updates (``overlap_updates``) ----------------------------------------------------
+    # --- overlapped updates (``overlap_updates``, :mod:`.accel.overlap`) ----------------------------
     @property
     def overlaps(self) -> bool:
         """Whether updates overlap: ``overlap_updates``, two or more :attr:`threads` (a core for each
-        half), and the fused imagination (dynamics gradients, Gaussian latents), which takes its
-        normal draws from the caller."""
-        m = self.config.model
-        fused = self.wm.rssm.fused_loops and not self.wm.rssm.discrete and m.actor_grad == "dynamics"
-        return bool(self.config.overlap_updates and (self.threads or 1) >= 2 and fused)
+        half), and the fused backend, whose imagination takes its normal draws from the caller."""
+        return bool(self.config.overlap_updates and (self.threads or 1) >= 2 and self.backend == "fused")
 
-    _pending: tuple | None = None
-    _executor = None
-    _imagined_wm: WorldModel | None = None
-
-    def _stage(self, start: dict[str, torch.Tensor]) -> None:
-        """Hold the actor–critic half of the update just done: the world model's parameters copied
-        into the one the imagination reads, and the rollout's normal draws made now, where the
-        sequential update makes them."""
-        from cftool.agents.dreamer.fused import imagination_noise
-
-        if self._imagined_wm is None:  # a copy without the optimiser (memo: the optimiser maps to None)
-            self._imagined_wm = copy.deepcopy(self.wm, memo={id(self.wm.opt): None})
-        with torch.no_grad():
-            for target, source in zip(self._imagined_wm.parameters(), self.wm.parameters()):
-                target.copy_(source)
-        noise = imagination_noise(start["stoch"], self.action_dim, self.config.model.horizon)
-        self._pending = (start, noise)
-
-    def _behaviour_update(self, start: dict[str, torch.Tensor], noise) -> dict[str, float]:
-        return self.ac.update(self._imagined_wm, start, noise)
-
-    def _pool(self):
-        if self._executor is None:
-            from concurrent.futures import ThreadPoolExecutor
-
-            self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="dreamer-behaviour")
-        return self._executor
+    def _behaviour_update(self, world_model: WorldModel, start: dict[str, torch.Tensor], noise) -> dict[str, float]:
+        """The actor–critic half on imagination in ``world_model`` (a copy as the update left it)."""
+        return self.ac.update(world_model, start, noise)
 
     def flush(self) -> dict[str, float]:
         """Finish a held actor–critic update now (``overlap_updates``), so the actor, the critic and a
         checkpoint are where the sequential updates leave them; its metrics (none when nothing was held)."""
-        pending, self._pending = self._pending, None
-        return self._behaviour_update(*pending) if pending is not None else {}
+        return self._overlap.flush()
 
     # --- checkpoints -------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -235,7 +202,7 @@ class DreamerAgent:
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        self._pending = None  # a held actor-critic update belongs to the state being replaced
+        self._overlap.drop()  # a held actor-critic update belongs to the state being replaced
         self.wm.load_state_dict(state["world_model"])
         _load_optimizer(self.wm.opt, state["model_opt"])
         self.ac.load_state_dict(state["actor_critic"])
@@ -277,34 +244,3 @@ def _load_optimizer(opt: torch.optim.Optimizer, state: dict[str, Any]) -> None:
     opt.load_state_dict(state)
     for group, flags in zip(opt.param_groups, kept):
         group.update(flags)
-
-
-_MALLOC_TUNED = False
-
-
-def keep_freed_memory() -> None:
-    """Let glibc keep freed memory for reuse instead of returning it to the OS (once per process).
-
-    An update allocates and frees the same large temporaries every time (``[B·L, 808]`` decoder
-    tensors, ``[H·N, 256]`` head activations). By default glibc serves blocks above its mmap
-    threshold with ``mmap`` and trims the heap top on ``free``, so every update page-faults them back
-    in. Measured on the default 6p2z update (one thread): 1.7–2.2k minor page faults and ~7 ms of
-    system time per update by default, 0.1–0.4k and ≤ 1 ms with these settings; median update
-    208, 207, 220 ms against 227, 233, 216 ms in three alternating pairs of runs. No effect off glibc.
-    """
-    global _MALLOC_TUNED
-    if _MALLOC_TUNED:
-        return
-    _MALLOC_TUNED = True
-    import ctypes
-    import ctypes.util
-
-    try:
-        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):
-        return
-    m_trim_threshold, m_top_pad, m_mmap_threshold = -1, -2, -3
-    mallopt(m_mmap_threshold, 32 << 20)  # glibc's maximum: blocks up to 32 MiB come from the heap
-    mallopt(m_trim_threshold, 1 << 30)
-    mallopt(m_top_pad, 256 << 20)

@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cftool.agents.dreamer.accel import backend_used
 from cftool.agents.dreamer.networks import (
     ScalarHead,
     clip_grad_norm,
@@ -147,6 +148,17 @@ class Imagined(NamedTuple):
     means: torch.Tensor
 
 
+class Returns(NamedTuple):
+    """What the actor's loss read: the rollout, rewards r(s_{t+1}), slow-critic values v(s_{t+1}),
+    λ-returns and the weights w_t, all ``[H, N]`` but the rollout."""
+
+    rollout: Imagined
+    reward: torch.Tensor
+    value: torch.Tensor
+    returns: torch.Tensor
+    weights: torch.Tensor
+
+
 def lambda_returns(reward: torch.Tensor, value: torch.Tensor, discount: torch.Tensor, lam: float) -> torch.Tensor:
     """λ-returns ``[H, N]`` from ``reward[t] = r(s_{t+1})``, ``value[t] = v(s_{t+1})``, ``discount[t] = γ_{t+1}``
     (all ``[H, N]``); the last value bootstraps."""
@@ -200,26 +212,29 @@ class ActorCritic(nn.Module):
         if cfg.actor_target_entropy is not None:  # SAC's automatic entropy coefficient
             self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.actor_alpha_init)))
             self.alpha_opt = fused_optimizer(torch.optim.Adam, [self.log_alpha], lr=cfg.alpha_lr)
+        #: "fused": the update's imagination as :func:`.accel.fused.imagine` (:func:`.accel.supports`)
+        self.backend = backend_used(cfg)
         self.updates = 0
 
     def imagine(self, world_model, start: dict[str, torch.Tensor], horizon: int, noise=None) -> Imagined:
-        """An imagined rollout of ``horizon`` steps from ``start`` (see :class:`Imagined`).
+        """An imagined rollout of ``horizon`` steps from ``start`` (see :class:`Imagined`): the actor's
+        tanh-Gaussian action, then the RSSM prior's step, ``horizon`` times; log-probabilities and
+        entropies, elementwise in the stored ε and u, are one batched pass afterwards.
 
-        The loop holds only what the recurrence needs (actor mean and σ, the action, the RSSM prior
-        step); log-probabilities and entropies, elementwise in the stored ε and u, are one batched
-        pass over the rollout afterwards. Random draws keep :meth:`Actor.sample`'s order. ``noise``:
-        the fused rollout's draws made beforehand (:func:`.fused.imagination_noise`)."""
+        The fused backend runs it as :func:`.accel.fused.imagine` where that covers the call (a frozen
+        RSSM and detached starts: the update's); ``noise``: its draws made beforehand
+        (:func:`.accel.fused.imagination_noise`, overlapped updates)."""
         rssm = world_model.rssm
-        dynamics = self.cfg.actor_grad == "dynamics"
-        frozen = not any(t.requires_grad for t in (*rssm.parameters(), *start.values()))
-        if rssm.fused_loops and dynamics and not rssm.discrete and frozen:  # the update's case: a hand-written backward
-            from cftool.agents.dreamer.fused import imagine
+        if self.backend == "fused":
+            from cftool.agents.dreamer.accel import fused
 
-            feats, mean, std, u, action, eps = imagine(self.actor, rssm, start, horizon, noise)
-            log_probs, entropies = self.actor.log_prob_entropy(std, eps, u)
-            return Imagined(feats, log_probs, entropies, action, mean)
+            if fused.covers_imagination(rssm, start):
+                feats, mean, std, u, action, eps = fused.imagine(self.actor, rssm, start, horizon, noise)
+                log_probs, entropies = self.actor.log_prob_entropy(std, eps, u)
+                return Imagined(feats, log_probs, entropies, action, mean)
         if noise is not None:
             raise ValueError("noise drawn beforehand needs the fused imagination (dynamics gradients, Gaussian latent)")
+        dynamics = self.cfg.actor_grad == "dynamics"
         state = {"deter": start["deter"], "stoch": start["stoch"]}
         feats = [rssm.feat(state)]
         stds, epss, us, actions, means = [], [], [], [], []
@@ -289,11 +304,13 @@ class ActorCritic(nn.Module):
             discount = discount * (~tuned).to(discount.dtype)
         return reward, discount
 
-    def update(self, world_model, start: dict[str, torch.Tensor], noise=None) -> dict[str, float]:
-        """One actor and critic step on imagination from ``start`` (``noise``: see :meth:`imagine`)."""
+    def actor_loss(self, world_model, start: dict[str, torch.Tensor], noise=None) -> tuple[torch.Tensor, Returns]:
+        """The actor's loss on imagination from ``start`` (``noise``: see :meth:`imagine`), with the
+        rollout and its returns; the world model and the critic take no gradient."""
         cfg = self.cfg
         with _FrozenParams(world_model, self.critic):
-            feats, log_probs, entropies, actions, means = self.imagine(world_model, start, cfg.horizon, noise)
+            rollout = self.imagine(world_model, start, cfg.horizon, noise)
+            feats, log_probs, entropies, actions, means = rollout
             reward, discount = self.step_values(world_model, feats[1:], actions)  # [H, N]
             value = self.slow_critic.value(feats[1:])
             returns = lambda_returns(reward, value, discount, cfg.lambda_)  # [H, N]
@@ -308,7 +325,15 @@ class ActorCritic(nn.Module):
                 bonus = cfg.actor_entropy * entropies
             else:  # α·(−log π(a|s)), the squashed policy's entropy estimate, as in SAC
                 bonus = self.log_alpha.detach().exp() * -log_probs
-            actor_loss = -(weights * (objective + bonus - penalty)).mean()
+            loss = -(weights * (objective + bonus - penalty)).mean()
+        return loss, Returns(rollout, reward, value, returns, weights)
+
+    def update(self, world_model, start: dict[str, torch.Tensor], noise=None) -> dict[str, float]:
+        """One actor step, one α step (automatic entropy) and one critic step on imagination from
+        ``start`` (``noise``: see :meth:`imagine`); the slow critic follows every ``slow_target_every``."""
+        cfg = self.cfg
+        actor_loss, (rollout, reward, value, returns, weights) = self.actor_loss(world_model, start, noise)
+        feats, log_probs, entropies, _, means = rollout
         self.actor_opt.zero_grad(set_to_none=True)
         actor_loss.backward()
         actor_norm = clip_grad_norm(self.actor.parameters(), cfg.ac_clip)

@@ -129,6 +129,7 @@ class ModelConfig:
     # the hidden layers' products of every network, the fused recurrent loops' included: "float32" or
     # "bfloat16" (DreamerV3's compute dtype; parameters, LayerNorms, output layers and losses stay float32)
     compute_dtype: str = "float32"
+    backend: str = "fused"  # "fused" (agents/dreamer/accel, where accel.supports) or "reference" (autograd): same maths
     decoder_std: str | float = "learned"  # "learned" or a fixed σ (1.0: original Dreamer)
     decoder_min_std: float = 1e-3
     decoder_max_std: float = 1.0
@@ -251,6 +252,8 @@ class DreamerConfig(RunConfig):
             raise ValueError("decoder_init_std must lie strictly between decoder_min_std and decoder_max_std")
         if m.compute_dtype not in ("float32", "bfloat16"):
             raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', not {m.compute_dtype!r}")
+        if m.backend not in ("reference", "fused"):
+            raise ValueError(f"model.backend must be 'reference' or 'fused', not {m.backend!r}")
         if m.actor_grad not in ("dynamics", "reinforce"):
             raise ValueError("actor_grad must be 'dynamics' or 'reinforce'")
         if not m.actor_alpha_init > 0 or not m.alpha_lr > 0:

@@ -12,14 +12,8 @@
 States are dicts ``{"deter": [..., deter], "stoch": [..., stoch·classes]}`` (plus the distribution
 parameters ``"logits"`` or ``"mean"``/``"std"`` from the step that made them).
 
-:meth:`RSSM.observe` (the world model's training loop over ``L`` steps) computes what ``L`` calls
-of :meth:`obs_step` compute, with less work inside the recurrence: the parts of the first layers of
-``img_in`` and ``obs_out`` that read the action and the embedding are one matmul over all steps
-before the loop (``W·[z; a] = W_z·z + W_a·a``), the prior's statistics (which feed only the KL, not
-the recurrence) one pass of ``img_out`` after it, and the ``is_first`` reset multiplies only at the
-steps that have one. The random draws keep the step-by-step order (the prior's noise, then the
-posterior's, at every step), so a seed gives the same samples. Gaussian latents run the loop as
-:func:`.fused.observe` (a hand-written backward); discrete ones through autograd.
+:meth:`RSSM.observe` is :meth:`obs_step` over a sequence; with ``backend = "fused"`` it runs as
+:func:`.accel.fused.observe` (the same maths and random draws, a hand-written backward).
 """
 
 from __future__ import annotations
@@ -28,22 +22,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cftool.agents.dreamer.networks import mlp
+from cftool.agents.dreamer.networks import HiddenGRUCell, mlp
 
 State = dict[str, torch.Tensor]
 
 
-def _tail(seq: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
-    """``seq`` without its first module (the LayerNorm → SiLU after a split first Linear)."""
-    for module in list(seq)[1:]:
-        x = module(x)
-    return x
-
-
 class RSSM(nn.Module):
-    #: Run the observe and imagination loops of Gaussian latents as :mod:`.fused`'s autograd Functions
-    #: (False: autograd through every step; the same results, slower).
-    fused_loops: bool = True
+    """``backend``: "reference" (autograd) or "fused" (:meth:`observe` as :func:`.accel.fused.observe`;
+    Gaussian latents only, the caller checks :func:`.accel.supports`)."""
 
     def __init__(
         self,
@@ -56,14 +42,18 @@ class RSSM(nn.Module):
         unimix: float = 0.01,
         min_std: float = 0.1,
         layer_norm: bool = True,
+        backend: str = "reference",
     ):
         super().__init__()
+        if backend == "fused" and discrete:
+            raise ValueError("the fused backend covers Gaussian latents (discrete = 0) only")
+        self.backend = backend
         self.deter_dim, self.stoch, self.discrete = deter, stoch, discrete
         self.unimix, self.min_std = unimix, min_std
         self.stoch_dim = stoch * discrete if discrete else stoch
         stat_dim = stoch * discrete if discrete else 2 * stoch
         self.img_in = mlp(self.stoch_dim + action_dim, hidden, 1, None, layer_norm)
-        self.gru = nn.GRUCell(hidden, deter)
+        self.gru = HiddenGRUCell(hidden, deter)
         self.img_out = mlp(deter, hidden, 1, stat_dim, layer_norm)
         self.obs_out = mlp(deter + embed_dim, hidden, 1, stat_dim, layer_norm)
 
@@ -71,10 +61,10 @@ class RSSM(nn.Module):
     def feat_dim(self) -> int:
         return self.deter_dim + self.stoch_dim
 
-    def initial(self, batch: int, device=None) -> State:
+    def initial(self, batch: int, device=None, dtype=None) -> State:
         return {
-            "deter": torch.zeros(batch, self.deter_dim, device=device),
-            "stoch": torch.zeros(batch, self.stoch_dim, device=device),
+            "deter": torch.zeros(batch, self.deter_dim, device=device, dtype=dtype),
+            "stoch": torch.zeros(batch, self.stoch_dim, device=device, dtype=dtype),
         }
 
     @staticmethod
@@ -144,47 +134,19 @@ class RSSM(nn.Module):
         return post, prior
 
     def observe(self, embed: torch.Tensor, action: torch.Tensor, is_first: torch.Tensor, state: State | None = None):
-        """Posterior and prior states over a sequence: inputs ``[B, L, ...]``, outputs dicts of ``[B, L, ...]``
-        (what ``L`` calls of :meth:`obs_step` give; the module docstring says what is batched)."""
-        if self.fused_loops and not self.discrete:
-            from cftool.agents.dreamer.fused import observe
+        """Posterior and prior states over a sequence: inputs ``[B, L, ...]`` (``action[:, t]`` is the
+        action before ``embed[:, t]``), outputs dicts of ``[B, L, ...]``, one :meth:`obs_step` a step."""
+        if self.backend == "fused":
+            from cftool.agents.dreamer.accel.fused import observe
 
             return observe(self, embed, action, is_first, state)
-        b, length = embed.shape[:2]
-        state = state or self.initial(b, embed.device)
-        first = is_first.bool()
-        resets = first.any(0).tolist()  # steps with a reset somewhere in the batch
-        keep = (~first).to(embed.dtype).unsqueeze(-1)  # [B, L, 1]
-        if any(resets):
-            action = action * keep
-        # first layers split by input, W·[z; a] = W_z·z + W_a·a and W·[h; e] = W_h·h + W_e·e (a, e: all steps)
-        lin_in, lin_obs = self.img_in[0], self.obs_out[0]
-        w_in_z, w_in_a = lin_in.weight.split([self.stoch_dim, lin_in.in_features - self.stoch_dim], 1)
-        w_obs_h, w_obs_e = lin_obs.weight.split([self.deter_dim, lin_obs.in_features - self.deter_dim], 1)
-        act_part = F.linear(action, w_in_a, lin_in.bias)  # [B, L, hidden]
-        embed_part = F.linear(embed, w_obs_e, lin_obs.bias)
-        w_in_z_t, w_obs_h_t = w_in_z.t(), w_obs_h.t()
-        deter, stoch = state["deter"], state["stoch"]
-        deters, stochs, post_stats, prior_noise = [], [], [], []
-        for t in range(length):
-            if resets[t]:
-                k = keep[:, t]
-                deter, stoch = deter * k, stoch * k
-            x = _tail(self.img_in, torch.addmm(act_part[:, t], stoch, w_in_z_t))
-            deter = self.gru(x, deter)
-            prior_noise.append(self._noise((b,), deter))  # drawn where img_step drew the prior's sample
-            stats = self._stats(_tail(self.obs_out, torch.addmm(embed_part[:, t], deter, w_obs_h_t)))
-            stoch = self._sample(stats)
-            deters.append(deter)
-            stochs.append(stoch)
-            post_stats.append(stats)
-        deter_all = torch.stack(deters, 1)
-        post = {"deter": deter_all, "stoch": torch.stack(stochs, 1)}
-        post.update({k: torch.stack([s[k] for s in post_stats], 1) for k in post_stats[0]})
-        prior_stats = self._stats(self.img_out(deter_all))
-        prior_stoch = self._sample(prior_stats, noise=torch.stack(prior_noise, 1))
-        prior = {"deter": deter_all, "stoch": prior_stoch, **prior_stats}
-        return post, prior
+        state = state or self.initial(embed.shape[0], embed.device, embed.dtype)
+        first, posts, priors = is_first.bool(), [], []
+        for t in range(embed.shape[1]):
+            state, prior = self.obs_step(state, action[:, t], embed[:, t], first[:, t])
+            posts.append(state)
+            priors.append(prior)
+        return tuple({k: torch.stack([s[k] for s in seq], 1) for k in seq[0]} for seq in (posts, priors))
 
     # --- KL --------------------------------------------------------------------------------------
     def kl(self, post: dict[str, torch.Tensor], prior: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -22,6 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cftool.agents.dreamer.accel import backend_used
 from cftool.agents.dreamer.networks import (
     Decoder,
     mlp,
@@ -57,6 +58,7 @@ class WorldModel(nn.Module):
             cfg.unimix,
             cfg.gaussian_min_std,
             cfg.layer_norm,
+            backend_used(cfg),
         )
         feat = self.rssm.feat_dim
         self.decoder = Decoder(

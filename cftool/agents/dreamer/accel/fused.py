@@ -1,32 +1,20 @@
 """The two recurrences of a Dreamer update as autograd Functions with hand-written backward passes.
 
-Autograd through the world model's posterior loop (:func:`observe`, ``L`` steps of ``B`` sequences)
-and the actor's imagination (:func:`imagine`, ``H`` steps from ``N`` start states) records and
-replays every small operation of every step, and forms each weight's gradient as one small product
-and one accumulation per step. Here each loop is one :class:`torch.autograd.Function`: the forward
-runs without recording and keeps what the backward needs; the backward walks the steps in reverse
-with the derivative kernels autograd itself calls (``native_layer_norm_backward``, ``silu_backward``,
-``softplus_backward``, ``tanh_backward``, ``sigmoid_backward``) and leaves the weight gradients to the
-end, one product over all steps each (``∂W = Σ_t g_tᵀ x_t = Gᵀ X``). The imagination's ``N``
-rollouts are independent, so with two or more torch threads its rows run as two blocks on two
-threads (one torch thread each; measured on the 2-core machine, the main thread's CPU time of an
-imagination forward + backward fell from 48–60 ms with both threads inside each operation to 39–50 ms).
+Autograd through the posterior loop (:func:`observe`, ``L`` steps of ``B`` sequences) and the
+imagination (:func:`imagine`, ``H`` steps from ``N`` starts) records every small operation of every
+step and forms each weight's gradient one step at a time. Here each loop is one
+:class:`torch.autograd.Function`: the forward records nothing and keeps what the backward needs; the
+backward walks the steps in reverse with the derivative kernels autograd itself calls
+(``native_layer_norm_backward``, ``silu_backward``, ``softplus_backward``, ``tanh_backward``,
+``sigmoid_backward``) and forms each weight gradient once over all steps (``∂W = Gᵀ X``). The parts
+of the first layers that read the action or the embedding are one product over all steps before
+the loop (``W·[z; a] = W_z·z + W_a·a``), the prior's statistics one pass after it, and with two or
+more torch threads the imagination's independent rows run as two blocks on two threads.
 
-The maths are those of :class:`~cftool.agents.dreamer.rssm.RSSM` and the actor, step for step:
-
-* an ``mlp`` hidden layer: ``a = SiLU(LayerNorm(x Wᵀ))`` (``Linear`` with a bias and no LayerNorm
-  when ``layer_norm`` is off);
-* :class:`torch.nn.GRUCell` (its CPU formulation, operation for operation):
-  ``r, z = σ(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z})``,
-  ``n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))``, ``h' = (h − n) ⊙ z + n``;
-* Gaussian latents ``z = μ + σ ε`` with ``σ = softplus(raw) + σ_min``; the actor's
-  ``σ = σ_min + (σ_max − σ_min) · sigmoid(raw + b₀)``, ``u = μ + σ ε``, ``a = tanh(u)``;
-
-and the random numbers are drawn by the same generator calls in the same order as the step-by-step
-formulation's, so a seed gives the same samples. Covered: Gaussian latents, dynamics gradients and a
-frozen RSSM during imagination (the update's case); the callers use autograd otherwise.
-``tests/test_dreamer_update.py`` checks samples, losses and every parameter's gradient against the
-former autograd formulation (float64, relative 1e-8).
+The maths and the random draws (same generator calls, same order) are the reference modules'
+(:class:`~..rssm.RSSM` with :class:`~..networks.HiddenGRUCell`, the actor of :mod:`..behavior`);
+``tests/test_dreamer_update.py`` compares them with the live reference backend. Covered: Gaussian
+latents, dynamics gradients, a frozen RSSM in the imagination (:func:`cftool.agents.dreamer.accel.supports`).
 """
 
 from __future__ import annotations
@@ -320,7 +308,7 @@ def _part(x: Tensor, weight: Tensor, bias: Tensor | None, dtype: torch.dtype | N
 def observe(rssm, embed: Tensor, action: Tensor, is_first: Tensor, state: dict[str, Tensor] | None = None):
     """:meth:`RSSM.observe` for Gaussian latents: the same (posterior, prior) dicts ``[B, L, ·]``."""
     b = embed.shape[0]
-    state = state or rssm.initial(b, embed.device)
+    state = state or rssm.initial(b, embed.device, embed.dtype)
     first = is_first.bool()
     resets = tuple(first.any(0).tolist())  # steps with a reset somewhere in the batch
     keep = (~first).to(embed.dtype).unsqueeze(-1)  # [B, L, 1]
@@ -579,6 +567,12 @@ def imagination_noise(stoch: Tensor, action_dim: int, horizon: int) -> list[tupl
         )
         for _ in range(horizon)
     ]
+
+
+def covers_imagination(rssm, start: dict[str, Tensor]) -> bool:
+    """Whether :func:`imagine` computes a rollout's gradients: the RSSM's parameters and the start
+    states take none (the update's rollout, under ``_FrozenParams``); else autograd runs it."""
+    return not any(t.requires_grad for t in (*rssm.parameters(), start["deter"], start["stoch"]))
 
 
 def imagine(
