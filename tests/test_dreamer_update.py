@@ -8,14 +8,14 @@ losses, the latent samples, every parameter's gradient and whole updates (the pa
 
 Tolerances. float32 products run in float64, where the two backends differ only in the order of
 floating-point operations (∼1e-16 relative each, grown by the L-step recurrence): losses and samples
-to 1e-10, gradients to 1e-8 (measured: ≤ 1e-12). Whole updates run in float32 as training does:
-metrics to 1e-4, parameters to 1e-5 relative (Adam's first steps are ±lr·g/(|g| + ε), smooth in g, so
-float32 gradient rounding moves them by ∼1e-7 relative). bfloat16 products round each product's
-result to 8 bits (relative 2⁻⁹); the backends round at different places (the fused loops take the
-action's and the embedding's parts of a first layer as separate products and add the bias in float32),
-so they differ by bfloat16 rounding, not by any systematic amount: losses to 0.5 %, every gradient
-to 5 % in relative norm (measured below), parameters after an update to 5 % of the step in relative
-norm; and each bfloat16 result differs from its float32 one, so the products did run in bfloat16.
+to 1e-10, gradients to 1e-8. Whole updates run in float32 as training does: metrics to 1e-4, the
+parameters as :func:`assert_updates_close` says. bfloat16 products round each product's result to 8
+bits (relative 2⁻⁹) and the backends round at different places (the fused loops take a first layer's
+action and embedding parts as separate products and add the bias in float32), so they differ by
+bfloat16 rounding, not by a systematic amount: losses to 0.5 %, every gradient and latent sample to
+5 % in relative norm (measured: ≤ 1.7 % and ≤ 0.4 %), whole updates' metrics to 5 % and their steps as
+:func:`assert_updates_close` says; each bfloat16 result differs from its float32 one, so the products
+did run in bfloat16.
 """
 
 from __future__ import annotations
@@ -153,7 +153,6 @@ def assert_bfloat16_close(new: dict, ref: dict, rtol: float, what: str) -> None:
     assert new.keys() == ref.keys()
     worst = {name: rel_norm(new[name], ref[name]) for name in ref}
     name = max(worst, key=worst.get)
-    print("MEASURED", what, name, f"{worst[name]:.3e}")
     assert worst[name] < rtol, f"{what} {name}: {worst[name]:.2%} apart"
 
 
@@ -247,12 +246,28 @@ def parameters(agent: DreamerAgent) -> dict[str, torch.Tensor]:
     } | {f"slow_critic.{name}": p.detach().clone() for name, p in agent.ac.slow_critic.named_parameters()}
 
 
+def assert_updates_close(before: dict, after: dict, ref_after: dict, dtype: str) -> None:
+    """The parameters after updates on both backends (module docstring). float32: to 1e-5 relative and
+    2e-5 absolute — Adam's step lr·g/(|g| + ε) changes by up to lr·δg/ε for a gradient rounding δg, and
+    float32 rounds a gradient entry near zero by ∼1e-7 of the largest (lr 6e-4, ε 1e-5: ∼6e-6; measured
+    ≤ 7.5e-6). bfloat16: the steps θ' − θ within 50 % in relative norm per tensor — Adam gives every
+    entry a step of about lr whatever its size, so entries whose gradient is below bfloat16's rounding
+    may flip sign (measured ≤ 25 %); steps of unrelated gradients would be √2 = 141 % apart."""
+    if dtype == "float32":
+        for key in ref_after:
+            torch.testing.assert_close(after[key], ref_after[key], rtol=1e-5, atol=2e-5, msg=key)
+    else:
+        steps = {k: after[k] - before[k] for k in before}
+        assert_bfloat16_close(steps, {k: ref_after[k] - before[k] for k in before}, 0.5, "step of")
+
+
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
 @pytest.mark.parametrize("name", list(CONFIGS))
 def test_whole_updates_fused_match_reference(name, dtype):
     """float32 parameters as training has them, two whole updates (world model, actor, α, critic, fused
     Adam/AdamW, clipping; the tiny configs refresh the slow critic at update 2): the metrics and every
-    parameter afterwards."""
+    parameter afterwards (:func:`assert_updates_close`); the second update's losses are those of the
+    parameters after the first."""
     agents = {backend: supported_agent(name, dtype, backend) for backend in BACKENDS}
     before = parameters(agents["reference"])
     assert all(torch.equal(before[k], v) for k, v in parameters(agents["fused"]).items())
@@ -268,12 +283,7 @@ def test_whole_updates_fused_match_reference(name, dtype):
         for key in ref:
             assert new[key] == pytest.approx(ref[key], rel=rel, abs=rel * 1e-2), key
     after, ref_after = parameters(agents["fused"]), parameters(agents["reference"])
-    if dtype == "float32":
-        for key in ref_after:
-            torch.testing.assert_close(after[key], ref_after[key], rtol=1e-5, atol=1e-6, msg=key)
-    else:  # the steps θ' − θ of both, in relative norm
-        steps = {k: after[k] - before[k] for k in before}
-        assert_bfloat16_close(steps, {k: ref_after[k] - before[k] for k in before}, 5e-2, "step of")
+    assert_updates_close(before, after, ref_after, dtype)
     assert agents["fused"].ac.updates == agents["reference"].ac.updates == 2
 
 
@@ -308,11 +318,7 @@ def test_default_6p2z_update_fused_matches_reference(dtype):
     rel = 1e-3 if dtype == "float32" else 5e-2
     for key in metrics["reference"]:
         assert metrics["fused"][key] == pytest.approx(metrics["reference"][key], rel=rel, abs=rel * 1e-2), key
-    after, ref_after = parameters(agents["fused"]), parameters(agents["reference"])
-    steps = {k: after[k] - before[k] for k in before}
-    assert_bfloat16_close(
-        steps, {k: ref_after[k] - before[k] for k in before}, 1e-3 if dtype == "float32" else 5e-2, "step of"
-    )
+    assert_updates_close(before, parameters(agents["fused"]), parameters(agents["reference"]), dtype)
 
 
 # --- where the fused backend does not reach ------------------------------------------------------------
