@@ -11,9 +11,10 @@ floating-point operations (∼1e-16 relative each, grown by the L-step recurrenc
 to 1e-10, gradients to 1e-8. Whole updates run in float32 as training does: metrics to 1e-4, the
 parameters as :func:`assert_updates_close` says. bfloat16 products round each product's result to 8
 bits (relative 2⁻⁹) and the backends round at different places (the fused loops take a first layer's
-action and embedding parts as separate products and add the bias in float32), so they differ by
+action and embedding parts as separate products, add the bias in float32 and run the GRU's products
+in bfloat16, where the reference's ``nn.GRUCell`` keeps float32), so they differ by
 bfloat16 rounding, not by a systematic amount: losses to 0.5 %, every gradient and latent sample to
-5 % in relative norm (measured: ≤ 1.7 % and ≤ 0.4 %), whole updates' metrics to 5 % and their steps as
+5 % in relative norm (measured: ≤ 2.4 % and ≤ 0.4 %), whole updates' metrics to 5 % and their steps as
 :func:`assert_updates_close` says; each bfloat16 result differs from its float32 one, so the products
 did run in bfloat16.
 """
@@ -252,7 +253,7 @@ def assert_updates_close(before: dict, after: dict, ref_after: dict, dtype: str)
     float32 rounds a gradient entry near zero by ∼1e-7 of the largest (lr 6e-4, ε 1e-5: ∼6e-6; measured
     ≤ 7.5e-6). bfloat16: the steps θ' − θ within 50 % in relative norm per tensor — Adam gives every
     entry a step of about lr whatever its size, so entries whose gradient is below bfloat16's rounding
-    may flip sign (measured ≤ 25 %); steps of unrelated gradients would be √2 = 141 % apart."""
+    may flip sign (measured ≤ 28 %); steps of unrelated gradients would be √2 = 141 % apart."""
     if dtype == "float32":
         for key in ref_after:
             torch.testing.assert_close(after[key], ref_after[key], rtol=1e-5, atol=2e-5, msg=key)
@@ -288,7 +289,7 @@ def test_whole_updates_fused_match_reference(name, dtype):
 
 
 def test_bfloat16_runs_in_bfloat16():
-    """The bfloat16 losses and gradients differ from the float32 ones on both backends, the GRU's too."""
+    """The bfloat16 losses and gradients differ from the float32 ones on both backends."""
     results = {}
     for dtype in ("float32", "bfloat16"):
         for backend in BACKENDS:
@@ -502,7 +503,6 @@ def test_bfloat16_hidden_layers_compute_in_bfloat16_and_keep_float32_parameters(
     hidden += [m for m in half.ac.modules() if isinstance(m, HiddenLinear)]
     assert hidden and all(m.compute_dtype is torch.bfloat16 for m in hidden)
     assert all(m.compute_dtype is None for m in full.wm.modules() if isinstance(m, HiddenLinear))
-    assert half.wm.rssm.gru.compute_dtype is torch.bfloat16 and full.wm.rssm.gru.compute_dtype is None
     for head in (half.wm.decoder.mean, half.wm.reward_head.net[-1], half.ac.critic.net[-1], half.ac.actor.net[-1]):
         assert type(head) is nn.Linear  # output layers: float32
     assert all(p.dtype == torch.float32 for p in (*half.wm.parameters(), *half.ac.parameters()))
@@ -518,19 +518,6 @@ def test_bfloat16_hidden_layers_compute_in_bfloat16_and_keep_float32_parameters(
     half.load_state_dict(state)
     for (name, p), (_, q) in zip(full.wm.named_parameters(), half.wm.named_parameters()):
         assert torch.equal(p, q), name
-
-
-def test_the_gru_with_a_compute_dtype_is_torchs_cell():
-    """:class:`HiddenGRUCell`'s own formulation (the one a compute dtype runs) is ``nn.GRUCell``'s: with
-    float64 products it gives torch's float32 cell to float32 precision."""
-    from cftool.agents.dreamer.networks import HiddenGRUCell
-
-    torch.manual_seed(0)
-    cell = HiddenGRUCell(6, 5)
-    x, h = torch.randn(4, 6), torch.randn(4, 5)
-    expected = cell(x, h)
-    cell.compute_dtype = torch.float64
-    torch.testing.assert_close(cell(x, h), expected, rtol=1e-5, atol=1e-6)
 
 
 def test_compute_dtype_is_validated():

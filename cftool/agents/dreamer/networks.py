@@ -53,33 +53,11 @@ class HiddenLinear(nn.Linear):
         return nn.functional.linear(x.to(dtype), self.weight.to(dtype), bias).to(x.dtype)
 
 
-class HiddenGRUCell(nn.GRUCell):
-    """``nn.GRUCell`` (same parameters and names) whose two products run in :attr:`compute_dtype` when one
-    is set, as :class:`HiddenLinear`'s (the biases and the gates stay float32):
-    ``r, z = σ(W_i{r,z} x + b_i{r,z} + W_h{r,z} h + b_h{r,z})``, ``n = tanh(W_in x + b_in + r ⊙ (W_hn h + b_hn))``,
-    ``h' = (h − n) ⊙ z + n``; float32 is torch's own cell."""
-
-    compute_dtype: torch.dtype | None = None
-
-    def forward(self, x: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        dtype = self.compute_dtype
-        if dtype is None:
-            return super().forward(x, h)
-        gi = nn.functional.linear(x.to(dtype), self.weight_ih.to(dtype)).to(x.dtype) + self.bias_ih
-        gh = nn.functional.linear(h.to(dtype), self.weight_hh.to(dtype)).to(h.dtype) + self.bias_hh
-        d = h.shape[-1]
-        rz = torch.sigmoid(gi[..., : 2 * d] + gh[..., : 2 * d])
-        r, z = rz[..., :d], rz[..., d:]
-        n = torch.tanh(gi[..., 2 * d :] + r * gh[..., 2 * d :])
-        return (h - n) * z + n
-
-
 def set_compute_dtype(module: nn.Module, name: str) -> None:
-    """Every :class:`HiddenLinear` and :class:`HiddenGRUCell` in ``module`` computes in ``name`` (a
-    :data:`COMPUTE_DTYPES` key)."""
+    """Every :class:`HiddenLinear` in ``module`` computes in ``name`` (a :data:`COMPUTE_DTYPES` key)."""
     dtype = COMPUTE_DTYPES[name]
     for sub in module.modules():
-        if isinstance(sub, (HiddenLinear, HiddenGRUCell)):
+        if isinstance(sub, HiddenLinear):
             sub.compute_dtype = dtype
 
 

@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cftool.agents.dreamer.networks import HiddenGRUCell, mlp
+from cftool.agents.dreamer.networks import mlp
 
 State = dict[str, torch.Tensor]
 
@@ -53,7 +53,7 @@ class RSSM(nn.Module):
         self.stoch_dim = stoch * discrete if discrete else stoch
         stat_dim = stoch * discrete if discrete else 2 * stoch
         self.img_in = mlp(self.stoch_dim + action_dim, hidden, 1, None, layer_norm)
-        self.gru = HiddenGRUCell(hidden, deter)
+        self.gru = nn.GRUCell(hidden, deter)
         self.img_out = mlp(deter, hidden, 1, stat_dim, layer_norm)
         self.obs_out = mlp(deter + embed_dim, hidden, 1, stat_dim, layer_norm)
 

@@ -12,9 +12,10 @@ the loop (``W·[z; a] = W_z·z + W_a·a``), the prior's statistics one pass afte
 more torch threads the imagination's independent rows run as two blocks on two threads.
 
 The maths and the random draws (same generator calls, same order) are the reference modules'
-(:class:`~..rssm.RSSM` with :class:`~..networks.HiddenGRUCell`, the actor of :mod:`..behavior`);
-``tests/test_dreamer_update.py`` compares them with the live reference backend. Covered: Gaussian
-latents, dynamics gradients, a frozen RSSM in the imagination (:func:`cftool.agents.dreamer.accel.supports`).
+(:class:`~..rssm.RSSM`, the actor of :mod:`..behavior`) but for one rounding: with ``compute_dtype``
+bfloat16 the GRU's products run in bfloat16 here, in float32 in the reference's ``nn.GRUCell``.
+``tests/test_dreamer_update.py`` compares the two backends. Covered: Gaussian latents, dynamics
+gradients, a frozen RSSM in the imagination (:func:`cftool.agents.dreamer.accel.supports`).
 """
 
 from __future__ import annotations
