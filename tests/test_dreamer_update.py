@@ -144,8 +144,8 @@ def as_float64(agent: DreamerAgent) -> DreamerAgent:
 
 def rel_norm(new: torch.Tensor, ref: torch.Tensor) -> float:
     """‖new − ref‖ / ‖ref‖ (0 when both are zero)."""
-    scale = float(ref.norm())
-    diff = float((new - ref).norm())
+    scale = float(ref.detach().norm())
+    diff = float((new - ref).detach().norm())
     return diff / scale if scale > 0 else diff
 
 
@@ -373,21 +373,29 @@ def test_backend_is_validated():
         tiny_config("6p2z", backend="cuda").validate()
 
 
+def test_run_tags_name_the_backend_that_runs():
+    """The run's ``dreamer_backend_used`` tag (the registry's run tags): "fused" where the fused backend
+    covers the model, "reference" where it is asked for or where fused falls back."""
+    from cftool.agents.dreamer import BACKEND_TAG, KIND
+
+    assert KIND.run_tags(tiny_config("6p2z", discrete=0))[BACKEND_TAG] == "fused"
+    assert KIND.run_tags(tiny_config("6p2z", discrete=0, backend="reference"))[BACKEND_TAG] == "reference"
+    assert KIND.run_tags(tiny_config("6p2z"))[BACKEND_TAG] == "reference"  # discrete latents
+
+
+@pytest.mark.slow
 def test_runs_log_the_backend_that_ran(tmp_path, monkeypatch):
     """``model.backend`` (asked for) is a param with the config; the ``dreamer_backend_used`` tag says
     which one ran: the tiny config's discrete latents fall back to the reference backend."""
     from cftool import tracking
-    from cftool.agents.dreamer import BACKEND_TAG, KIND
+    from cftool.agents.dreamer import BACKEND_TAG
     from cftool.agents.dreamer.train import train_dreamer
     from cftool.spec import SPEC_DIR
 
-    assert KIND.run_tags(tiny_config("6p2z", discrete=0))[BACKEND_TAG] == "fused"
-    assert KIND.run_tags(tiny_config("6p2z", discrete=0, backend="reference"))[BACKEND_TAG] == "reference"
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    result = train_dreamer(
-        tiny_config("6p2z", total_steps=30, eval_every=30), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False
-    )
+    config = tiny_config("6p2z", total_steps=20, eval_every=20, eval_n=2, eval_num_envs=2)
+    result = train_dreamer(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     run = tracking.find_run(result.run_id, tracking_uri=uri)
     assert run.params["model.backend"] == "fused" and run.tags[BACKEND_TAG] == "reference"
 
