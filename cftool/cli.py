@@ -635,6 +635,7 @@ def _train_command(
 
     kind = registry.get(kind_name)
     _check_seeds_options(seeds, seed, resume, parallel, ray_address)
+    check_tracking_store(tracking_uri)  # an unusable store: one line now, before torch loads or a run exists
     options = {**options, "--seed": ("seed", seed), "--eval-every": ("eval_every", eval_every)}
     given = {name: pair for name, pair in options.items() if pair[1] is not None}
     module = kind.training()

@@ -35,6 +35,7 @@ object), ``episodes.csv`` (seed, success, steps, return per episode), the spec f
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -173,6 +174,28 @@ def _one_line(exc: BaseException) -> str:
 # --- the evaluation ------------------------------------------------------------------------------
 
 
+def _unwritable(path: Path) -> str | None:
+    """Why ``path`` cannot be written, or None: an existing file must open for writing (opened for
+    appending, so nothing changes), a new one must be creatable in its folder (a probe file,
+    removed at once). Checked before the evaluation, so a figure that cannot be written fails in
+    seconds and no evaluation run is logged without it."""
+    import tempfile
+
+    try:
+        if path.exists():
+            if path.is_dir():
+                return "it is a folder"
+            with open(path, "ab"):
+                pass
+        else:
+            fd, probe = tempfile.mkstemp(prefix=".cftool-check-", suffix=path.suffix, dir=path.parent)
+            os.close(fd)
+            os.unlink(probe)
+    except OSError as exc:
+        return exc.strerror or type(exc).__name__
+    return None
+
+
 def check_options(n: int, seed: int, num_envs: int, figure: Path | None = None, dataset_id: str | None = None) -> None:
     """Argument checks that need no store and no model (raise :class:`EvaluateError`)."""
     from cftool.evaluation import evaluation_seeds
@@ -194,6 +217,9 @@ def check_options(n: int, seed: int, num_envs: int, figure: Path | None = None, 
             )
         if not figure.parent.resolve().is_dir():
             raise EvaluateError(f"--figure {figure}: no folder {figure.parent}")
+        reason = _unwritable(figure)
+        if reason is not None:
+            raise EvaluateError(f"--figure {figure}: cannot write there ({reason})")
     if dataset_id is not None:
         from cftool.data import DatasetIdError, parse_dataset_id
 

@@ -795,8 +795,9 @@ def check_store(tracking_uri: str | None = None, timeout: float = STORE_CHECK_TI
     a ``sqlite:///`` file (its folder exists and takes new files; an existing file is a SQLite
     database and, if it has tables, an MLflow store), a tracking server (something answers HTTP at
     its address: MLflow itself retries for minutes), a database server (its port takes a
-    connection), a folder (file store), the scheme (one MLflow knows). Raises :class:`StoreError`
-    with one line that names the URI and what is wrong; ``usage`` is set for a malformed URI.
+    connection), a folder (file store: one MLflow still opens, i.e. with ``MLFLOW_ALLOW_FILE_STORE``
+    true, else a usage error), the scheme (one MLflow knows). Raises :class:`StoreError` with one
+    line that names the URI and what is wrong; ``usage`` is set for a malformed URI.
     """
     uri = resolve_tracking_uri(tracking_uri)
     parsed = urlparse(uri)
@@ -816,6 +817,12 @@ def check_store(tracking_uri: str | None = None, timeout: float = STORE_CHECK_TI
         _check_port(parsed.hostname, parsed.port or _DB_PORTS[base], timeout, fail)
     elif scheme in ("", "file") or (len(scheme) == 1 and os.name == "nt"):
         _check_folder(local_path_of(uri), fail)
+        if _file_store_refused():
+            fail(
+                "a folder is MLflow's file store, which MLflow refuses (maintenance mode): use a database, "
+                f"e.g. --tracking-uri sqlite:///{_sqlite_suggestion(uri)}, or set MLFLOW_ALLOW_FILE_STORE=true",
+                usage=True,
+            )
     elif scheme not in _OTHER_SCHEMES and scheme not in _plugin_schemes():
         known = (
             "sqlite:///FILE.db, http(s)://HOST:PORT (a tracking server), postgresql://, mysql://, mssql://, "
@@ -823,6 +830,31 @@ def check_store(tracking_uri: str | None = None, timeout: float = STORE_CHECK_TI
         )
         fail(f"unknown scheme {scheme!r}; MLflow takes {known}", usage=True)
     return uri
+
+
+def _file_store_refused() -> bool:
+    """Whether MLflow refuses a folder as its tracking store: MLflow 3.7+ raises "in maintenance
+    mode" when it opens one, unless ``MLFLOW_ALLOW_FILE_STORE`` is true. Read from MLflow's own
+    source text, not by importing it (seconds); an MLflow whose source cannot be read is assumed to
+    refuse."""
+    from importlib import metadata
+
+    if os.environ.get("MLFLOW_ALLOW_FILE_STORE", "").strip().lower() in ("true", "1"):
+        return False
+    try:
+        source = metadata.distribution("mlflow").locate_file("mlflow/environment_variables.py")
+        return "MLFLOW_ALLOW_FILE_STORE" in Path(str(source)).read_text()
+    except (metadata.PackageNotFoundError, OSError, UnicodeDecodeError):
+        return True
+
+
+def _sqlite_suggestion(uri: str) -> str:
+    """A SQLite file for a file-store URI, as the path after ``sqlite:///``: ``mlflow.db`` in the
+    folder if it exists, else the folder's name with ``.db`` (``./store`` → ``store.db``)."""
+    path = local_path_of(uri)
+    if path is None:
+        return "mlflow.db"
+    return str(path / "mlflow.db" if path.is_dir() else path.with_name(f"{path.name}.db"))
 
 
 def _plugin_schemes() -> set[str]:

@@ -186,14 +186,35 @@ def test_check_store_finds_each_unusable_uri_at_once(tmp_path, case):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"]  # nothing created, the file untouched
 
 
-def test_check_store_accepts_usable_stores_and_creates_nothing(tmp_path, uri):
+def test_check_store_accepts_usable_stores_and_creates_nothing(tmp_path, uri, monkeypatch):
     assert tracking.check_store(uri) == uri  # an existing MLflow store
     new = tmp_path / "new"
     new.mkdir()
     assert tracking.check_store(f"sqlite:///{new}/m.db") == f"sqlite:///{new}/m.db"
+    monkeypatch.setenv("MLFLOW_ALLOW_FILE_STORE", "true")  # MLflow opens a folder store only then
     assert tracking.check_store(str(tmp_path / "filestore")) == str(tmp_path / "filestore")
     assert tracking.check_store("sqlite://") == "sqlite://"  # in memory
     assert list(new.iterdir()) == [] and not (tmp_path / "filestore").exists()
+
+
+@pytest.mark.parametrize("form", ["plain", "file-uri", "existing"])
+def test_a_folder_store_that_mlflow_refuses_is_a_usage_error(tmp_path, monkeypatch, form):
+    """MLflow 3.7+ refuses a folder (its file store, "in maintenance mode") with an 81-line traceback
+    when the first run is created; check_store says so at once, as a usage error, creating nothing."""
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    folder = tmp_path / "store"
+    if form == "existing":
+        folder.mkdir()
+    uri = f"file://{folder}" if form == "file-uri" else str(folder)
+    with pytest.raises(tracking.StoreError) as info:
+        tracking.check_store(uri)
+    message = str(info.value)
+    assert info.value.usage and "\n" not in message
+    suggested = f"{folder}/mlflow.db" if form == "existing" else f"{folder}.db"
+    assert "MLflow's file store" in message and f"--tracking-uri sqlite:///{suggested}," in message
+    assert "MLFLOW_ALLOW_FILE_STORE=true" in message
+    assert sorted(p.name for p in tmp_path.iterdir()) == (["store"] if form == "existing" else [])
+    assert form != "existing" or not any(folder.iterdir())  # nothing created in it either
 
 
 def test_check_store_names_what_is_wrong_with_an_existing_file(tmp_path):

@@ -1,0 +1,113 @@
+"""Bad input found late or as a traceback (issue 37, item 6): one line, the right exit code, before
+any work starts or any run or file exists."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+from cftool.cli import app
+
+runner = CliRunner()
+
+
+def one_line(result, code: int = 2) -> str:
+    """The one ``Error: ...`` line of a refused command (no traceback, nothing on stdout)."""
+    assert result.exit_code == code, result.output
+    assert result.exception is None or isinstance(result.exception, SystemExit), result.exception
+    assert "Traceback" not in result.output and result.stdout == ""
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error: "), result.stderr
+    return lines[0]
+
+
+@pytest.fixture
+def cwd(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    monkeypatch.delenv("MLFLOW_ALLOW_FILE_STORE", raising=False)
+    return tmp_path
+
+
+@pytest.fixture
+def no_evaluation(monkeypatch):
+    """Fail the test if an evaluation (or a training) starts."""
+    import cftool.evaluation
+
+    def refuse(*args, **kwargs):
+        raise AssertionError("the evaluation ran")
+
+    monkeypatch.setattr(cftool.evaluation, "evaluate_policy", refuse)
+
+
+# --- a folder as --tracking-uri ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["train-sac", "--filter", "6p2z", "--steps", "10"],
+        ["train-dreamer", "--filter", "6p2z", "--steps", "10"],
+        ["train-sac", "--filter", "6p2z", "--seeds", "0-1"],
+        ["evaluate", "--policy", "zero", "--filter", "6p2z", "--n", "5", "--no-progress"],
+        ["compare", "--filter", "6p2z", "--no-log"],
+        [
+            "collect",
+            "--filter",
+            "6p2z",
+            "--policy",
+            "sac-seed0",
+            "--episodes",
+            "1",
+            "--dataset-id",
+            "cftool/6p2z-run-v0",
+        ],
+    ],
+    ids=["train-sac", "train-dreamer", "seeds", "evaluate", "compare", "collect"],
+)
+def test_a_folder_tracking_uri_is_one_usage_error_before_any_work(cwd, no_evaluation, command):
+    """MLflow 3.7+ refuses its file store with an 81-line traceback once the run is created (for
+    train-sac after loading torch; for evaluate after the whole evaluation)."""
+    result = runner.invoke(app, [*command, "--tracking-uri", str(cwd / "store")])
+    line = one_line(result, 2)
+    assert "MLflow's file store" in line and f"--tracking-uri sqlite:///{cwd / 'store'}.db" in line
+    assert sorted(p.name for p in cwd.iterdir()) == []  # no folder, no mlflow.db, no dataset, no compare-*/
+
+
+# --- evaluate --figure that cannot be written ------------------------------------------------------
+
+
+def _unwritable_figure(tmp_path: Path) -> Path:
+    """A PNG path in a folder that refuses new files (for root too: /proc takes no files)."""
+    if os.geteuid() == 0:
+        return Path("/proc/cftool-figure.png")
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    return folder / "figure.png"
+
+
+def test_evaluate_with_an_unwritable_figure_fails_before_evaluating_or_logging(cwd, no_evaluation):
+    """It used to evaluate, fail to draw, and log a FINISHED evaluation run that `compare` then
+    showed as a baseline row."""
+    figure = _unwritable_figure(cwd)
+    db = cwd / "m.db"
+    args = ["evaluate", "--policy", "zero", "--filter", "6p2z", "--n", "5", "--no-progress"]
+    result = runner.invoke(app, [*args, "--figure", str(figure), "--tracking-uri", f"sqlite:///{db}"])
+    line = one_line(result, 2)
+    assert f"--figure {figure}: cannot write there (" in line
+    assert not db.exists() and not figure.exists()
+
+
+def test_evaluate_figure_probe_leaves_nothing_and_keeps_an_existing_file(tmp_path):
+    from cftool.evaluate import _unwritable
+
+    new = tmp_path / "new.png"
+    assert _unwritable(new) is None and list(tmp_path.iterdir()) == []
+    old = tmp_path / "old.png"
+    old.write_bytes(b"kept")
+    assert _unwritable(old) is None and old.read_bytes() == b"kept"
+    assert _unwritable(tmp_path) == "it is a folder"
