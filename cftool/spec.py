@@ -289,6 +289,8 @@ def load_spec(path: str | Path) -> FilterSpec:
         raw = yaml.safe_load(path.read_text())
     except FileNotFoundError:
         raise SpecError(f"{path}: no such spec file") from None
+    except UnicodeDecodeError as exc:  # a binary file (an image, an archive) given as --spec
+        raise SpecError(f"{path}: not a text file (byte {exc.start} is not UTF-8); a spec file is YAML text") from None
     except (OSError, yaml.YAMLError) as exc:
         raise SpecError(f"{path}: not readable YAML ({' '.join(str(exc).split())})") from None
     if not isinstance(raw, dict):
@@ -309,7 +311,11 @@ def _tuples(value):
 
 
 def _one_line(exc: ValidationError) -> str:
-    err = exc.errors()[0]
+    errors = exc.errors()
+    unknown = next((e for e in errors if e["type"] == "extra_forbidden"), None)
+    if unknown is not None:  # a misspelt key also makes its right spelling "missing": name the typo
+        return _unknown_key(unknown["loc"], errors)
+    err = errors[0]
     loc = ".".join(str(p) for p in err["loc"])
     msg = err["msg"]
     if msg.startswith("Value error, "):
@@ -321,6 +327,44 @@ def _one_line(exc: ValidationError) -> str:
         msg = "unknown key"
     more = f" (and {len(exc.errors()) - 1} more)" if len(exc.errors()) > 1 else ""
     return f"field '{loc}': {msg}{more}" if loc else f"{msg}{more}"
+
+
+def _unknown_key(loc: tuple, errors: list[dict]) -> str:
+    """``field 'maskz': unknown key (did you mean 'masks'?)``: the closest key the model takes at
+    that place, preferring one reported missing there; a missing key so explained is not counted
+    among the other errors."""
+    import difflib
+
+    parent, key = tuple(loc[:-1]), str(loc[-1])
+    missing = [str(e["loc"][-1]) for e in errors if e["type"] == "missing" and tuple(e["loc"][:-1]) == parent]
+    close = difflib.get_close_matches(key, missing, n=1, cutoff=0.6) or difflib.get_close_matches(
+        key, [k for k in _keys_at(parent) if k != key], n=1, cutoff=0.6
+    )
+    hint = f" (did you mean '{close[0]}'?)" if close else ""
+    explained = {(*parent, close[0])} if close and close[0] in missing else set()
+    others = sum(1 for e in errors if tuple(e["loc"]) not in explained | {tuple(loc)})
+    more = f" (and {others} more)" if others else ""
+    return f"field '{'.'.join(str(p) for p in loc)}': unknown key{hint}{more}"
+
+
+def _keys_at(loc: tuple) -> list[str]:
+    """The keys the spec model takes at ``loc`` (e.g. ``("masks", 0)``: a mask's keys); [] if unknown."""
+    import typing
+
+    model: type[BaseModel] = FilterSpec
+    for part in loc:
+        if isinstance(part, int):
+            continue  # an item of a tuple field: its model was found with the field
+        field = model.model_fields.get(str(part))
+        if field is None:
+            return []
+        annotation = field.annotation
+        while typing.get_args(annotation) and not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            annotation = next((a for a in typing.get_args(annotation) if a is not type(None) and a is not Ellipsis))
+        if not (isinstance(annotation, type) and issubclass(annotation, BaseModel)):
+            return []
+        model = annotation
+    return list(model.model_fields)
 
 
 def resolve_spec(filter_name: str | None = None, spec_file: str | Path | None = None) -> FilterSpec:

@@ -111,3 +111,70 @@ def test_evaluate_figure_probe_leaves_nothing_and_keeps_an_existing_file(tmp_pat
     old.write_bytes(b"kept")
     assert _unwritable(old) is None and old.read_bytes() == b"kept"
     assert _unwritable(tmp_path) == "it is a folder"
+
+
+# --- spec files ----------------------------------------------------------------------------------
+
+
+def _spec_with(tmp_path: Path, edit) -> Path:
+    import yaml
+
+    from cftool.spec import SPEC_DIR
+
+    raw = yaml.safe_load((SPEC_DIR / "6p2z.yaml").read_text())
+    edit(raw)
+    path = tmp_path / "typo.yaml"
+    path.write_text(yaml.safe_dump(raw, sort_keys=False))
+    return path
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda r: r.update(maskz=r.pop("masks")), "field 'maskz': unknown key (did you mean 'masks'?)"),
+        (
+            lambda r: r["masks"][2].update(paramter=r["masks"][2].pop("parameter")),
+            "field 'masks.2.paramter': unknown key (did you mean 'parameter'?)",
+        ),
+        (lambda r: r["grid"].update(step=1.0), "field 'grid.step': unknown key (did you mean 'step_mhz'?)"),
+        (lambda r: r.update(colour="red"), "field 'colour': unknown key"),
+    ],
+    ids=["maskz", "mask-paramter", "grid-step", "no-close-key"],
+)
+def test_a_misspelt_spec_key_is_named_with_the_close_match(tmp_path, edit, message):
+    """``maskz:`` was reported as "masks: Field required (and 1 more)", naming no unknown key."""
+    from cftool.spec import SpecError, load_spec
+
+    path = _spec_with(tmp_path, edit)
+    with pytest.raises(SpecError) as info:
+        load_spec(path)
+    assert str(info.value) == f"{path}: {message}"  # the typo explains the missing key: no "(and 1 more)"
+
+
+def test_a_misspelt_key_among_other_errors_counts_them(tmp_path):
+    from cftool.spec import SpecError, load_spec
+
+    path = _spec_with(tmp_path, lambda r: (r.update(maskz=r.pop("masks")), r["grid"].pop("step_mhz")))
+    with pytest.raises(SpecError, match=r"field 'maskz': unknown key \(did you mean 'masks'\?\) \(and 1 more\)$"):
+        load_spec(path)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["simulate"],
+        ["train-sac", "--steps", "10"],
+        ["evaluate", "--policy", "zero", "--n", "5"],
+        ["compare", "--no-log"],
+        ["collect", "--policy", "zero", "--episodes", "1", "--dataset-id", "cftool/6p2z-bin-v0"],
+    ],
+    ids=["simulate", "train-sac", "evaluate", "compare", "collect"],
+)
+def test_a_binary_spec_file_is_one_line(cwd, no_evaluation, command):
+    """It was a 52-line UnicodeDecodeError traceback."""
+    binary = cwd / "filter.yaml"
+    binary.write_bytes(bytes(range(256)) * 8)
+    result = runner.invoke(app, [*command, "--spec", str(binary)])
+    line = one_line(result, 2)
+    assert line == f"Error: {binary}: not a text file (byte 128 is not UTF-8); a spec file is YAML text"
+    assert sorted(p.name for p in cwd.iterdir()) == ["filter.yaml"]
