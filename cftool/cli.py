@@ -1147,6 +1147,8 @@ def compare(
     from cftool import tracking
 
     uri = check_tracking_store(tracking_uri)
+    if spec_file is None and not spec_path.is_file():
+        _check_filter_has_runs(filter_name, uri)
     try:
         data = cmp.load_store(filter_name, uri, spec_sha256=spec_sha256, pool_settings=pool_settings)
         comparison = cmp.compare(data, target_values)
@@ -1178,6 +1180,24 @@ def compare(
             f"cannot log the comparison run to {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1
         )
     typer.echo(f"Logged comparison run {run.run_id} in experiment {tracking.experiment_name(filter_name)}")
+
+
+def _check_filter_has_runs(filter_name: str, uri: str) -> None:
+    """``compare --filter NAME`` of no built-in filter: the name of a spec file's filter, whose
+    experiment must be in the store; else exit 2 with "unknown filter" (not "no training runs")."""
+    from cftool import tracking
+    from cftool.spec import builtin_filters
+
+    try:
+        known = tracking.has_experiment(filter_name, uri)
+    except Exception as exc:  # noqa: BLE001 - an unreachable or broken store: one line, not a traceback
+        fail(f"cannot read tracking store {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1)
+    if not known:
+        fail(
+            f"unknown filter {filter_name!r}: not a built-in filter ({', '.join(builtin_filters())}) and no "
+            f"experiment {tracking.experiment_name(filter_name)} in {tracking.describe_uri(uri)} "
+            "(for a spec file's filter, give --spec FILE)"
+        )
 
 
 def main() -> None:

@@ -102,6 +102,20 @@ def _tuples(value):
     return value
 
 
+def _close_ids(dataset_id: str, root: str | Path | None) -> str:
+    """`` (did you mean X?)`` for a dataset id under ``root`` that is close to ``dataset_id``, else ``""``."""
+    import difflib
+
+    base = data_dir(dataset_id, root).parents[len(Path(dataset_id).parts)]
+    try:
+        ids = [str(p.parent.parent.relative_to(base)) for p in base.glob(f"*/*/data/{METADATA_FILE}")]
+        ids += [p.parent.parent.name for p in base.glob(f"*/data/{METADATA_FILE}")]
+    except OSError:
+        return ""
+    close = difflib.get_close_matches(dataset_id, ids, n=1, cutoff=0.8)
+    return f" (did you mean {close[0]}?)" if close else ""
+
+
 def _session_seed(seed: int, already: int) -> int:
     """The policy's seed for a session that starts with ``already`` episodes listed."""
     if already == 0:
@@ -183,6 +197,12 @@ def collect(
             raise CollectError(
                 f"dataset {dataset_id} was collected with --seed {stored.get('seed', 0)}, not {seed}", usage=True
             )
+    if resume and not exists and spec is None:
+        raise CollectError(
+            f"no dataset {dataset_id} to resume at {path}{_close_ids(dataset_id, root)}; to start it, "
+            "give --filter (or --spec) and --policy",
+            usage=True,
+        )
     if spec is None:
         raise CollectError("give --filter or --spec", usage=True)
     if policy is None:

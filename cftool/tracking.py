@@ -1071,6 +1071,15 @@ def find_run(
     return TrackedRun(info.run_id, uri, info.experiment_id, info.run_name, info.artifact_uri, lookup_note=note)
 
 
+def has_experiment(filter_name: str, tracking_uri: str | None = None) -> bool:
+    """Whether the store holds the filter's experiment; False for a SQLite store whose file does
+    not exist (it is not created by looking)."""
+    path = sqlite_store_path(resolve_tracking_uri(tracking_uri))
+    if path is not None and not path.exists():
+        return False
+    return bool(_cftool_experiments(client(tracking_uri), filter_name))
+
+
 def list_runs(filter_name: str | None = None, tracking_uri: str | None = None, filter_string: str = "") -> list["Run"]:
     """Every run of the filter's experiment (or of all ``cftool-*`` experiments), newest first; none
     for a SQLite store whose file does not exist (it is not created by looking)."""

@@ -178,3 +178,41 @@ def test_a_binary_spec_file_is_one_line(cwd, no_evaluation, command):
     line = one_line(result, 2)
     assert line == f"Error: {binary}: not a text file (byte 128 is not UTF-8); a spec file is YAML text"
     assert sorted(p.name for p in cwd.iterdir()) == ["filter.yaml"]
+
+
+# --- names that name nothing -----------------------------------------------------------------------
+
+
+def test_collect_resume_of_a_missing_dataset_says_so(cwd):
+    """It said "give --filter or --spec", as if the dataset were there."""
+    root = cwd / "datasets"
+    base = ["collect", "--episodes", "3", "--dataset-root", str(root)]
+    made = runner.invoke(app, [*base, "--filter", "6p2z", "--policy", "zero", "--dataset-id", "cftool/6p2z-zero-v0"])
+    assert made.exit_code == 0, made.output
+    before = sorted(p.relative_to(cwd) for p in cwd.rglob("*"))
+    typo = runner.invoke(app, [*base, "--dataset-id", "cftool/6p2z-zero-v1", "--resume"])
+    path = root / "cftool" / "6p2z-zero-v1" / "data"
+    assert one_line(typo, 2) == (
+        f"Error: no dataset cftool/6p2z-zero-v1 to resume at {path} (did you mean cftool/6p2z-zero-v0?); "
+        "to start it, give --filter (or --spec) and --policy"
+    )
+    other = runner.invoke(app, [*base, "--dataset-id", "elsewhere/mine-v3", "--resume"])
+    assert "no dataset elsewhere/mine-v3 to resume at " in one_line(other, 2)
+    assert "did you mean" not in other.stderr
+    assert sorted(p.relative_to(cwd) for p in cwd.rglob("*")) == before  # nothing created
+
+
+def test_compare_of_an_unknown_filter_says_unknown_filter(cwd):
+    """``compare --filter 9p9z`` said "no training runs of filter '9p9z'"."""
+    from cftool import tracking
+
+    uri = f"sqlite:///{cwd / 'm.db'}"
+    result = runner.invoke(app, ["compare", "--filter", "9p9z", "--tracking-uri", uri])
+    line = one_line(result, 2)
+    assert line.startswith("Error: unknown filter '9p9z': not a built-in filter (6p2z, 8p4z)")
+    assert "no experiment cftool-9p9z in " in line and "--spec FILE" in line
+    assert sorted(p.name for p in cwd.iterdir()) == []  # no store created by looking, no compare-9p9z/
+
+    tracking.get_or_create_experiment("myfilter", uri)  # a spec file's filter with an experiment: known
+    known = runner.invoke(app, ["compare", "--filter", "myfilter", "--tracking-uri", uri])
+    assert known.exit_code == 1 and "no training runs of filter 'myfilter'" in known.stderr, known.output
