@@ -461,3 +461,48 @@ def test_no_space_left_and_ctrl_c_are_one_line(tmp_path, monkeypatch):
     resumed = collect("--episodes", "20", "--dataset-id", "cftool/ctrl-c-v0", "--root", str(tmp_path), "--resume")
     assert resumed.exit_code == 0, resumed.output
     assert len(Dataset(data_path(tmp_path, "cftool/ctrl-c-v0"))) == 20
+
+
+def _overwrite_a_chunk(h5: Path) -> None:
+    """Scribble over the middle of episode_2's compressed observations (as a bad sector or a copy gone wrong)."""
+    import h5py
+
+    with h5py.File(h5, "r") as f:
+        info = f["episode_2/observations"].id.get_chunk_info(0)
+    with open(h5, "r+b") as fh:
+        fh.seek(info.byte_offset + info.size // 2)
+        fh.write(b"\xa5" * 64)
+
+
+def _replace_a_dataset(h5: Path) -> None:
+    """Give episode_2 a ``rewards`` array one step short (h5py: delete the dataset, write another)."""
+    import h5py
+
+    with h5py.File(h5, "r+") as f:
+        rewards = f["episode_2/rewards"][()]
+        del f["episode_2/rewards"]
+        f["episode_2"].create_dataset("rewards", data=rewards[:-1])
+
+
+@pytest.mark.parametrize(
+    "damage, reason",
+    [(_overwrite_a_chunk, "episode_2 unreadable"), (_replace_a_dataset, "episode_2 is incomplete")],
+    ids=["overwritten-chunk", "replaced-dataset"],
+)
+def test_resume_refuses_a_dataset_with_a_damaged_middle(tmp_path, damage, reason):
+    """It appended after the damage, and reading the dataset later failed at that episode."""
+    base = ["--filter", "6p2z", "--policy", "zero", "--num-envs", "3", "--dataset-id", "cftool/mid-v0"]
+    base += ["--root", str(tmp_path)]
+    assert collect(*base, "--episodes", "5").exit_code == 0
+    path = data_path(tmp_path, "cftool/mid-v0")
+    damage(path / "main_data.hdf5")
+    with pytest.raises(Exception, match=reason):  # the reader finds it at that episode ...
+        with Dataset(path) as ds:
+            list(ds)
+    before = digest(path)
+    resumed = collect(*base, "--episodes", "8", "--resume")  # ... and resume finds it before appending
+    assert resumed.exit_code == 1, resumed.output
+    lines = resumed.stderr.strip().splitlines()
+    assert len(lines) == 1 and reason in lines[0] and "nothing was appended" in lines[0], resumed.stderr
+    assert "Wrote" not in resumed.output and "Traceback" not in resumed.output
+    assert digest(path) == before and listed(path) == 5  # nothing appended, nothing lost

@@ -172,38 +172,7 @@ class Dataset:
             ) from None
 
     def _read(self, index: int) -> Episode:
-        import h5py
-
-        group = self._group(index)
-        try:
-            arrays = {
-                key: group[key][()] for key in ("observations", "actions", "rewards", "terminations", "truncations")
-            }
-            infos = {}
-            if "infos" in group:
-                for key, value in group["infos"].items():
-                    if isinstance(value, h5py.Dataset):
-                        infos[key] = value[()]
-            attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in group.attrs.items()}
-        except Exception as exc:  # noqa: BLE001
-            raise DatasetError(
-                f"{self.path / MAIN_DATA_FILE}: episode_{index} unreadable ({_reason(exc)}); the file is corrupt"
-            ) from None
-        steps = arrays["rewards"].shape[0]
-        if arrays["observations"].shape[0] != steps + 1 or arrays["actions"].shape[0] != steps:
-            raise DatasetError(f"{self.path / MAIN_DATA_FILE}: episode_{index} is incomplete (inconsistent lengths)")
-        seed = attrs.get("seed")
-        return Episode(
-            id=index,
-            observations=arrays["observations"],
-            actions=arrays["actions"],
-            rewards=arrays["rewards"],
-            terminations=arrays["terminations"].astype(bool),
-            truncations=arrays["truncations"].astype(bool),
-            infos=infos,
-            seed=None if seed is None else int(seed),
-            attrs=attrs,
-        )
+        return read_episode(self._group(index), index, self.path / MAIN_DATA_FILE)
 
     # --- closing ---------------------------------------------------------------------------------
     def close(self) -> None:
@@ -222,6 +191,42 @@ class Dataset:
             f"Dataset({self.dataset_id!r}, episodes={self.total_episodes}, steps={self.total_steps}, "
             f"path={str(self.path)!r})"
         )
+
+
+def read_episode(group, index: int, file_path: Path) -> Episode:
+    """Episode ``index`` from its HDF5 group ``episode_{index}`` of ``file_path``: every array read
+    (and so decompressed) in full. Raises :class:`DatasetError` naming the episode if an array is
+    missing or unreadable (a damaged chunk) or the lengths disagree."""
+    import h5py
+
+    try:
+        arrays = {key: group[key][()] for key in ("observations", "actions", "rewards", "terminations", "truncations")}
+        infos = {}
+        if "infos" in group:
+            for key, value in group["infos"].items():
+                if isinstance(value, h5py.Dataset):
+                    infos[key] = value[()]
+        attrs = {k: (v.item() if isinstance(v, np.generic) else v) for k, v in group.attrs.items()}
+    except Exception as exc:  # noqa: BLE001
+        raise DatasetError(f"{file_path}: episode_{index} unreadable ({_reason(exc)}); the file is corrupt") from None
+    steps = arrays["rewards"].shape[0]
+    rows = [arrays[k].shape[:1] for k in ("actions", "terminations", "truncations")] + [
+        a.shape[:1] for a in infos.values()
+    ]
+    if arrays["observations"].shape[0] != steps + 1 or any(r != (steps,) for r in rows):
+        raise DatasetError(f"{file_path}: episode_{index} is incomplete (inconsistent lengths)")
+    seed = attrs.get("seed")
+    return Episode(
+        id=index,
+        observations=arrays["observations"],
+        actions=arrays["actions"],
+        rewards=arrays["rewards"],
+        terminations=arrays["terminations"].astype(bool),
+        truncations=arrays["truncations"].astype(bool),
+        infos=infos,
+        seed=None if seed is None else int(seed),
+        attrs=attrs,
+    )
 
 
 def open_dataset(dataset_id: str, root: str | Path | None = None) -> Dataset:

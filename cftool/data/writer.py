@@ -254,9 +254,9 @@ class DatasetWriter:
         An interrupted write is undone first (the undo journal, :mod:`cftool.data.journal`). If
         groups beyond the listed episodes remain all the same (a file not written through the
         journal), the listed episodes are copied into a fresh ``main_data.hdf5`` (temporary file +
-        ``os.replace``; HDF5 copies the compressed chunks as they are). Raises
-        :class:`DatasetError` if the metadata or the HDF5 file is unreadable or a listed episode is
-        missing or damaged — the dataset is left as it was then.
+        ``os.replace``; HDF5 copies the compressed chunks as they are). Every listed episode is
+        read back first. Raises :class:`DatasetError` if the metadata or the HDF5 file is
+        unreadable or a listed episode is missing or damaged — the dataset is left as it was then.
         """
         _check_level(compression_level)
         data_path = Path(data_path)
@@ -290,16 +290,7 @@ class DatasetWriter:
                     f"{path}: {METADATA_FILE} lists {n} episodes but episode_{missing[0]} is missing; "
                     "the file is corrupt"
                 )
-            seeds = []
-            for i in range(n):
-                group = file[f"episode_{i}"]
-                absent = [
-                    k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in group
-                ]
-                if absent:
-                    raise DatasetError(f"{path}: episode_{i} has no {absent[0]!r}; the file is corrupt or foreign")
-                seed = group.attrs.get("seed")
-                seeds.append(None if seed is None else int(seed))
+            seeds = _verified_seeds(file, path, n)
             stale = sorted(k for k in names if k.startswith("episode_") and (_index(k) is None or _index(k) >= n))
         except DatasetError:
             file.close()
@@ -633,6 +624,31 @@ class DatasetWriter:
             self.close()
         else:
             self.abort()
+
+
+def _verified_seeds(file, path: Path, n: int) -> list[int | None]:
+    """The seeds of episodes ``0 … n-1`` of the open file, each episode read in full first
+    (:func:`cftool.data.reader.read_episode`: every chunk decompressed, the lengths checked), so
+    that a dataset whose middle is damaged is refused before anything is appended after it, not
+    found out by the next reader. Costs one full read of the dataset (130 MB of episode arrays took
+    6.8 s on 2 cores shared with ~10 busy processes). Raises :class:`DatasetError` naming the first
+    bad episode."""
+    from cftool.data.reader import read_episode
+
+    seeds = []
+    for i in range(n):
+        group = file[f"episode_{i}"]
+        absent = [k for k in ("observations", "actions", "rewards", "terminations", "truncations") if k not in group]
+        if absent:
+            raise DatasetError(f"{path}: episode_{i} has no {absent[0]!r}; the file is corrupt or foreign")
+        try:
+            seeds.append(read_episode(group, i, path).seed)
+        except DatasetError as exc:
+            raise DatasetError(
+                f"{exc}; nothing was appended and the dataset is unchanged (resume continues a dataset whose "
+                f"{n} listed episodes all read back)"
+            ) from None
+    return seeds
 
 
 def _index(name: str) -> int | None:
