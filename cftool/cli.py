@@ -7,6 +7,7 @@ Heavy packages (torch, mlflow, stable-baselines3, matplotlib) are imported insid
 from __future__ import annotations
 
 import copy
+import functools
 import sys
 from pathlib import Path
 from typing import Optional
@@ -29,6 +30,7 @@ class _CftoolGroup(TyperGroup):
         command = super().get_command(ctx, cmd_name)
         if command is not None:
             _untyped_flags(command, ctx)
+            command.format_help = functools.partial(_format_command_help, command)  # readable at 80 columns
         return command
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
@@ -70,6 +72,59 @@ def _untyped_flags(command, ctx) -> None:
         is_flag = getattr(param, "param_type_name", "") == "option" and getattr(param, "is_flag", False)
         if is_flag and param.metavar is None:
             param.metavar = ""
+
+
+def _format_command_help(command, ctx, formatter) -> None:
+    """A command's ``--help`` as typer draws it (usage, description, a panel of options), with the
+    options in two columns, names and help, instead of typer's six (long, short, negative names,
+    type, help): at 80 columns those left each option's help ~18 characters and cut words such as
+    ``$MLFLOW_TRACKING_URI`` with "…". The names column takes at most 36 % of the panel (names wrap
+    at spaces), so the help keeps ~47 characters at 80 columns; a word too long for it is folded,
+    never cut. The texts are click's help records (defaults, ranges, ``[required]`` included)."""
+    from rich.console import Console
+    from rich.padding import Padding
+    from rich.panel import Panel
+    from rich.table import Table
+    from rich.text import Text
+
+    console = Console(highlight=False)
+    console.print(Padding(Text(command.get_usage(ctx), style="bold"), 1))
+    if command.help:
+        paragraphs = [" ".join(p.split()) for p in command.help.split("\n\n") if p.strip()]
+        console.print(Padding(Text("\n\n".join(paragraphs)), (0, 1, 1, 1)))
+    panels: dict[str, list[tuple[str, str]]] = {"Arguments": [], "Options": []}
+    for param in command.get_params(ctx):
+        if getattr(param, "hidden", False):
+            continue
+        if param.param_type_name == "argument":
+            extra = " [required]" if param.required else ""
+            panels["Arguments"].append((param.human_readable_name, (getattr(param, "help", None) or "") + extra))
+        elif (record := param.get_help_record(ctx)) is not None:
+            panels["Options"].append(record)
+    inner = console.width - 4  # the panel's border and padding
+    longest = max((len(name) for rows in panels.values() for name, _ in rows), default=0)
+    names_width = max(1, min(longest, max(16, int(inner * 0.36))))
+    for title, rows in panels.items():
+        if not rows:
+            continue
+        table = Table.grid(padding=(0, 2))
+        table.add_column(width=names_width, overflow="fold")
+        table.add_column(ratio=1, overflow="fold")
+        for name, text in rows:
+            table.add_row(_styled_names(name), Text(text))
+        console.print(Panel(table, title=title, title_align="left", border_style="dim", padding=(0, 1)))
+
+
+def _styled_names(names: str):
+    """``-f, --filter <str>`` with the option names in bold cyan and the value's metavar in yellow;
+    ``<int range>`` is shown as ``<int>`` (the help text ends with the range, e.g. ``[x>=1]``)."""
+    from rich.text import Text
+
+    text = Text()
+    for k, token in enumerate(names.replace(" range>", ">").split(" ")):
+        style = "bold cyan" if token.startswith("-") else "dim" if token == "/" else "yellow"
+        text.append((" " if k else "") + token, style=style)
+    return text
 
 
 app = typer.Typer(
