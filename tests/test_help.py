@@ -61,3 +61,17 @@ def test_every_option_help_is_whole_and_wide_enough_at_80_columns(name):
     assert WIDTH - column - 2 >= 40, f"the help column is {WIDTH - column - 2} characters wide"
     for help_text in helps:  # every word of every option's help, in order, none folded or dropped
         assert help_text in shown, help_text
+
+
+def test_compare_output_folders_are_ignored_by_git():
+    """``cftool compare`` writes ``compare-<filter>/`` into the working directory, often the checkout."""
+    import shutil
+    import subprocess
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    if shutil.which("git") is None or not (root / ".git").exists():
+        pytest.skip("not a git checkout")
+    for path in ("compare-6p2z/summary.csv", "compare-my-filter/summary.md"):
+        check = subprocess.run(["git", "check-ignore", "-q", "--no-index", path], cwd=root)
+        assert check.returncode == 0, f"{path} is not ignored"
