@@ -811,14 +811,14 @@ def test_cli_bad_targets_exit_2(in_store, targets):
 
 def test_cli_no_training_runs_exit_1(in_store, tmp_path):
     _, uri, _ = in_store
-    for args in (
-        ["--filter", "4p0z", "--tracking-uri", uri],
-        ["--filter", FILTER, "--tracking-uri", f"sqlite:///{tmp_path}/empty.db"],
+    for args, code, reason in (
+        (["--filter", "4p0z", "--tracking-uri", uri], 2, "unknown filter '4p0z'"),  # no spec, no experiment
+        (["--filter", FILTER, "--tracking-uri", f"sqlite:///{tmp_path}/empty.db"], 1, "no training runs of filter"),
     ):
         result = runner.invoke(app, ["compare", *args, "--out", str(tmp_path / "x")])
-        assert result.exit_code == 1, result.output
+        assert result.exit_code == code, result.output
         lines = result.stderr.strip().splitlines()
-        assert len(lines) == 1 and "no training runs of filter" in lines[0], result.stderr
+        assert len(lines) == 1 and reason in lines[0], result.stderr
     assert not (tmp_path / "x").exists()
 
 
