@@ -48,6 +48,7 @@ from typing import Any, Mapping
 import gymnasium as gym
 import numpy as np
 
+from cftool.data.episode import read_episode
 from cftool.data.journal import FileLockedError, JournaledFile, journal_path, recover
 from cftool.data.minari_format import (
     FORMAT_VERSION,
@@ -628,13 +629,11 @@ class DatasetWriter:
 
 def _verified_seeds(file, path: Path, n: int) -> list[int | None]:
     """The seeds of episodes ``0 … n-1`` of the open file, each episode read in full first
-    (:func:`cftool.data.reader.read_episode`: every chunk decompressed, the lengths checked), so
+    (:func:`cftool.data.episode.read_episode`: every chunk decompressed, the lengths checked), so
     that a dataset whose middle is damaged is refused before anything is appended after it, not
     found out by the next reader. Costs one full read of the dataset (130 MB of episode arrays took
     6.8 s on 2 cores shared with ~10 busy processes). Raises :class:`DatasetError` naming the first
     bad episode."""
-    from cftool.data.reader import read_episode
-
     seeds = []
     for i in range(n):
         group = file[f"episode_{i}"]
