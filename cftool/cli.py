@@ -7,6 +7,7 @@ Heavy packages (torch, mlflow, stable-baselines3, matplotlib) are imported insid
 from __future__ import annotations
 
 import copy
+import functools
 import sys
 from pathlib import Path
 from typing import Optional, Tuple
@@ -29,6 +30,7 @@ class _CftoolGroup(TyperGroup):
         command = super().get_command(ctx, cmd_name)
         if command is not None:
             _untyped_flags(command, ctx)
+            command.format_help = functools.partial(_format_command_help, command)  # readable at 80 columns
         return command
 
     def main(self, args=None, prog_name=None, complete_var=None, standalone_mode=True, **extra):
@@ -70,6 +72,59 @@ def _untyped_flags(command, ctx) -> None:
         is_flag = getattr(param, "param_type_name", "") == "option" and getattr(param, "is_flag", False)
         if is_flag and param.metavar is None:
             param.metavar = ""
+
+
+def _format_command_help(command, ctx, formatter) -> None:
+    """A command's ``--help`` as typer draws it (usage, description, a panel of options), with the
+    options in two columns, names and help, instead of typer's six (long, short, negative names,
+    type, help): at 80 columns those left each option's help ~18 characters and cut words such as
+    ``$MLFLOW_TRACKING_URI`` with "…". The names column takes at most 36 % of the panel (names wrap
+    at spaces), so the help keeps ~47 characters at 80 columns; a word too long for it is folded,
+    never cut. The texts are click's help records (defaults, ranges, ``[required]`` included)."""
+    from rich.console import Console
+    from rich.padding import Padding
+    from rich.panel import Panel
+    from rich.table import Table
+    from rich.text import Text
+
+    console = Console(highlight=False)
+    console.print(Padding(Text(command.get_usage(ctx), style="bold"), 1))
+    if command.help:
+        paragraphs = [" ".join(p.split()) for p in command.help.split("\n\n") if p.strip()]
+        console.print(Padding(Text("\n\n".join(paragraphs)), (0, 1, 1, 1)))
+    panels: dict[str, list[tuple[str, str]]] = {"Arguments": [], "Options": []}
+    for param in command.get_params(ctx):
+        if getattr(param, "hidden", False):
+            continue
+        if param.param_type_name == "argument":
+            extra = " [required]" if param.required else ""
+            panels["Arguments"].append((param.human_readable_name, (getattr(param, "help", None) or "") + extra))
+        elif (record := param.get_help_record(ctx)) is not None:
+            panels["Options"].append(record)
+    inner = console.width - 4  # the panel's border and padding
+    longest = max((len(name) for rows in panels.values() for name, _ in rows), default=0)
+    names_width = max(1, min(longest, max(16, int(inner * 0.36))))
+    for title, rows in panels.items():
+        if not rows:
+            continue
+        table = Table.grid(padding=(0, 2))
+        table.add_column(width=names_width, overflow="fold")
+        table.add_column(ratio=1, overflow="fold")
+        for name, text in rows:
+            table.add_row(_styled_names(name), Text(text))
+        console.print(Panel(table, title=title, title_align="left", border_style="dim", padding=(0, 1)))
+
+
+def _styled_names(names: str):
+    """``-f, --filter <str>`` with the option names in bold cyan and the value's metavar in yellow;
+    ``<int range>`` is shown as ``<int>`` (the help text ends with the range, e.g. ``[x>=1]``)."""
+    from rich.text import Text
+
+    text = Text()
+    for k, token in enumerate(names.replace(" range>", ">").split(" ")):
+        style = "bold cyan" if token.startswith("-") else "dim" if token == "/" else "yellow"
+        text.append((" " if k else "") + token, style=style)
+    return text
 
 
 app = typer.Typer(
@@ -679,6 +734,7 @@ def _train_command(
 
     kind = registry.get(kind_name)
     _check_seeds_options(seeds, seed, resume, parallel, ray_address)
+    check_tracking_store(tracking_uri)  # an unusable store: one line now, before torch loads or a run exists
     options = {**options, "--seed": ("seed", seed), "--eval-every": ("eval_every", eval_every)}
     given = {name: pair for name, pair in options.items() if pair[1] is not None}
     module = kind.training()
@@ -1205,6 +1261,8 @@ def compare(
     from cftool import tracking
 
     uri = check_tracking_store(tracking_uri)
+    if spec_file is None and not spec_path.is_file():
+        _check_filter_has_runs(filter_name, uri)
     if paired is not None:
         _compare_paired(filter_name, paired, step, uri)
         return
@@ -1363,6 +1421,24 @@ def _compare_paired(filter_name: str, runs: tuple[str, str], step: int | None, u
     except tracking.TrackingError as exc:
         fail(str(exc), code=1)
     Console().print(compare_paired.rich_paired_table(result))
+
+
+def _check_filter_has_runs(filter_name: str, uri: str) -> None:
+    """``compare --filter NAME`` of no built-in filter: the name of a spec file's filter, whose
+    experiment must be in the store; else exit 2 with "unknown filter" (not "no training runs")."""
+    from cftool import tracking
+    from cftool.spec import builtin_filters
+
+    try:
+        known = tracking.has_experiment(filter_name, uri)
+    except Exception as exc:  # noqa: BLE001 - an unreachable or broken store: one line, not a traceback
+        fail(f"cannot read tracking store {tracking.describe_uri(uri)}: {' '.join(str(exc).split())[:300]}", code=1)
+    if not known:
+        fail(
+            f"unknown filter {filter_name!r}: not a built-in filter ({', '.join(builtin_filters())}) and no "
+            f"experiment {tracking.experiment_name(filter_name)} in {tracking.describe_uri(uri)} "
+            "(for a spec file's filter, give --spec FILE)"
+        )
 
 
 def main() -> None:
