@@ -640,8 +640,8 @@ def _train_command(
     module = kind.training()
     try:
         if resume is not None:
-            if spec_file is not None:
-                fail("--resume trains on the spec snapshot stored with the run: drop --spec")
+            if spec_file is not None:  # it must be the run's own: a file that is not a spec fails here
+                load_filter_spec(filter_name, spec_file)
             result = module.resume(
                 resume,
                 total_steps=steps,
@@ -651,6 +651,7 @@ def _train_command(
                 options=given,
                 settings=settings or [],
                 threads=threads,
+                spec_file=spec_file,
             )
         else:
             spec = load_filter_spec(filter_name, spec_file)
@@ -735,7 +736,8 @@ def steps_option(defaults: dict[str, int]):
         None,
         "--steps",
         min=1,
-        help=f"The run's total environment steps (default: {_per_filter(defaults)}); with --resume, its new total.",
+        help=f"The run's total environment steps, at most 10^9 (default: {_per_filter(defaults)});"
+        " with --resume, its new total.",
     )
 
 
@@ -820,6 +822,14 @@ MilestoneEveryOption = typer.Option(
     "(Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off).",
 )
 MilestoneNOption = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000).")
+KeepCheckpointsOption = typer.Option(
+    None,
+    "--keep-checkpoints",
+    metavar="K",
+    min=0,
+    help="Keep the newest K checkpoints and those at milestones, delete older ones (default 40; 0: keep all;"
+    " may change on --resume).",
+)
 
 
 @app.command("train-dreamer")
@@ -858,6 +868,7 @@ def train_dreamer(
     eval_n: Optional[int] = eval_n_option(250),
     milestone_every: Optional[int] = MilestoneEveryOption,
     milestone_n: Optional[int] = MilestoneNOption,
+    keep_checkpoints: Optional[int] = KeepCheckpointsOption,
     tracking_uri: Optional[str] = TrackingUriOption,
     resume: Optional[str] = ResumeOption,
     dataset: Optional[str] = typer.Option(
@@ -890,6 +901,7 @@ def train_dreamer(
         "--eval-n": ("eval_n", eval_n),
         "--milestone-every": ("milestone_every", milestone_every),
         "--milestone-n": ("milestone_n", milestone_n),
+        "--keep-checkpoints": ("keep_checkpoints", keep_checkpoints),
         "--dataset": ("dataset", dataset),
         "--dataset-root": ("dataset_root", None if dataset_root is None else str(dataset_root)),
     }
@@ -910,6 +922,7 @@ def train_sac(
     eval_n: Optional[int] = eval_n_option(500),
     milestone_every: Optional[int] = MilestoneEveryOption,
     milestone_n: Optional[int] = MilestoneNOption,
+    keep_checkpoints: Optional[int] = KeepCheckpointsOption,
     tracking_uri: Optional[str] = TrackingUriOption,
     resume: Optional[str] = ResumeOption,
     net_arch: Optional[str] = typer.Option(
@@ -945,6 +958,7 @@ def train_sac(
         "--eval-n": ("eval_n", eval_n),
         "--milestone-every": ("milestone_every", milestone_every),
         "--milestone-n": ("milestone_n", milestone_n),
+        "--keep-checkpoints": ("keep_checkpoints", keep_checkpoints),
         "--net-arch": ("sac.net_arch", arch),
         "--learning-starts": ("sac.learning_starts", learning_starts),
         "--buffer-size": ("sac.buffer_size", buffer_size),

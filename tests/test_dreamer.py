@@ -406,8 +406,8 @@ def test_cli_rejects_bad_options():
     runner = CliRunner()
     out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--decoder-std", "wide"])
     assert out.exit_code == 2 and "decoder-std" in out.output
-    out = runner.invoke(app, ["train-dreamer", "--resume", "x", "--spec", "examples/custom_filter.yaml"])
-    assert out.exit_code == 2 and "drop --spec" in out.output
+    out = runner.invoke(app, ["train-dreamer", "--resume", "x", "--spec", "examples/no-such-spec.yaml"])
+    assert out.exit_code == 2 and "no such spec file" in out.output  # checked before the run is looked up
     out = runner.invoke(app, ["train-dreamer", "--filter", "6p2z", "--set", "model.compute_dtype=float16"])
     assert out.exit_code == 2 and "compute_dtype must be 'float32' or 'bfloat16'" in out.output
 

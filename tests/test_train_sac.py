@@ -296,8 +296,9 @@ def test_usage_errors_exit_2(in_store):
     assert result.exit_code == 2 and "--filter" in result.output
     result = _train("--filter", "6p2z", "--net-arch", "a,b", "--tracking-uri", uri)
     assert result.exit_code == 2 and "--net-arch" in result.output
-    result = _train("--resume", "x", "--spec", "examples/custom_filter.yaml", "--tracking-uri", uri)
-    assert result.exit_code == 2 and "drop --spec" in result.output
+    custom = str(Path(__file__).resolve().parent.parent / "examples" / "custom_filter.yaml")
+    result = _train("--resume", "x", "--spec", custom, "--tracking-uri", uri)  # a --spec must be the run's own
+    assert result.exit_code == 2 and "no run with id or name 'x'" in result.output
 
 
 def test_bfloat16_products_are_their_own_variant_and_survive_resume(in_store, monkeypatch):

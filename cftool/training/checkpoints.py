@@ -9,6 +9,10 @@ remote one under ``./checkpoints/<run id>/`` and uploads)::
 
 The run's tag ``cftool.checkpoint`` names the newest complete checkpoint and is set last
 (:meth:`CheckpointStore.publish`), so a process killed mid-checkpoint leaves the previous one usable.
+
+Retention (:meth:`CheckpointStore.prune`, after each published checkpoint): the newest ``keep`` step
+folders and those at multiples of the milestone interval stay, older ones go. Replay chunks are never
+pruned (the newest checkpoint needs every one), nor the published checkpoint, nor folders beyond it.
 """
 
 from __future__ import annotations
@@ -16,12 +20,28 @@ from __future__ import annotations
 import io
 import json
 import os
+import re
+import shutil
 from pathlib import Path
 from typing import Any, Mapping
 
 CHECKPOINT_TAG = "cftool.checkpoint"
 CHECKPOINT_STEP_TAG = "cftool.checkpoint_step"
 STATE_FILE = "state.json"
+_STEP_FOLDER = re.compile(r"^step-(\d+)$")
+
+
+def kept_steps(steps: list[int], newest: int, keep: int, milestone_every: int | None) -> set[int]:
+    """Which checkpoint steps the retention rule keeps: the ``keep`` highest at or below ``newest``
+    (``keep`` 0: all), those at multiples of ``milestone_every``, and every step above ``newest``
+    (left by an invocation that stopped mid-checkpoint: not this rule's to judge). ``newest`` is always kept."""
+    below = sorted(s for s in steps if s <= newest)
+    if keep <= 0:
+        return set(steps)
+    kept = set(below[-keep:]) | {s for s in steps if s > newest} | {newest}
+    if milestone_every:
+        kept |= {s for s in below if s % milestone_every == 0}
+    return kept
 
 
 def step_dir(step: int) -> str:
@@ -62,6 +82,45 @@ class CheckpointStore:
     def publish(self, folder: str, step: int) -> None:
         """Point the run at the complete checkpoint ``folder`` (the last write of a checkpoint)."""
         self.run.set_tags({CHECKPOINT_TAG: folder, CHECKPOINT_STEP_TAG: str(int(step))})
+
+    def step_folders(self) -> dict[int, str]:
+        """``{step: folder}`` of the run's checkpoint folders (``checkpoints/step-…``), complete or not."""
+        local = getattr(self.run, "local_artifact_dir", None)
+        if local is not None:
+            names = [p.name for p in (Path(local) / "checkpoints").glob("step-*") if p.is_dir()]
+        else:
+            listed = self.run.client.list_artifacts(self.run.run_id, "checkpoints")
+            names = [Path(info.path).name for info in listed if info.is_dir]
+        return {int(m.group(1)): f"checkpoints/{m.group(0)}" for m in map(_STEP_FOLDER.match, names) if m}
+
+    def delete(self, folder: str) -> None:
+        """Remove one checkpoint folder: from the run's artifacts (the local folder, or the artifact
+        repository of a remote store) and from this process's upload copy."""
+        local = getattr(self.run, "local_artifact_dir", None)
+        if local is None:
+            from mlflow.store.artifact.artifact_repository_registry import get_artifact_repository
+
+            repository = get_artifact_repository(self.run.artifact_uri, tracking_uri=self.run.tracking_uri)
+            repository.delete_artifacts(folder)
+        target = Path(self.run.local_dir) / folder
+        if target.is_dir():
+            shutil.rmtree(target)
+
+    def prune(self, newest: int, keep: int, milestone_every: int | None = None) -> list[int]:
+        """Apply the retention rule (:func:`kept_steps`) after the checkpoint at ``newest`` was
+        published; returns the steps removed. The published checkpoint is never among them."""
+        if keep <= 0:
+            return []
+        folders = self.step_folders()
+        published = self.latest()
+        kept = kept_steps(list(folders), newest, keep, milestone_every)
+        removed = []
+        for step in sorted(set(folders) - kept):
+            if folders[step] == published:
+                continue
+            self.delete(folders[step])
+            removed.append(step)
+        return removed
 
     # --- reading ---
     def latest(self) -> str | None:

@@ -4,6 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+#: The most environment steps a run may have: beyond it a run would not end in any machine's lifetime
+#: (``--steps`` is checked against it before anything runs).
+MAX_TOTAL_STEPS = 10**9
+#: Checkpoints a run keeps besides its milestones (the newest ones): every checkpoint of the default
+#: runs (SAC 8p4z: 40 at 6.5 MB), and at most 40 × 6.5 MB = 260 MB of SAC 8p4z checkpoints, or
+#: 40 × 8.1 MB = 325 MB of Dreamer ones, however often a run checkpoints.
+DEFAULT_KEEP_CHECKPOINTS = 40
+
 #: Fields that say how a run is evaluated, logged or computed, not what is trained: ``--set`` on them
 #: needs no variant name of its own, and ``--threads`` may change on ``--resume``.
 RUN_ONLY_FIELDS = frozenset(
@@ -16,6 +24,7 @@ RUN_ONLY_FIELDS = frozenset(
         "milestone_every",
         "milestone_n",
         "checkpoint_every",
+        "keep_checkpoints",
         "log_every",
         "threads",
         "seed",
@@ -43,6 +52,7 @@ class RunConfig:
     milestone_every: int | None = None  # evaluate on max(eval_n, milestone_n) filters at these multiples and at the end
     milestone_n: int = 1000
     checkpoint_every: int | None = None  # None: at every evaluation
+    keep_checkpoints: int = DEFAULT_KEEP_CHECKPOINTS  # the newest K (0: all) and the milestones stay
     log_every: int = 1000  # training metrics and throughput
     threads: int | None = None  # torch threads (None: cftool.training.auto_threads)
     variant_suffix: str | None = None  # appended to the variant tag and run name, for ablations
@@ -63,6 +73,12 @@ class RunConfig:
         for name in ("total_steps", "eval_every", "eval_n", "num_envs", "eval_num_envs", "log_every", "milestone_n"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1")
+        if self.total_steps > MAX_TOTAL_STEPS:
+            raise ValueError(
+                f"total_steps (--steps) {self.total_steps:,d} is over the limit of {MAX_TOTAL_STEPS:,d} env steps"
+            )
+        if self.keep_checkpoints < 0:
+            raise ValueError("keep_checkpoints must be at least 0 (0 keeps every checkpoint)")
         for name in ("checkpoint_every", "milestone_every", "threads"):
             value = getattr(self, name)
             if value is not None and value < 1:

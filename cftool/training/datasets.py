@@ -23,7 +23,7 @@ def check_training_dataset(dataset_id: str, root: str | Path | None, obs_dim: in
                 )
             scheme = (ds.cftool or {}).get("seed_scheme")
             if scheme == "cftool.evaluation.evaluation_seeds" or any(
-                s is not None and is_evaluation_seed(s) for s in ds.seeds
+                s is not None and is_evaluation_seed(s) for s in ds.seeds()
             ):
                 raise ValueError(
                     f"dataset {dataset_id} was recorded on evaluation filters (cftool evaluate --save-dataset): "

@@ -1,8 +1,9 @@
 """The life of a tracked training run: create or resume it, stop it cleanly, finish it.
 
 :func:`start_run` creates the MLflow run (tags, params = the whole config, the spec snapshot the run
-trains on); :func:`resume_run` opens a run at its newest checkpoint with its own config (options the
-user gave must equal the run's own; only the total steps and the thread count may change).
+trains on); :func:`resume_run` opens a run at its newest checkpoint with its own config (options, filter
+and spec the user gave must equal the run's own; only the total steps, the thread count and the
+checkpoints kept may change).
 :func:`execute` runs a :class:`~cftool.training.trainer.Trainer` on either and ends the run:
 FINISHED, KILLED after SIGINT/SIGTERM (resumable: the trainer checkpointed), FAILED on an error;
 every ending run gets its learning-curve plot and summary metrics.
@@ -20,6 +21,11 @@ from typing import Any, Callable, Mapping, Sequence
 
 from cftool.training.checkpoints import CHECKPOINT_TAG, STATE_FILE, CheckpointStore
 from cftool.training.torch_setup import setup_torch
+
+
+#: Config fields ``--resume`` may change: the total (``--steps``), and what is about this machine and
+#: its disk rather than the run (``--threads``, ``--keep-checkpoints``).
+RESUME_MAY_CHANGE = ("total_steps", "threads", "keep_checkpoints")
 
 
 @dataclass
@@ -199,18 +205,25 @@ def resume_run(
     options: Mapping[str, tuple[str, Any]] | None = None,
     settings: Sequence[str] | None = None,
     threads: int | None = None,
+    spec_file: str | Path | None = None,
 ) -> RunSession:
     """Open run ``run_ref`` (id or name) of ``kind`` at its newest checkpoint, with its own config.
 
     ``options``: ``{"--eval-n": ("eval_n", 8), …}`` and ``settings`` (``--set KEY=VALUE`` texts) the
     user gave; each must equal the run's own value (a resumed run keeps its settings: ValueError
-    otherwise). ``total_steps`` (default: the run's own) must lie beyond the checkpoint; ``threads``
-    may differ from the run's (it is about this machine, not the run)."""
+    otherwise), and so must ``filter_name`` (``--filter``, which also narrows a name lookup) and
+    ``spec_file`` (``--spec``: the same content as the run's spec snapshot). ``total_steps``
+    (default: the run's own) must lie beyond the checkpoint; :data:`RESUME_MAY_CHANGE` may differ
+    from the run's (they are about this machine and its disk, not the run)."""
     from cftool import tracking
     from cftool.config import apply_overrides, config_from_dict, flatten_config
     from cftool.spec import load_spec
 
     console = make_console(console)
+    wanted_spec = None
+    if spec_file is not None:
+        wanted_spec = load_spec(spec_file)  # a missing or invalid file fails before the store is read
+        filter_name = filter_name or wanted_spec.name
     run = tracking.find_run(run_ref, filter_name, tracking_uri, require_checkpoint=True)
     if run.lookup_note:
         console.print(f"[yellow]Note: {run.lookup_note}[/yellow]")
@@ -222,6 +235,12 @@ def resume_run(
     if not folder:
         raise tracking.TrackingError(f"{who} has no checkpoint to resume from")
     config = config_from_dict(kind.config_class, json.loads(run.fetch("config.json").read_text()))
+    if filter_name is not None and filter_name != config.filter:
+        option = "--spec" if wanted_spec is not None else "--filter"
+        given = f"--spec {spec_file} (filter {filter_name})" if wanted_spec is not None else f"--filter {filter_name}"
+        raise ValueError(
+            f"{who} trains on filter {config.filter}, not {given}: a resumed run keeps its filter (drop {option})"
+        )
     wanted = copy.deepcopy(config)
     for option, (attribute, value) in (options or {}).items():
         *parents, leaf = attribute.split(".")
@@ -231,11 +250,15 @@ def resume_run(
         setattr(node, leaf, value)
     apply_overrides(wanted, list(settings or []))
     own, asked = flatten_config(config), flatten_config(wanted)
-    differ = [key for key in asked if asked[key] != own.get(key) and key not in ("total_steps", "threads")]
+    differ = [key for key in asked if asked[key] != own.get(key) and key not in RESUME_MAY_CHANGE]
     if differ:
         names = {attribute: option for option, (attribute, _) in (options or {}).items()}
         shown = ", ".join(f"{names.get(key, '--set ' + key)} {own.get(key)}" for key in differ)
-        raise ValueError(f"{who} has {shown}: a resumed run keeps its settings (only --steps and --threads may change)")
+        raise ValueError(
+            f"{who} has {shown}: a resumed run keeps its settings "
+            "(only --steps, --threads and --keep-checkpoints may change)"
+        )
+    config.keep_checkpoints = wanted.keep_checkpoints
     state = CheckpointStore(run).read_json(f"{folder}/{STATE_FILE}")
     step = int(state["step"])
     if total_steps is not None:
@@ -245,7 +268,15 @@ def resume_run(
     if threads is not None:
         config.threads = threads
     config.validate()
-    spec = load_spec(run_spec_file(run, config.filter))
+    snapshot = run_spec_file(run, config.filter)
+    spec = load_spec(snapshot)
+    if wanted_spec is not None and tracking.spec_hash(Path(spec_file).read_text()) != tracking.spec_hash(
+        Path(snapshot).read_text()
+    ):
+        raise ValueError(
+            f"{who} trains on its own snapshot of filter {config.filter}'s spec, and {spec_file} differs from it: "
+            "a resumed run keeps its spec (drop --spec)"
+        )
     if run.get().info.status == "RUNNING":
         owner = run.tags.get(tracking.PROCESS_TAG)
         owner_state = tracking.process_state(owner)
@@ -402,10 +433,20 @@ class EntryPoints:
         options: Mapping[str, tuple[str, Any]] | None = None,
         settings: Sequence[str] | None = None,
         threads: int | None = None,
+        spec_file: str | Path | None = None,
     ) -> TrainResult:
         """Continue run ``run_ref`` from its newest checkpoint up to ``total_steps`` (default: the run's
         own), in the same MLflow run with the same counters (:func:`resume_run` for the rules)."""
         session = resume_run(
-            self._kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads
+            self._kind(),
+            run_ref,
+            total_steps,
+            filter_name,
+            tracking_uri,
+            console,
+            options,
+            settings,
+            threads,
+            spec_file=spec_file,
         )
         return execute(session, self.resumed_trainer(progress), progress)

@@ -7,8 +7,9 @@ and its checkpoint files (:meth:`Trainer.write_checkpoint`). The base class does
 environment steps: training metrics every ``log_every``, the shared evaluation
 (:func:`cftool.evaluation.evaluate_policy`, ``eval/*`` with ``eval/n``) every ``eval_every`` — on
 ``max(eval_n, milestone_n)`` filters at multiples of ``milestone_every`` and at the end —,
-checkpoints every ``checkpoint_interval``, throughput with evaluation and checkpoint time left out,
-the progress bar, and a clean stop on SIGINT/SIGTERM (a checkpoint at the step reached).
+checkpoints every ``checkpoint_interval`` (the newest ``keep_checkpoints`` and the milestones kept),
+throughput with evaluation and checkpoint time left out, the progress bar, and a clean stop on
+SIGINT/SIGTERM (a checkpoint at the step reached).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ class Trainer:
             history = self.run.metric_history("eval/success_rate")
             self.last_success = history[-1][1] if history else None
         self.last_ckpt_step: int | None = session.step if session.resumed else None
+        self._prune_failed = False
         self._last_metrics: dict[str, float] = {}
         self._logged_step: int | None = None
         self._progress = None
@@ -224,8 +226,25 @@ class Trainer:
         self.store.write_json(f"{folder}/{STATE_FILE}", state)
         self.store.publish(folder, step)  # last: a process killed above leaves the previous one in charge
         self.last_ckpt_step = step
+        self._prune(step)
         self._exclude(time.perf_counter() - t)
         return folder
+
+    def _prune(self, step: int) -> None:
+        """The retention rule after the checkpoint at ``step`` (``keep_checkpoints`` newest and the
+        milestones); a failure to delete warns once and leaves the checkpoints as they are."""
+        c = self.config
+        if self._prune_failed:
+            return
+        try:
+            self.store.prune(step, c.keep_checkpoints, c.milestone_every)
+        except Exception as exc:  # noqa: BLE001 - a checkpoint kept too many never stops a training
+            self._prune_failed = True
+            self.console.print(
+                f"[yellow]Warning: old checkpoints are kept ({type(exc).__name__}: {' '.join(str(exc).split())})"
+                "[/yellow]",
+                highlight=False,
+            )
 
     # --- stop and progress -----------------------------------------------------------------------
     def _stop_requested(self) -> None:

@@ -16,6 +16,9 @@ Checkpoint files (besides the shared ``state.json``)::
     checkpoints/step-000005000/rng.pkl      python / numpy / torch / action-space generator states
     checkpoints/replay/rows-000000000-000005000.npz   replay rows added since the previous checkpoint
 
+The run's tag ``sac_step`` says which training step ran: ``fast`` (FastSAC's) or ``sb3`` (SB3's, where
+the fast step does not apply; ``sac_step_detail`` says why).
+
 The replay buffer is saved incrementally (each checkpoint writes only the rows added since the
 previous one). ``--resume`` loads model, replay buffer and random-generator states and continues the
 same run with the same step counter (``reset_num_timesteps=False``); the episodes in progress are not
@@ -37,6 +40,10 @@ from cftool.training import CheckpointStore, EntryPoints, RunSession, Trainer, b
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
 MODEL_FILE = "model.zip"
+#: Run tags saying which training step ran: ``fast`` (FastSAC's) or ``sb3`` (SB3's own, the fallback),
+#: and FastSAC's own words for it (``fast``, or ``SB3 (<why the fast step does not apply>)``).
+STEP_TAG = "sac_step"
+STEP_DETAIL_TAG = "sac_step_detail"
 
 
 class Checkpointer:
@@ -183,6 +190,7 @@ class SACTrainer(Trainer):
         self.model = model
         self.ckpt = checkpointer
         self.stopped_in_step = False
+        self._step_path: str | None = None  # the FastSAC path last tagged
         super().__init__(session, progress)
 
     @property
@@ -214,6 +222,7 @@ class SACTrainer(Trainer):
 
     def training_metrics(self) -> dict[str, float]:
         model = self.model
+        self._tag_step_path()
         metrics = {
             k: float(v) for k, v in model.logger.name_to_value.items() if k.startswith("train/") and _is_number(v)
         }
@@ -226,6 +235,16 @@ class SACTrainer(Trainer):
 
     def write_checkpoint(self, folder: str, step: int) -> dict[str, Any]:
         return self.ckpt.save(self.model, folder, step)
+
+    def _tag_step_path(self) -> None:
+        """Tag the run with the training step that ran (:data:`STEP_TAG` ``fast`` or ``sb3``, and
+        :data:`STEP_DETAIL_TAG`: FastSAC's :attr:`~cftool.agents.sac.fast.FastSAC.fast_path`, which
+        says why SB3's), once the first gradient step has run and whenever it changes."""
+        path = self.model.fast_path
+        if path == self._step_path or path == "not run yet":
+            return
+        self.run.set_tags({STEP_TAG: "fast" if path == "fast" else "sb3", STEP_DETAIL_TAG: path})
+        self._step_path = path
 
 
 def _new_trainer(progress: bool) -> Callable[[RunSession], SACTrainer]:
