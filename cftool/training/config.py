@@ -7,9 +7,11 @@ from dataclasses import dataclass
 #: The most environment steps a run may have: beyond it a run would not end in any machine's lifetime
 #: (``--steps`` is checked against it before anything runs).
 MAX_TOTAL_STEPS = 10**9
-#: Checkpoints a run keeps besides its milestones (the newest ones): every checkpoint of the default
-#: runs (SAC 8p4z: 40 at 6.5 MB), and at most 40 × 6.5 MB = 260 MB of SAC 8p4z checkpoints, or
-#: 40 × 8.1 MB = 325 MB of Dreamer ones, however often a run checkpoints.
+#: Checkpoints a run keeps besides its milestones (the newest ones). Measured on default-size agents
+#: after an update: SAC 12.3 MB (6p2z) and 14.2 MB (8p4z) a checkpoint, Dreamer 23.3 and 23.0 MB. 40
+#: keeps every checkpoint of the default runs (SAC 8p4z has the most: 40) and at most 40 × 14.2 MB =
+#: 0.57 GB of a SAC 8p4z run however often it checkpoints (Dreamer: 0.93 GB plus its milestones). The
+#: replay chunks are not checkpoints: the newest checkpoint needs them all (SAC: 7.8 kB an 8p4z step).
 DEFAULT_KEEP_CHECKPOINTS = 40
 
 #: Fields that say how a run is evaluated, logged or computed, not what is trained: ``--set`` on them

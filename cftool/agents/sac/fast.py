@@ -59,7 +59,7 @@ so a run in it is its own variant (``sb3-default-bf16``); on a CPU with native b
 Anything else (gSDE, a network that is not a ReLU MLP, a shared features extractor, n-step or
 memory-optimised replay, ``VecNormalize``, an optimiser that is not plain Adam, a GPU) falls back to
 SB3's own ``train`` / ``predict``; :attr:`FastSAC.fast_path` says which path the last step took, or
-why the fast one does not apply.
+why the fast one does not apply (a cftool training run carries it as its ``sac_step`` tag).
 
 ``torch.compile`` is not used: measured on the 2-core machine with torch 2.13, compiling the
 critics' forward took 18 s and ran slower than eager (7.2 against 6.3 ms), compiling SB3's actor
