@@ -216,7 +216,7 @@ def resume_run(
     (default: the run's own) must lie beyond the checkpoint; :data:`RESUME_MAY_CHANGE` may differ
     from the run's (they are about this machine and its disk, not the run)."""
     from cftool import tracking
-    from cftool.config import apply_overrides, config_from_dict, flatten_config
+    from cftool.config import config_from_dict
     from cftool.spec import load_spec
 
     console = make_console(console)
@@ -241,6 +241,70 @@ def resume_run(
         raise ValueError(
             f"{who} trains on filter {config.filter}, not {given}: a resumed run keeps its filter (drop {option})"
         )
+    _keep_settings(who, config, options, settings)
+    state = CheckpointStore(run).read_json(f"{folder}/{STATE_FILE}")
+    step = int(state["step"])
+    if total_steps is not None:
+        config.total_steps = total_steps
+    if config.total_steps <= step:
+        raise ValueError(f"{who} is already at step {step:,d}: pass --steps larger than that to continue it")
+    if threads is not None:
+        config.threads = threads
+    config.validate()
+    snapshot = run_spec_file(run, config.filter)
+    spec = load_spec(snapshot)
+    if spec_file is not None and tracking.spec_hash(Path(spec_file).read_text()) != tracking.spec_hash(
+        Path(snapshot).read_text()
+    ):
+        raise ValueError(
+            f"{who} trains on its own snapshot of filter {config.filter}'s spec, and {spec_file} differs from it: "
+            "a resumed run keeps its spec (drop --spec)"
+        )
+    _take_over_if_running(run, who, console)
+    used = setup_torch(config.threads)
+    return RunSession(
+        run,
+        config,
+        spec,
+        kind,
+        console,
+        used,
+        step=step,
+        segment=int(state.get("segment", 0)) + 1,
+        folder=folder,
+        state=state,
+    )
+
+
+def _take_over_if_running(run, who: str, console) -> None:
+    """A run MLflow still marks RUNNING: refused (:class:`~cftool.tracking.RunInUse`) while the process
+    that trains it lives on this machine; otherwise taken over with a warning."""
+    from cftool import tracking
+
+    if run.get().info.status != "RUNNING":
+        return
+    owner = run.tags.get(tracking.PROCESS_TAG)
+    owner_state = tracking.process_state(owner)
+    if owner_state == "alive" and owner != tracking.process_tag():
+        pid = owner.rsplit(":", 2)[1]
+        raise tracking.RunInUse(
+            f"{who} is still being trained by process {pid} on this machine: stop it first "
+            f"(Ctrl-C in its terminal, or kill {pid}: it saves a checkpoint), then resume"
+        )
+    why = (
+        "its process is gone: killed or crashed before it could end the run"
+        if owner_state == "gone"
+        else "a crashed process, or one still training it on another machine"
+    )
+    console.print(f"[yellow]Warning: {who} is marked RUNNING ({why}).[/yellow]")
+
+
+def _keep_settings(who: str, config, options, settings) -> None:
+    """The options (``{"--eval-n": ("eval_n", 8), …}``) and ``--set`` texts given on ``--resume`` must
+    equal the run's ``config`` (ValueError naming the first that differ), except
+    :data:`RESUME_MAY_CHANGE`; a ``keep_checkpoints`` given is taken into ``config``."""
+    from cftool.config import apply_overrides, flatten_config
+
     wanted = copy.deepcopy(config)
     for option, (attribute, value) in (options or {}).items():
         *parents, leaf = attribute.split(".")
@@ -259,52 +323,6 @@ def resume_run(
             "(only --steps, --threads and --keep-checkpoints may change)"
         )
     config.keep_checkpoints = wanted.keep_checkpoints
-    state = CheckpointStore(run).read_json(f"{folder}/{STATE_FILE}")
-    step = int(state["step"])
-    if total_steps is not None:
-        config.total_steps = total_steps
-    if config.total_steps <= step:
-        raise ValueError(f"{who} is already at step {step:,d}: pass --steps larger than that to continue it")
-    if threads is not None:
-        config.threads = threads
-    config.validate()
-    snapshot = run_spec_file(run, config.filter)
-    spec = load_spec(snapshot)
-    if wanted_spec is not None and tracking.spec_hash(Path(spec_file).read_text()) != tracking.spec_hash(
-        Path(snapshot).read_text()
-    ):
-        raise ValueError(
-            f"{who} trains on its own snapshot of filter {config.filter}'s spec, and {spec_file} differs from it: "
-            "a resumed run keeps its spec (drop --spec)"
-        )
-    if run.get().info.status == "RUNNING":
-        owner = run.tags.get(tracking.PROCESS_TAG)
-        owner_state = tracking.process_state(owner)
-        if owner_state == "alive" and owner != tracking.process_tag():
-            pid = owner.rsplit(":", 2)[1]
-            raise tracking.RunInUse(
-                f"{who} is still being trained by process {pid} on this machine: stop it first "
-                f"(Ctrl-C in its terminal, or kill {pid}: it saves a checkpoint), then resume"
-            )
-        why = (
-            "its process is gone: killed or crashed before it could end the run"
-            if owner_state == "gone"
-            else "a crashed process, or one still training it on another machine"
-        )
-        console.print(f"[yellow]Warning: {who} is marked RUNNING ({why}).[/yellow]")
-    used = setup_torch(config.threads)
-    return RunSession(
-        run,
-        config,
-        spec,
-        kind,
-        console,
-        used,
-        step=step,
-        segment=int(state.get("segment", 0)) + 1,
-        folder=folder,
-        state=state,
-    )
 
 
 def execute(session: RunSession, make_trainer: Callable[[RunSession], Any], progress: bool = True) -> TrainResult:
