@@ -796,7 +796,8 @@ ResumeOption = typer.Option(
     "--resume",
     metavar="RUN",
     help="Continue run RUN (id or name) from its newest checkpoint up to --steps, "
-    "with its own settings (options given must equal them; --threads may change).",
+    "with its own settings (options given must equal them, --filter and --spec included; "
+    "--threads and --keep-checkpoints may change).",
 )
 ThreadsOption = typer.Option(
     None, "--threads", "--torch-threads", min=1, help="Torch threads (default: the cores other processes leave free)."
