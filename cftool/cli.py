@@ -1179,6 +1179,36 @@ def compare(
     typer.echo(f"Logged comparison run {run.run_id} in experiment {tracking.experiment_name(filter_name)}")
 
 
+# --- cftool ui (a self-contained block: the logic is in cftool/ui.py) ---------------------------
+
+
+@app.command()
+def ui(
+    filter_name: Optional[str] = typer.Option(
+        None, "--filter", "-f", help="Open the training runs of this filter (default: the filter of the newest run)."
+    ),
+    port: Optional[int] = typer.Option(None, "--port", help="Port of the UI on 127.0.0.1 (default: a free one)."),
+    tracking_uri: Optional[str] = typer.Option(
+        None,
+        "--tracking-uri",
+        help="MLflow tracking URI (default: $MLFLOW_TRACKING_URI, else sqlite:///mlflow.db in the working directory).",
+    ),
+    no_browser: bool = typer.Option(False, "--no-browser", help="Print the URL only; do not open a browser."),
+) -> None:
+    """Start MLflow's web UI on the runs (until Ctrl-C) and open the training runs of one filter:
+    algorithm, variant, seed, env steps, success % with its 95 % interval; links to the evaluation
+    and comparison runs."""
+    from cftool import ui as ui_module
+    from cftool.tracking import TrackingError
+
+    try:
+        ui_module.serve(filter_name, port, tracking_uri, browser=not no_browser, echo=typer.echo)
+    except ui_module.UIError as exc:
+        fail(str(exc), code=2 if exc.usage else 1)
+    except TrackingError as exc:
+        fail(str(exc), code=2 if getattr(exc, "usage", False) else 1)
+
+
 def main() -> None:
     app()
 

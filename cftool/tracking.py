@@ -63,6 +63,13 @@ if TYPE_CHECKING:  # pragma: no cover
     from mlflow import MlflowClient
     from mlflow.entities import Run
 
+# MLflow 3's telemetry client, when its endpoint cannot be reached (an offline machine), drops itself
+# from a background thread and deletes ``_MLFLOW_TELEMETRY_SESSION_ID`` from os.environ; a REST call
+# reading the variable at that moment failed with ``KeyError: '_MLFLOW_TELEMETRY_SESSION_ID'`` (a
+# ``--parallel`` seed lost to it). cftool sends MLflow no telemetry; set before mlflow is imported, and
+# inherited by the tracking server and the Ray workers. A user's own value wins.
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+
 T = TypeVar("T")
 
 #: MLflow 3's default tracking store, used when neither --tracking-uri nor MLFLOW_TRACKING_URI is set.
@@ -95,9 +102,17 @@ EXPERIMENT_KIND = "custom_model_development"
 _MACHINE_KINDS = ("", "no_inferred_type", "genai_development_inferred", "custom_model_development_inferred")
 #: MLflow's tag for an experiment's (or run's) description, shown on its page.
 NOTE_TAG = "mlflow.note.content"
-#: The run-table view the UI loads with ``?viewStateShareKey=cftool`` (MLflow's shared-view tags).
+#: The run-table views the UI loads with ``?viewStateShareKey=<key>`` (MLflow's shared-view tags
+#: ``mlflow.sharedViewState.<key>``): the training runs (the page ``cftool ui`` opens), every run, the
+#: evaluation runs and the comparison runs.
 VIEW_KEY = "cftool"
-SHARED_VIEW_TAG = f"mlflow.sharedViewState.{VIEW_KEY}"
+VIEW_KEYS = {VIEW_KEY: RUN_KIND_TRAINING, "cftool-all": None, "cftool-evaluation": RUN_KIND_EVALUATION}
+VIEW_KEYS["cftool-comparison"] = RUN_KIND_COMPARISON
+SHARED_VIEW_PREFIX = "mlflow.sharedViewState."
+SHARED_VIEW_TAG = f"{SHARED_VIEW_PREFIX}{VIEW_KEY}"
+#: The query that opens the model-training side of MLflow 3's UI: its sidebar switch (``workflowType``,
+#: remembered per browser, GenAI by default) decides the side, whatever the experiment's kind tag says.
+ML_WORKFLOW = "workflowType=machine_learning"
 
 #: Summary metrics (:func:`log_summary`), logged once at the end of a training or evaluation run.
 SUMMARY_SUCCESS = "summary/success_pct"  # final success rate, % of the evaluation filters
@@ -106,8 +121,9 @@ SUMMARY_CI_HIGH = "summary/ci_high_pct"
 SUMMARY_ENV_STEPS = "summary/env_steps"  # environment steps the agent was trained for
 SUMMARY_EVAL_N = "summary/eval_n"  # filters of that evaluation
 SUMMARY_METRICS = (SUMMARY_SUCCESS, SUMMARY_CI_LOW, SUMMARY_CI_HIGH, SUMMARY_ENV_STEPS, SUMMARY_EVAL_N)
-#: The run-list columns of the cftool view: run tags, then the summary metrics.
-VIEW_TAG_COLUMNS = (RUN_KIND_TAG, "algorithm", "variant", "seed")
+#: The run-list columns of the cftool views: these tags, then the steps, the success with its interval, n.
+VIEW_TAG_COLUMNS = ("algorithm", "variant", "seed")
+VIEW_METRIC_COLUMNS = (SUMMARY_ENV_STEPS, SUMMARY_SUCCESS, SUMMARY_CI_LOW, SUMMARY_CI_HIGH, SUMMARY_EVAL_N)
 
 
 #: The SHA-256 of the spec a run trained (or was evaluated) on: runs of different versions of one
@@ -348,18 +364,50 @@ def _is_locked(exc: BaseException) -> bool:
     return "database is locked" in text or "database table is locked" in text
 
 
+#: Attempts at a call that met a transient tracking-server error (:func:`is_transient`), and the first pause.
+_TRANSIENT_ATTEMPTS = 5
+_TRANSIENT_DELAY_S = 0.5
+_TRANSIENT_TEXT = re.compile(
+    r"API request to \S+ failed with (exception|timeout exception|error code 5\d\d)|connection (reset|aborted|refused)"
+    r"|max retries exceeded|remote end closed connection",
+    re.IGNORECASE,
+)
+
+
+def is_transient(exc: BaseException) -> bool:
+    """Whether an error of an MLflow call is a tracking server's passing trouble, worth another try: a
+    5xx answer (MLflow's own retries of 500–504 used up, or a server error returned as JSON), a reset
+    or refused connection, a timeout, a request that failed inside the client (the telemetry
+    ``KeyError`` of MLflow 3.18). Errors about the call itself (4xx, a missing run) are not."""
+    if isinstance(exc, (ConnectionError, TimeoutError)):
+        return True
+    status = getattr(exc, "get_http_status_code", None)
+    if type(exc).__name__ == "RestException" and callable(status):
+        with contextlib.suppress(Exception):
+            return int(status()) >= 500
+    return bool(_TRANSIENT_TEXT.search(str(exc)))
+
+
 def _retry(call: Callable[[], T], what: str = "MLflow call") -> T:
-    """Run ``call``, retrying while SQLite reports a locked database (another writer)."""
+    """Run ``call``, retrying while SQLite reports a locked database (another writer, for up to a
+    minute) and, :data:`_TRANSIENT_ATTEMPTS` times in all with doubling pauses (0.5 s, 1 s, … 7.5 s
+    in total), after a transient tracking-server error (:func:`is_transient`). Logging a batch again
+    after a lost answer is harmless: MLflow's stores ignore a metric or tag logged twice alike."""
     deadline = time.monotonic() + _LOCK_RETRY_SECONDS
     delay = 0.1
+    transient = 0
     while True:
         try:
             return call()
-        except Exception as exc:  # noqa: BLE001 - only lock errors are retried
-            if not _is_locked(exc) or time.monotonic() > deadline:
+        except Exception as exc:  # noqa: BLE001 - only lock and transient errors are retried
+            if _is_locked(exc) and time.monotonic() <= deadline:
+                time.sleep(delay)
+                delay = min(delay * 2, 2.0)
+                continue
+            transient += 1
+            if transient >= _TRANSIENT_ATTEMPTS or not is_transient(exc):
                 raise
-            time.sleep(delay)
-            delay = min(delay * 2, 2.0)
+            time.sleep(_TRANSIENT_DELAY_S * 2 ** (transient - 1))
 
 
 @functools.lru_cache(maxsize=8)
@@ -426,7 +474,10 @@ def get_or_create_experiment(filter_name: str, tracking_uri: str | None = None) 
             _update_experiment_tags(c, exp, filter_name)
             return exp.experiment_id
         try:
-            return _retry(lambda: c.create_experiment(name, tags=experiment_tags(filter_name)))
+            experiment_id = _retry(lambda: c.create_experiment(name, tags=experiment_tags(filter_name)))
+            note = experiment_note(filter_name, experiment_id)  # with links to its views, which need its id
+            _retry(lambda: c.set_experiment_tag(experiment_id, NOTE_TAG, note))
+            return experiment_id
         except Exception:  # noqa: BLE001 - created concurrently by another process
             exp = _retry(lambda: c.get_experiment_by_name(name))
             if exp is None:
@@ -441,66 +492,81 @@ def get_or_create_experiment(filter_name: str, tracking_uri: str | None = None) 
         ) from exc
 
 
-def view_state() -> str:
-    """The JSON of the cftool run-table view (:data:`SHARED_VIEW_TAG`): the summary metrics, then
-    the tags run_kind, algorithm, variant and seed, as columns wide enough for their names (column
-    keys in MLflow's form, ``metrics.`summary/success_pct```; widths in pixels; checked on MLflow
-    3.18's UI in a headless browser)."""
-    metrics = [f"metrics.`{key}`" for key in SUMMARY_METRICS]
-    tags = [f"tags.`{tag}`" for tag in VIEW_TAG_COLUMNS]
-    widths = {**{key: 150 for key in metrics}, **{key: 110 for key in tags}}
-    state = {"selectedColumns": metrics + tags, "columnOrder": metrics + tags, "columnWidths": widths}
+def view_state(kind: str | None = RUN_KIND_TRAINING) -> str:
+    """The JSON of a cftool run-table view (:data:`VIEW_KEYS`): the runs of one ``kind`` (all with
+    None, and then a run_kind column), columns algorithm, variant, seed, summary/env_steps,
+    summary/success_pct with its interval, summary/eval_n, wide enough for their names (column keys
+    in MLflow's form, ``metrics.`summary/success_pct```; widths in pixels), parents expanded; checked
+    on MLflow 3.18's UI in a headless browser (tests/test_ui_browser.py)."""
+    tags = [f"tags.`{tag}`" for tag in ((RUN_KIND_TAG,) if kind is None else ()) + VIEW_TAG_COLUMNS]
+    metrics = [f"metrics.`{key}`" for key in VIEW_METRIC_COLUMNS]
+    widths = {**{key: 100 for key in tags}, **{key: 150 for key in metrics}}
+    state: dict[str, Any] = {"selectedColumns": tags + metrics, "columnOrder": tags + metrics, "columnWidths": widths}
+    state["searchFilter"] = "" if kind is None else f"tags.{RUN_KIND_TAG} = '{kind}'"
+    state["orderByKey"], state["orderByAsc"] = "attributes.start_time", False
     return json.dumps(state, separators=(",", ":"))
 
 
-def experiment_note(filter_name: str) -> str:
-    """The experiment's description in ``mlflow ui``: what its runs are and where to look."""
-    return (
-        f"cftool runs on the {filter_name} cavity filter. The tag run_kind says what a run is: training, "
+def view_link(experiment_id: str, key: str = VIEW_KEY) -> str:
+    """The in-page address (``#/experiments/…``) of one of an experiment's views, model-training side."""
+    return f"#/experiments/{experiment_id}/runs?viewStateShareKey={key}&{ML_WORKFLOW}"
+
+
+#: How every description cftool writes on an experiment begins (one a person wrote is left alone).
+_NOTE_START = "cftool runs on the "
+
+
+def experiment_note(filter_name: str, experiment_id: str | None = None) -> str:
+    """The experiment's description in ``mlflow ui`` (Markdown): what its runs are, where to look,
+    and with ``experiment_id`` links to its views of training, evaluation, comparison and all runs."""
+    links = ""
+    if experiment_id is not None:
+        views = {VIEW_KEY: "training runs", "cftool-evaluation": "evaluation runs"}
+        views.update({"cftool-comparison": "comparisons", "cftool-all": "all runs"})
+        links = " · ".join(f"[{label}]({view_link(experiment_id, key)})" for key, label in views.items()) + "\n\n"
+    return links + (
+        f"{_NOTE_START}{filter_name} cavity filter. The tag run_kind says what a run is: training, "
         "evaluation (cftool evaluate), parent (of a multi-seed training, its seeds nested under it) or comparison "
         "(cftool compare). The summary/ metrics are a run's final evaluation: success in % with its 95 % Wilson "
         "interval, the environment steps the agent trained for and the number of evaluation filters; "
         "eval/success_rate over env steps is the "
         "learning curve. The comparison of agents is in the newest comparison run's artifacts: summary.md (the "
-        "sample-complexity table) and curves.png (success against env steps). Open this experiment with "
-        f"?viewStateShareKey={VIEW_KEY}&workflowType=machine_learning after its URL for those columns."
+        "sample-complexity table) and curves.png (success against env steps). `cftool ui` opens these views."
     )
 
 
-def experiment_tags(filter_name: str) -> dict[str, str]:
+def experiment_tags(filter_name: str, experiment_id: str | None = None) -> dict[str, str]:
     """The tags cftool gives a filter's experiment (see the module docstring)."""
-    return {
-        "filter": filter_name,
-        EXPERIMENT_KIND_TAG: EXPERIMENT_KIND,
-        NOTE_TAG: experiment_note(filter_name),
-        SHARED_VIEW_TAG: view_state(),
-    }
+    tags = {"filter": filter_name, EXPERIMENT_KIND_TAG: EXPERIMENT_KIND}
+    tags[NOTE_TAG] = experiment_note(filter_name, experiment_id)
+    tags.update({f"{SHARED_VIEW_PREFIX}{key}": view_state(kind) for key, kind in VIEW_KEYS.items()})
+    return tags
 
 
 def _update_experiment_tags(c: "MlflowClient", exp, filter_name: str) -> None:
-    """Give an experiment made by an older cftool the tags it lacks: the kind (unless a person chose
-    one), the description (unless it has one) and the current cftool view."""
+    """Give an experiment the tags of this cftool that it lacks: the kind (unless a person chose one),
+    the description (unless a person wrote one) and the current cftool views."""
     tags = dict(exp.tags or {})
-    wanted = experiment_tags(filter_name)
-    missing = {}
+    wanted = experiment_tags(filter_name, exp.experiment_id)
+    missing = {
+        key: value for key, value in wanted.items() if key.startswith(SHARED_VIEW_PREFIX) and tags.get(key) != value
+    }
     if tags.get(EXPERIMENT_KIND_TAG, "") in _MACHINE_KINDS:
         missing[EXPERIMENT_KIND_TAG] = wanted[EXPERIMENT_KIND_TAG]
-    if not tags.get(NOTE_TAG):
+    note = tags.get(NOTE_TAG, "")
+    if note != wanted[NOTE_TAG] and (not note or note.startswith(_NOTE_START) or "](#/experiments/" in note[:400]):
         missing[NOTE_TAG] = wanted[NOTE_TAG]
-    if tags.get(SHARED_VIEW_TAG) != wanted[SHARED_VIEW_TAG]:
-        missing[SHARED_VIEW_TAG] = wanted[SHARED_VIEW_TAG]
     if "filter" not in tags:
         missing["filter"] = filter_name
     for key, value in missing.items():
         _retry(lambda key=key, value=value: c.set_experiment_tag(exp.experiment_id, key, value))
 
 
-def ui_url(experiment_id: str, server: str = "http://127.0.0.1:5000") -> str:
-    """The address of an experiment's run list in ``mlflow ui`` (at ``server``) with the cftool view:
-    the machine-learning side of the UI (MLflow 3.18 opens on the GenAI side unless told) and the
-    columns of :func:`view_state`."""
-    query = f"viewStateShareKey={VIEW_KEY}&workflowType=machine_learning"
-    return f"{server.rstrip('/')}/#/experiments/{experiment_id}/runs?{query}"
+def ui_url(experiment_id: str, server: str, key: str = VIEW_KEY) -> str:
+    """The address of an experiment's run list in ``mlflow ui`` at ``server`` (``http://HOST:PORT``)
+    with one of the cftool views (:data:`VIEW_KEYS`; the training runs by default) on the model-training
+    side of the UI (MLflow 3.18 opens on the GenAI side unless told)."""
+    return f"{server.rstrip('/')}/{view_link(experiment_id, key)}"
 
 
 def _one_line(exc: BaseException) -> str:
@@ -717,7 +783,20 @@ def log_summary(run: TrackedRun, evaluation: Any, env_steps: int) -> dict[str, f
     view of ``mlflow ui`` (:func:`view_state`). Returns what was logged."""
     metrics = summary_metrics(evaluation, env_steps)
     run.log_metrics(metrics, step=int(env_steps))
+    run.set_tags({NOTE_TAG: summary_note(metrics)})
     return metrics
+
+
+def summary_note(metrics: Mapping[str, float]) -> str:
+    """A run's description from its summary metrics (Markdown), the first thing its page in ``mlflow ui``
+    shows (its metrics table sorts summary/ among the last): ``**Success 98.40 %** (95 % interval
+    97.50–99.00 %) on 1000 evaluation filters after 50,000 env steps``."""
+    steps = f"{int(metrics.get(SUMMARY_ENV_STEPS, 0)):,} env steps"
+    if SUMMARY_SUCCESS not in metrics:
+        return f"No evaluation yet, after {steps}."
+    interval = f"95 % interval {metrics[SUMMARY_CI_LOW]:.2f}–{metrics[SUMMARY_CI_HIGH]:.2f} %"
+    n = int(metrics.get(SUMMARY_EVAL_N, 0))
+    return f"**Success {metrics[SUMMARY_SUCCESS]:.2f} %** ({interval}) on {n} evaluation filters after {steps}."
 
 
 def _not_a_number(value: Any) -> bool:

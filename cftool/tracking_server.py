@@ -11,7 +11,7 @@ tracking server instead, the one process that opens the file. :class:`LocalTrack
   trainings write them straight into that folder, as they do without a server;
 * ``--workers 1``: one server process, so one writer of the file;
 * ``MLFLOW_SERVER_ENABLE_JOB_EXECUTION=false``: no job runner (MLflow 3's GenAI jobs; eight more
-  processes that training does not need).
+  processes that training does not need); ``MLFLOW_DISABLE_TELEMETRY=true``: no telemetry.
 
 The server runs in its own session (a Ctrl-C in the terminal reaches the training, which still needs
 the server to save its checkpoints, not the server), dies with the process that started it (Linux:
@@ -41,6 +41,9 @@ STARTUP_TIMEOUT_S = 300.0
 #: Seconds a stopped server gets to exit before it is killed.
 STOP_TIMEOUT_S = 15.0
 HOST = "127.0.0.1"
+#: The server's environment beyond the caller's: no telemetry (MLflow 3.18's telemetry thread, offline,
+#: deletes an environment variable that request handlers read: errors of 500 in the middle of a training).
+SERVER_ENV = {"MLFLOW_DISABLE_TELEMETRY": "true", "DO_NOT_TRACK": "true"}
 
 
 def free_port(host: str = HOST) -> int:
@@ -73,10 +76,20 @@ class LocalTrackingServer:
     docstring. :meth:`start` launches it and returns at once (start Ray meanwhile), :meth:`wait`
     returns its URI once it answers, :meth:`stop` ends it; as a context manager: start and wait, stop."""
 
-    def __init__(self, store: str | Path, artifact_root: str | Path | None = None, timeout: float = STARTUP_TIMEOUT_S):
+    def __init__(
+        self,
+        store: str | Path,
+        artifact_root: str | Path | None = None,
+        timeout: float = STARTUP_TIMEOUT_S,
+        port: int | None = None,
+        backend_uri: str | None = None,
+    ):
         self.store = Path(store).absolute()
         self.artifact_root = Path(artifact_root if artifact_root is not None else DEFAULT_ARTIFACT_ROOT).absolute()
         self.timeout = timeout
+        #: The port asked for (None: a free one at each start); ``backend_uri``: a database URI instead of ``store``.
+        self.fixed_port = port
+        self._backend_uri = backend_uri
         self.port: int | None = None
         self.process: subprocess.Popen | None = None
         self._log_dir: str | None = None
@@ -87,7 +100,7 @@ class LocalTrackingServer:
 
     @property
     def backend_uri(self) -> str:
-        return f"sqlite:///{self.store}"
+        return self._backend_uri or f"sqlite:///{self.store}"
 
     def command(self) -> list[str]:
         return [
@@ -110,9 +123,10 @@ class LocalTrackingServer:
 
     def start(self) -> None:
         """Launch the server (returns at once)."""
-        self.port = free_port()
+        self.port = self.fixed_port or free_port()
         self._log_dir = tempfile.mkdtemp(prefix="cftool-mlflow-server-")
         env = {**os.environ, "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", "PYTHONUNBUFFERED": "1"}
+        env.update(SERVER_ENV)
         env.pop("MLFLOW_TRACKING_URI", None)
         with open(self.log_path, "wb") as log:
             linux = sys.platform.startswith("linux")
@@ -149,12 +163,17 @@ class LocalTrackingServer:
             code = self.process.poll()
             if code is not None:
                 tail = self.log_tail()
-                if "address already in use" in tail.lower() and restarts < 3:  # the free port was taken meanwhile
+                in_use = "address already in use" in tail.lower()
+                if in_use and self.fixed_port is None and restarts < 3:  # the free port was taken meanwhile
                     restarts += 1
                     self._cleanup()
                     self.start()
                     continue
                 self._cleanup()
+                if in_use:
+                    raise TrackingError(
+                        f"port {self.port} on {HOST} is in use: give another --port, or none for a free one"
+                    )
                 raise TrackingError(f"mlflow server on {self.backend_uri} exited with code {code} at start: {tail}")
             try:
                 with urllib.request.urlopen(f"{self.uri}/health", timeout=2) as response:
