@@ -20,8 +20,10 @@ A worker that dies
     resumes it from its newest checkpoint (``resume`` of the kind), so a seed has one child run
     whatever happened. A child that died before its first checkpoint holds nothing to resume: it is
     marked FAILED and deleted (MLflow's soft delete; ``mlflow gc`` removes it) and the seed starts
-    over. An error raised by the training itself is not retried: the seed is reported as failed and
-    the other seeds go on.
+    over. A seed whose training raised is retried the same way once (:data:`RAISED_RETRIES`; a
+    lasting error then fails the seed, and the other seeds go on). Whatever happened, no run is left
+    RUNNING when the command ends: a child that a raising or abandoned worker could not end is
+    marked FAILED (KILLED after a Ctrl-C) once Ray is down.
 
 Ctrl-C
     The driver catches SIGINT and SIGTERM. The first one stops every running seed the way a single
@@ -50,6 +52,9 @@ from cftool.multiseed import PARENT_RUN_TAG, MultiSeedResult, SeedOutcome, close
 
 #: Resubmissions of a seed after its worker died.
 DEFAULT_RETRIES = 3
+#: Resubmissions of a seed after its training raised (a tracking server's error that outlasted the
+#: client's own retries, say): once, resuming from its newest checkpoint; a second error is the seed's.
+RAISED_RETRIES = 1
 #: Seconds between the driver's looks at its signals, and between a worker's looks at the stop board.
 POLL_SECONDS = 0.5
 RAY_ADDRESS_ENV = "RAY_ADDRESS"
@@ -507,12 +512,12 @@ def train_seeds_parallel(
     finally:
         if driver is not None:
             driver.end()
-        if server is not None:
-            server.terminate()  # it stops while Ray does
         if started_ray:
             import ray
 
             ray.shutdown()
+        if driver is not None:  # every worker is gone: a child still RUNNING has no one to end it
+            driver.end_children(None, "KILLED" if driver.status == "KILLED" or driver.stop.level else "FAILED")
         if server is not None:
             server.stop()
             if quiet is None:
@@ -547,6 +552,7 @@ class _Driver:
         self.queue: deque[int] = deque(configs)
         self.running: dict[Any, int] = {}
         self.attempts = {seed: 0 for seed in configs}
+        self.raised = {seed: 0 for seed in configs}
         self.told = 0
         self.parent = self.out = None
         self.status = "FAILED"
@@ -610,12 +616,23 @@ class _Driver:
                 seed = self.running.pop(ref)
                 try:
                     report: SeedReport = ray.get(ref)
-                except RayTaskError as exc:  # the training raised: its run is FAILED; not retried
+                except RayTaskError as exc:  # the training raised: retried once, then the seed failed
                     if stop.level:
                         self.lost(seed)
+                    elif self.raised[seed] < RAISED_RETRIES:
+                        self.raised[seed] += 1
+                        out.retries[seed] = out.retries.get(seed, 0) + 1
+                        self.end_children(seed, "FAILED")  # the error may have kept it from ending its run
+                        console.print(
+                            f"[yellow]Seed {seed} raised {_one_line(exc)}; retrying it once from its last"
+                            " checkpoint[/yellow]",
+                            highlight=False,
+                        )
+                        self.queue.appendleft(seed)
                     else:
                         out.failed[seed] = _one_line(exc)
                         console.print(f"[red]Seed {seed} failed: {out.failed[seed]}[/red]", highlight=False)
+                        self.end_children(seed, "FAILED")
                     continue
                 except RayError as exc:  # the worker died (killed, out of memory, node lost)
                     if stop.level:
@@ -636,6 +653,22 @@ class _Driver:
                     continue
                 _record(report, self.parent, out, console)
         self.status = "FAILED" if out.failed else ("KILLED" if out.interrupted else "FINISHED")
+
+    def end_children(self, seed: int | None, status: str) -> None:
+        """End the child runs still RUNNING (of one ``seed``, or all) with ``status``: runs whose worker
+        raised or was abandoned, so that nothing is left RUNNING (quietly: a store that went away)."""
+        from cftool import tracking
+
+        if self.parent is None:
+            return
+        query = f"tags.`{PARENT_RUN_TAG}` = '{self.parent.run_id}' and attributes.status = 'RUNNING'"
+        if seed is not None:
+            query += f" and tags.seed = '{seed}'"
+        try:
+            for run in tracking.list_runs(None, self.uri, filter_string=query):
+                tracking.TrackedRun(run.info.run_id, self.uri).finish(status)
+        except Exception:  # noqa: BLE001 - the runs' own state matters less than the error that led here
+            pass
 
     def end(self) -> None:
         """Tell tasks still waiting to go home; list abandoned seeds (a third Ctrl-C, an error in the

@@ -496,14 +496,20 @@ def view_state(kind: str | None = RUN_KIND_TRAINING) -> str:
     """The JSON of a cftool run-table view (:data:`VIEW_KEYS`): the runs of one ``kind`` (all with
     None, and then a run_kind column), columns algorithm, variant, seed, summary/env_steps,
     summary/success_pct with its interval, summary/eval_n, wide enough for their names (column keys
-    in MLflow's form, ``metrics.`summary/success_pct```; widths in pixels), parents expanded; checked
+    in MLflow's form, ``metrics.`summary/success_pct```; widths in pixels), sorted by run name; checked
     on MLflow 3.18's UI in a headless browser (tests/test_ui_browser.py)."""
     tags = [f"tags.`{tag}`" for tag in ((RUN_KIND_TAG,) if kind is None else ()) + VIEW_TAG_COLUMNS]
     metrics = [f"metrics.`{key}`" for key in VIEW_METRIC_COLUMNS]
     widths = {**{key: 100 for key in tags}, **{key: 150 for key in metrics}}
     state: dict[str, Any] = {"selectedColumns": tags + metrics, "columnOrder": tags + metrics, "columnWidths": widths}
     state["searchFilter"] = "" if kind is None else f"tags.{RUN_KIND_TAG} = '{kind}'"
-    state["orderByKey"], state["orderByAsc"] = "attributes.start_time", False
+    # Sorted by name (algorithm, variant, seed), which also lists the seeds of a multi-seed training as
+    # runs of their own: MLflow 3.18 nests children under a collapsed parent only when runs are sorted
+    # by creation time. Every run: newest first, nested. (A view's runsExpanded is ignored by the UI.)
+    if kind is None:
+        state["orderByKey"], state["orderByAsc"] = "attributes.start_time", False
+    else:
+        state["orderByKey"], state["orderByAsc"] = "tags.`mlflow.runName`", True
     return json.dumps(state, separators=(",", ":"))
 
 
