@@ -500,7 +500,7 @@ def view_state(kind: str | None = RUN_KIND_TRAINING) -> str:
     on MLflow 3.18's UI in a headless browser (tests/test_ui_browser.py)."""
     tags = [f"tags.`{tag}`" for tag in ((RUN_KIND_TAG,) if kind is None else ()) + VIEW_TAG_COLUMNS]
     metrics = [f"metrics.`{key}`" for key in VIEW_METRIC_COLUMNS]
-    widths = {**{key: 100 for key in tags}, **{key: 150 for key in metrics}}
+    widths = {**{key: 90 for key in tags}, **{key: 130 for key in metrics}}
     state: dict[str, Any] = {"selectedColumns": tags + metrics, "columnOrder": tags + metrics, "columnWidths": widths}
     state["searchFilter"] = "" if kind is None else f"tags.{RUN_KIND_TAG} = '{kind}'"
     # Sorted by name (algorithm, variant, seed), which also lists the seeds of a multi-seed training as

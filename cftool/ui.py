@@ -6,7 +6,8 @@ What it does, in order, each check before anything starts:
    (:func:`cftool.tracking.check_store`); a SQLite file that does not exist is an error (nothing
    has been tracked there, and looking must not create it). A tracking server (``http://…``) is
    not started again: the URL on it is printed.
-2. The port: ``--port`` must be free (one line if not); without it the kernel picks a free one.
+2. The port: ``--port`` must be free (one line if not); without it the store's own port
+   (:func:`preferred_port`, the same each time) if free, else one the kernel picks.
 3. The experiments (``cftool-<filter>``; ``--filter`` picks one, else every one, the newest first):
    each gets the tags of this cftool (:func:`cftool.tracking.get_or_create_experiment`: the
    model-training kind, the run-table views, a description with links to them), and each finished
@@ -66,6 +67,25 @@ def check_port(port: int, host: str = "127.0.0.1") -> None:
             raise UIError(
                 f"port {port} on {host} is in use ({exc.strerror or exc}): give another --port, or none for a free one"
             ) from None
+
+
+#: The range of the port ``cftool ui`` prefers for a store (:func:`preferred_port`).
+PORT_RANGE = (20000, 30000)
+
+
+def preferred_port(uri: str) -> int | None:
+    """The port of this store's UI when it is free, else None (then a free one): the same store gets
+    the same address each time, so the browser keeps what it remembers per address (the UI's
+    GenAI/Model training switch, the columns a user chose). Derived from the store's URI."""
+    import hashlib
+
+    lo, hi = PORT_RANGE
+    port = lo + int.from_bytes(hashlib.sha256(tracking.describe_uri(uri).encode()).digest()[:4], "big") % (hi - lo)
+    try:
+        check_port(port)
+    except UIError:
+        return None
+    return port
 
 
 def _filter_of(name: str) -> str:
@@ -165,6 +185,7 @@ def serve(
     if port is not None:
         check_port(port)
     chosen = experiments(uri, filter_name)
+    port = port if port is not None else preferred_port(uri)
     prepare(uri, chosen)
     server = LocalTrackingServer(
         store if store is not None else ".",

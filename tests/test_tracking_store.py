@@ -46,21 +46,29 @@ def test_new_experiment_opens_as_model_training_with_the_cftool_view(uri):
     assert "run_kind" in tags["mlflow.note.content"] and "summary.md" in tags["mlflow.note.content"]
     view = json.loads(tags["mlflow.sharedViewState.cftool"])
     expected = [
-        "metrics.`summary/success_pct`",
-        "metrics.`summary/ci_low_pct`",
-        "metrics.`summary/ci_high_pct`",
-        "metrics.`summary/env_steps`",
-        "metrics.`summary/eval_n`",
-        "tags.`run_kind`",
         "tags.`algorithm`",
         "tags.`variant`",
         "tags.`seed`",
+        "metrics.`summary/env_steps`",
+        "metrics.`summary/success_pct`",
+        "metrics.`summary/ci_low_pct`",
+        "metrics.`summary/ci_high_pct`",
+        "metrics.`summary/eval_n`",
     ]
     assert view["selectedColumns"] == expected and view["columnOrder"] == expected
     assert set(view["columnWidths"]) == set(expected)
-    url = tracking.ui_url(experiment_id, "http://127.0.0.1:5000/")
+    # the training runs, sorted by name: not nested under their (collapsed) multi-seed parent
+    assert view["searchFilter"] == "tags.run_kind = 'training'" and view["orderByKey"] == "tags.`mlflow.runName`"
+    every = json.loads(tags["mlflow.sharedViewState.cftool-all"])
+    assert every["searchFilter"] == "" and every["selectedColumns"][0] == "tags.`run_kind`"
+    assert (
+        json.loads(tags["mlflow.sharedViewState.cftool-evaluation"])["searchFilter"] == "tags.run_kind = 'evaluation'"
+    )
+    link = f"(#/experiments/{experiment_id}/runs?viewStateShareKey=cftool-evaluation&workflowType=machine_learning)"
+    assert f"[evaluation runs]{link}" in tags["mlflow.note.content"]
+    url = tracking.ui_url(experiment_id, "http://127.0.0.1:23456/")
     query = "viewStateShareKey=cftool&workflowType=machine_learning"  # the cftool columns, the model-training side
-    assert url == f"http://127.0.0.1:5000/#/experiments/{experiment_id}/runs?{query}"
+    assert url == f"http://127.0.0.1:23456/#/experiments/{experiment_id}/runs?{query}"
 
 
 def test_older_experiment_gets_the_tags_when_cftool_next_uses_it(uri):
@@ -74,7 +82,7 @@ def test_older_experiment_gets_the_tags_when_cftool_next_uses_it(uri):
     tags = c.get_experiment(old_id).tags
     assert tags["mlflow.experimentKind"] == "custom_model_development"
     assert tags["mlflow.sharedViewState.cftool"] == tracking.view_state()
-    assert tags["mlflow.note.content"] == tracking.experiment_note("older6")
+    assert tags["mlflow.note.content"] == tracking.experiment_note("older6", old_id)
 
 
 def test_a_kind_or_description_a_person_chose_stays(uri):
@@ -106,10 +114,14 @@ def test_summary_metrics_are_percent_at_the_env_step(uri):
         assert metrics[key] == pytest.approx(value)
         assert run.metric_history(key) == [(32_000, pytest.approx(value))]
     assert set(tracking.SUMMARY_METRICS) == set(logged)
+    # the run's description, the first thing its page shows on the model-training side of mlflow ui
+    note = "**Success 87.50 %** (95 % interval 84.12–92.51 %) on 400 evaluation filters after 32,000 env steps."
+    assert run.tags["mlflow.note.content"] == note
     # a run stopped before its first evaluation: only the env steps
     early = tracking.start_run("summary6", "sac-seed1", tracking_uri=uri)
     assert tracking.log_summary(early, None, 150) == {"summary/env_steps": 150.0}
     assert set(early.get().data.metrics) == {"summary/env_steps"}
+    assert early.tags["mlflow.note.content"] == "No evaluation yet, after 150 env steps."
 
 
 # --- name lookup ---------------------------------------------------------------------------------

@@ -40,6 +40,10 @@ ARGS = [
     "--disable-component-update",
     "--disable-sync",
 ]
+#: The text of each row of the run table (its grid splits a row into a pinned part and the rest: joined by row id).
+ROWS = """() => { const out = {}; document.querySelectorAll('[role=row]').forEach(r => {
+  const id = r.getAttribute('row-id') || r.getAttribute('row-index'); if (id === null) return;
+  out[id] = (out[id] || '') + ' ' + r.innerText; }); return Object.values(out); }"""
 IMAGES = Path(__file__).resolve().parent.parent / "docs" / "images"
 TINY_SAC = ["--filter", "6p2z", "--eval-n", "4", "--net-arch", "16", "--buffer-size", "2000", "--no-progress"]
 TINY_SAC += ["--threads", "1", "--steps", "200", "--eval-every", "100"]
@@ -111,7 +115,7 @@ def test_the_printed_url_lists_the_training_runs_and_their_success(store):
         IMAGES.mkdir(parents=True, exist_ok=True)
         with sync_api.sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-            page = browser.new_page(viewport={"width": 1500, "height": 620})
+            page = browser.new_page(viewport={"width": 1600, "height": 640})
             page.goto(url)
             for name in ("sac-seed0", "sac-seed1"):
                 page.get_by_text(name, exact=True).first.wait_for(timeout=120_000)
@@ -121,8 +125,9 @@ def test_the_printed_url_lists_the_training_runs_and_their_success(store):
             time.sleep(1.0)
             text = page.inner_text("body")
             assert "Send your first trace" not in text and "Welcome" not in text  # not the GenAI pages
+            rows = page.evaluate(ROWS)
             for name in ("sac-seed0", "sac-seed1"):  # the training runs: steps and success with its interval
-                row = page.locator("[role=row]", has=page.get_by_text(name, exact=True)).first.inner_text()
+                row = next(r for r in rows if name in r.split())
                 metrics = runs[name].data.metrics
                 cells = row.split()
                 assert "sac" in cells and "sb3-default" in cells and name[-1] in cells, row
@@ -131,16 +136,29 @@ def test_the_printed_url_lists_the_training_runs_and_their_success(store):
             assert "eval-sac-seed0" not in text and "sac-seeds0,1" not in text, text  # evaluation, parent: a click away
             page.screenshot(path=str(IMAGES / "ui-training-runs.png"))
 
-            page.get_by_role("link", name="evaluation runs").first.click()
-            page.get_by_text("eval-sac-seed0", exact=True).first.wait_for(timeout=60_000)
-            page.screenshot(path=str(IMAGES / "ui-evaluation-runs.png"))
+            with page.context.expect_page() as opened:  # the description's links open a tab of their own
+                page.get_by_role("link", name="evaluation runs").first.click()
+            evaluations = opened.value
+            evaluations.set_viewport_size({"width": 1600, "height": 640})
+            evaluations.get_by_text("eval-sac-seed0", exact=True).first.wait_for(timeout=60_000)
+            assert not [r for r in evaluations.evaluate(ROWS) if "sac-seed1" in r.split()]
+            evaluations.screenshot(path=str(IMAGES / "ui-evaluation-runs.png"))
+            evaluations.close()
 
-            page.goto(url)
-            page.get_by_text("sac-seed0", exact=True).first.click()
-            summary = page.get_by_text(re.compile(r"Success \d+\.\d\d %")).first
+            page.get_by_text("sac-seed0", exact=True).first.click()  # a run's page: its summary
+            summary = page.get_by_text(re.compile(r"Success \d+\.\d\d % \(95 % interval")).first
             summary.wait_for(timeout=60_000)
-            assert "95 % interval" in summary.inner_text() or "95 % interval" in page.inner_text("body")
-            page.screenshot(path=str(IMAGES / "ui-run-page.png"), full_page=True)
+            success = runs["sac-seed0"].data.metrics["summary/success_pct"]
+            assert f"Success {success:.2f} %" in summary.inner_text()
+            # MLflow opens a run on its GenAI side unless the sidebar switch says Model training (remembered
+            # per browser and address): then the description, the summary, comes first.
+            page.get_by_text("Model training", exact=True).first.click()
+            page.get_by_text("Description", exact=True).first.wait_for(timeout=60_000)
+            time.sleep(1.0)
+            description = page.get_by_text("Description", exact=True).first.bounding_box()
+            metrics_box = page.get_by_text(re.compile(r"^Metrics \(\d+\)$")).first.bounding_box()
+            assert description["y"] < metrics_box["y"]
+            page.screenshot(path=str(IMAGES / "ui-run-page.png"))
             browser.close()
     finally:
         if process.poll() is None:
