@@ -1187,7 +1187,11 @@ def ui(
     filter_name: Optional[str] = typer.Option(
         None, "--filter", "-f", help="Open the training runs of this filter (default: the filter of the newest run)."
     ),
-    port: Optional[int] = typer.Option(None, "--port", help="Port of the UI on 127.0.0.1 (default: a free one)."),
+    port: Optional[int] = typer.Option(
+        None,
+        "--port",
+        help="Port of the UI on 127.0.0.1 (default: the store's own port in 20000-29999 if free, else a free one).",
+    ),
     tracking_uri: Optional[str] = typer.Option(
         None,
         "--tracking-uri",

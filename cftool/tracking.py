@@ -30,11 +30,13 @@ What a run holds
 
 What an experiment holds
     Tags set when cftool creates the experiment, and added to older experiments when cftool next
-    writes a run into them (:func:`get_or_create_experiment`): ``mlflow.experimentKind`` =
-    ``custom_model_development`` (MLflow's "machine learning" kind, not GenAI traces), a description
-    (``mlflow.note.content``), and a run-table view ``mlflow.sharedViewState.cftool`` that
-    ``mlflow ui`` opens with ``?viewStateShareKey=cftool`` (:func:`ui_url`): the columns run_kind,
-    algorithm, variant, seed and the summary metrics.
+    writes a run into them or ``cftool ui`` opens them (:func:`get_or_create_experiment`):
+    ``mlflow.experimentKind`` = ``custom_model_development`` (MLflow's "machine learning" kind, not
+    GenAI traces), a description (``mlflow.note.content``) with links to its views, and run-table
+    views ``mlflow.sharedViewState.<key>`` (:data:`VIEW_KEYS`: the training runs, evaluation runs,
+    comparisons, all runs) that ``mlflow ui`` opens with ``?viewStateShareKey=<key>``
+    (:func:`ui_url`): columns algorithm, variant, seed and the summary metrics. A run's summary is
+    also its description (:func:`summary_note`), the first thing its page shows.
 
 Before anything runs
     :func:`check_store` finds an unusable tracking URI in well under a second (a folder that cannot
@@ -500,7 +502,8 @@ def view_state(kind: str | None = RUN_KIND_TRAINING) -> str:
     on MLflow 3.18's UI in a headless browser (tests/test_ui_browser.py)."""
     tags = [f"tags.`{tag}`" for tag in ((RUN_KIND_TAG,) if kind is None else ()) + VIEW_TAG_COLUMNS]
     metrics = [f"metrics.`{key}`" for key in VIEW_METRIC_COLUMNS]
-    widths = {**{key: 90 for key in tags}, **{key: 130 for key in metrics}}
+    wide = {SUMMARY_SUCCESS: 160, SUMMARY_CI_HIGH: 140, SUMMARY_EVAL_N: 110}  # pixels: each name in full
+    widths = {**{key: 90 for key in tags}, **{f"metrics.`{key}`": wide.get(key, 130) for key in VIEW_METRIC_COLUMNS}}
     state: dict[str, Any] = {"selectedColumns": tags + metrics, "columnOrder": tags + metrics, "columnWidths": widths}
     state["searchFilter"] = "" if kind is None else f"tags.{RUN_KIND_TAG} = '{kind}'"
     # Sorted by name (algorithm, variant, seed), which also lists the seeds of a multi-seed training as

@@ -152,7 +152,10 @@ def test_the_printed_url_lists_the_training_runs_and_their_success(store):
             assert f"Success {success:.2f} %" in summary.inner_text()
             # MLflow opens a run on its GenAI side unless the sidebar switch says Model training (remembered
             # per browser and address): then the description, the summary, comes first.
-            page.get_by_text("Model training", exact=True).first.click()
+            run_page = page.url
+            page.get_by_text("Model training", exact=True).first.click()  # goes to the experiment's page
+            page.wait_for_timeout(2000)
+            page.goto(run_page)  # the same address as the click gave: the browser remembers the side
             page.get_by_text("Description", exact=True).first.wait_for(timeout=60_000)
             time.sleep(1.0)
             description = page.get_by_text("Description", exact=True).first.bounding_box()
