@@ -9,7 +9,7 @@ Where runs go
     change with the MLflow version (MLflow falls back to a ``./mlruns`` file store when it finds an
     old one). With a database store, artifacts go to ``./mlruns/<experiment id>/<run id>/artifacts``
     relative to the working directory where the experiment was created (MLflow's default artifact
-    root). ``http://host:5000`` selects a tracking server, which is the way to run several trainings
+    root). ``http://HOST:PORT`` selects a tracking server, which is the way to run several trainings
     into one store at once: SQLite tolerates one writer at a time. Writes that meet a locked
     database are retried for up to a minute.
 
@@ -1024,7 +1024,8 @@ def _check_http(uri: str, parsed, timeout: float, fail) -> None:
     except ValueError:
         fail("the port is not a number", usage=True)
     url = uri.rstrip("/") + "/health"
-    start = f"is the tracking server running? start one with: mlflow server --port {parsed.port or 5000}"
+    port = parsed.port or (443 if parsed.scheme.lower() == "https" else 80)  # the URI's own port, as HTTP reads it
+    start = f"is the tracking server running? start one with: mlflow server --port {port}"
     try:
         with urllib.request.urlopen(url, timeout=timeout):
             pass
