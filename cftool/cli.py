@@ -607,7 +607,6 @@ def _names_a_variant(kind, config, key: str, settings: list[str]) -> bool:
 def _train_command(
     command: str,
     kind_name: str,
-    default_config,
     *,
     filter_name,
     spec_file,
@@ -621,15 +620,17 @@ def _train_command(
     settings,
     progress,
     options: dict,
+    presets=None,
     parallel=None,
     ray_address=None,
 ) -> None:
     """What ``train-sac`` and ``train-dreamer`` share: a new run (``--seed`` or ``--seeds``) or
-    ``--resume``, the same option rules, errors and end-of-run summary.
+    ``--resume``, the same option rules, errors and end-of-run summary; the config of a new run is
+    :func:`cftool.configs.resolve`'s (defaults → spec rules → presets → options → ``--set``).
 
-    ``options``: ``{"--option": (config attribute path, value or None)}`` of the command's own options;
-    ``default_config(filter, total_steps=, eval_every=)`` builds the kind's config."""
+    ``options``: ``{"--option": (config attribute path, value or None)}`` of the command's own options."""
     from cftool.agents import registry
+    from cftool.configs import resolve
     from cftool.training.config import RUN_ONLY_FIELDS
     from cftool.tracking import RunNotFound, TrackingError
 
@@ -637,6 +638,7 @@ def _train_command(
     _check_seeds_options(seeds, seed, resume, parallel, ray_address)
     options = {**options, "--seed": ("seed", seed), "--eval-every": ("eval_every", eval_every)}
     given = {name: pair for name, pair in options.items() if pair[1] is not None}
+    presets, settings = list(presets or []), list(settings or [])
     module = kind.training()
     try:
         if resume is not None:
@@ -649,30 +651,24 @@ def _train_command(
                 tracking_uri=tracking_uri,
                 progress=progress,
                 options=given,
-                settings=settings or [],
+                settings=settings,
                 threads=threads,
+                presets=presets,
             )
         else:
             spec = load_filter_spec(filter_name, spec_file)
-            from cftool.config import apply_overrides
             from cftool.spec import SPEC_DIR
 
             spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
-            config = default_config(spec.name, total_steps=steps, eval_every=eval_every)
-            config.spec_file = None if spec_file is None else str(spec_file)
-            config.threads = threads
-            for attribute, value in given.values():
-                *parents, leaf = attribute.split(".")
-                node = config
-                for part in parents:
-                    node = getattr(node, part)
-                setattr(node, leaf, value)
-            before = copy.deepcopy(config)
-            changed = apply_overrides(config, settings or [])
+            values = {key: value for key, value in given.values()}
+            values.update(total_steps=steps, threads=threads, spec_file=None if spec_file is None else str(spec_file))
+            before = resolve(kind, spec, presets, values, validate=False)
+            config = resolve(kind, base=before, sets=settings, validate=False)
+            changed = [text.partition("=")[0].strip() for text in settings]
             mixed = [
                 key
-                for key in changed
-                if key not in RUN_ONLY_FIELDS and not _names_a_variant(kind, before, key, settings or [])
+                for key in dict.fromkeys(changed)
+                if key not in RUN_ONLY_FIELDS and not _names_a_variant(kind, before, key, settings)
             ]
             if config.variant_suffix is None and mixed:
                 typer.echo(
@@ -720,45 +716,101 @@ SHARED_TRAIN_ARGS = (
     "threads",
     "settings",
     "progress",
+    "presets",
     "parallel",
     "ray_address",
 )
 
 
-def _per_filter(defaults: dict[str, int]) -> str:
-    return ", ".join(f"{v} for {k}" for k, v in defaults.items())
+def _default(kind: str, key: str, none: str = "none") -> str:
+    """``default …`` of a training option, read from ``cftool/configs/<kind>.yaml`` (the spec rules included)."""
+    from cftool.configs import default_text
+
+    return f"default: {default_text(kind, key, none)}"
 
 
-def steps_option(defaults: dict[str, int]):
-    """``--steps`` of a training command with its per-filter defaults."""
+def steps_option(kind: str):
+    """``--steps`` of a training command with its defaults."""
     return typer.Option(
         None,
         "--steps",
         min=1,
-        help=f"The run's total environment steps (default: {_per_filter(defaults)}); with --resume, its new total.",
+        help=f"The run's total environment steps ({_default(kind, 'total_steps')}); with --resume, its new total.",
     )
 
 
-def eval_every_option(defaults: dict[str, int]):
-    """``--eval-every`` of a training command with its per-filter defaults."""
+def eval_every_option(kind: str):
+    """``--eval-every`` of a training command with its defaults."""
+    return typer.Option(
+        None, "--eval-every", min=1, help=f"Evaluate and checkpoint every E env steps ({_default(kind, 'eval_every')})."
+    )
+
+
+def eval_n_option(kind: str):
+    """``--eval-n`` of a training command with its default."""
+    return typer.Option(None, "--eval-n", min=1, help=f"Evaluation filters per evaluation ({_default(kind, 'eval_n')}).")
+
+
+def seed_option(kind: str):
+    """``--seed`` of a training command."""
     return typer.Option(
         None,
-        "--eval-every",
-        min=1,
-        help=f"Evaluate and checkpoint every E env steps (default: {_per_filter(defaults)}).",
+        "--seed",
+        min=0,
+        max=213,
+        help=f"Training seed, 0–213 ({_default(kind, 'seed')}): networks, exploration and the training filters."
+        " Each seed owns 10 million training filters below the evaluation filters, which is where 213 comes from.",
     )
 
 
-def eval_n_option(default: int):
-    """``--eval-n`` of a training command with its default."""
-    return typer.Option(None, "--eval-n", min=1, help=f"Evaluation filters per evaluation (default {default}).")
+def num_envs_option(kind: str):
+    return typer.Option(
+        None,
+        "--num-envs",
+        min=1,
+        help=f"Filters stepped together; each counts as an env step ({_default(kind, 'num_envs')}).",
+    )
 
 
-SEED_HELP = (
-    "Training seed, 0–213 (default 0): networks, exploration and the training filters. Each seed owns"
-    " 10 million training filters below the evaluation filters, which is where 213 comes from."
-)
-SeedOption = typer.Option(None, "--seed", min=0, max=213, help=SEED_HELP)
+def threads_option(kind: str):
+    return typer.Option(
+        None,
+        "--threads",
+        "--torch-threads",
+        min=1,
+        help=f"Torch threads ({_default(kind, 'threads', 'the cores other processes leave free')}).",
+    )
+
+
+def milestone_every_option(kind: str):
+    return typer.Option(
+        None,
+        "--milestone-every",
+        min=1,
+        help="Evaluate on --milestone-n filters at these multiples and at the end "
+        f"({_default(kind, 'milestone_every', 'off')}).",
+    )
+
+
+def milestone_n_option(kind: str):
+    return typer.Option(
+        None, "--milestone-n", min=1, help=f"Evaluation filters at milestones ({_default(kind, 'milestone_n')})."
+    )
+
+
+def preset_option(kind: str):
+    """``--preset NAME`` (repeatable) with the names of the kind's config file."""
+    from cftool.configs import preset_names
+
+    return typer.Option(
+        None,
+        "--preset",
+        metavar="NAME",
+        help=f"A named variant of cftool/configs/{kind}.yaml, repeatable, applied in order before the other"
+        f" options and --set: {', '.join(preset_names(kind))}.",
+    )
+
+
 SeedsOption = typer.Option(
     None,
     "--seeds",
@@ -781,9 +833,6 @@ RayAddressOption = typer.Option(
     "else a local Ray);"
     " needs --tracking-uri http://HOST:PORT of an mlflow server every node reaches.",
 )
-NumEnvsOption = typer.Option(
-    None, "--num-envs", min=1, help="Filters stepped together; each counts as an env step (default 1)."
-)
 TrackingUriOption = typer.Option(
     None,
     "--tracking-uri",
@@ -795,9 +844,6 @@ ResumeOption = typer.Option(
     metavar="RUN",
     help="Continue run RUN (id or name) from its newest checkpoint up to --steps, "
     "with its own settings (options given must equal them; --threads may change).",
-)
-ThreadsOption = typer.Option(
-    None, "--threads", "--torch-threads", min=1, help="Torch threads (default: the cores other processes leave free)."
 )
 SetOption = typer.Option(
     None,
@@ -812,64 +858,102 @@ ProgressOption = typer.Option(
     "--progress/--no-progress",
     help="Show the progress bar (else a line per log interval; evaluations are printed either way).",
 )
-MilestoneEveryOption = typer.Option(
-    None,
-    "--milestone-every",
-    min=1,
-    help="Evaluate on --milestone-n filters at these multiples and at the end "
-    "(Dreamer default: 16000 for 6p2z, 50000 for 8p4z; SAC: off).",
-)
-MilestoneNOption = typer.Option(None, "--milestone-n", min=1, help="Evaluation filters at milestones (default 1000).")
+#: The config field each training option sets (``--help`` shows its default from the config file).
+DREAMER_OPTION_KEYS = {
+    "--steps": "total_steps",
+    "--decoder-std": "model.decoder_std",
+    "--seed": "seed",
+    "--num-envs": "num_envs",
+    "--prefill": "prefill",
+    "--train-every": "train_every",
+    "--train-ratio": "train_ratio",
+    "--eval-every": "eval_every",
+    "--eval-n": "eval_n",
+    "--milestone-every": "milestone_every",
+    "--milestone-n": "milestone_n",
+    "--dataset": "dataset",
+    "--dataset-root": "dataset_root",
+    "--threads": "threads",
+}
+SAC_OPTION_KEYS = {
+    "--steps": "total_steps",
+    "--seed": "seed",
+    "--num-envs": "num_envs",
+    "--eval-every": "eval_every",
+    "--eval-n": "eval_n",
+    "--milestone-every": "milestone_every",
+    "--milestone-n": "milestone_n",
+    "--net-arch": "sac.net_arch",
+    "--learning-starts": "sac.learning_starts",
+    "--buffer-size": "sac.buffer_size",
+    "--threads": "threads",
+}
+
+
+def _own_options(keys: dict[str, str], values: dict[str, object]) -> dict:
+    """``{"--option": (config key, value)}`` of a command's own options (the shared ones are passed apart)."""
+    shared = {"--steps", "--seed", "--eval-every", "--threads"}
+    return {option: (key, values[option]) for option, key in keys.items() if option not in shared}
 
 
 @app.command("train-dreamer")
 def train_dreamer(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    steps: Optional[int] = steps_option({"6p2z": 32_000, "8p4z": 100_000}),
+    presets: Optional[list[str]] = preset_option("dreamer"),
+    steps: Optional[int] = steps_option("dreamer"),
     decoder_std: Optional[str] = typer.Option(
         None,
         "--decoder-std",
-        help="Decoder σ: 'learned' (default: mean and a bounded diagonal σ, Gaussian NLL) "
-        "or a fixed value (1.0: original Dreamer; 0.01).",
+        help="Decoder σ: 'learned' (mean and a bounded diagonal σ, Gaussian NLL) or a fixed value"
+        f" (1.0: original Dreamer; 0.01) ({_default('dreamer', 'model.decoder_std')}).",
     ),
-    seed: Optional[int] = SeedOption,
+    seed: Optional[int] = seed_option("dreamer"),
     seeds: Optional[str] = SeedsOption,
     parallel: Optional[str] = ParallelOption,
     ray_address: Optional[str] = RayAddressOption,
-    num_envs: Optional[int] = NumEnvsOption,
+    num_envs: Optional[int] = num_envs_option("dreamer"),
     prefill: Optional[int] = typer.Option(
-        None, "--prefill", min=0, help="Random-policy env steps before the first update (default 1000)."
+        None,
+        "--prefill",
+        min=0,
+        help=f"Random-policy env steps before the first update ({_default('dreamer', 'prefill')}).",
     ),
     train_every: Optional[int] = typer.Option(
         None,
         "--train-every",
         min=1,
-        help="Env steps per update, when no --train-ratio is given (default 2 for 6p2z, 5 otherwise).",
+        help=f"Env steps per update, when no --train-ratio is given ({_default('dreamer', 'train_every')}).",
     ),
     train_ratio: Optional[float] = typer.Option(
         None,
         "--train-ratio",
         min=0.001,
         help="Replayed env steps per env step (DreamerV3's train ratio): "
-        "updates of batch-size × batch-length steps; overrides --train-every.",
+        "updates of batch-size × batch-length steps; overrides --train-every "
+        f"({_default('dreamer', 'train_ratio', 'from --train-every')}).",
     ),
-    eval_every: Optional[int] = eval_every_option({"6p2z": 4_000, "8p4z": 10_000}),
-    eval_n: Optional[int] = eval_n_option(250),
-    milestone_every: Optional[int] = MilestoneEveryOption,
-    milestone_n: Optional[int] = MilestoneNOption,
+    eval_every: Optional[int] = eval_every_option("dreamer"),
+    eval_n: Optional[int] = eval_n_option("dreamer"),
+    milestone_every: Optional[int] = milestone_every_option("dreamer"),
+    milestone_n: Optional[int] = milestone_n_option("dreamer"),
     tracking_uri: Optional[str] = TrackingUriOption,
     resume: Optional[str] = ResumeOption,
     dataset: Optional[str] = typer.Option(
-        None, "--dataset", metavar="ID", help="Warm-start the replay from an HDF5 dataset written by 'cftool collect'."
+        None,
+        "--dataset",
+        metavar="ID",
+        help="Warm-start the replay from an HDF5 dataset written by 'cftool collect' "
+        f"({_default('dreamer', 'dataset')}).",
     ),
     dataset_root: Optional[Path] = typer.Option(
         None,
         "--dataset-root",
         file_okay=False,
-        help="Dataset root folder (default: $MINARI_DATASETS_PATH or ~/.minari/datasets).",
+        help="Dataset root folder "
+        f"({_default('dreamer', 'dataset_root', '$MINARI_DATASETS_PATH or ~/.minari/datasets')}).",
     ),
-    threads: Optional[int] = ThreadsOption,
+    threads: Optional[int] = threads_option("dreamer"),
     settings: Optional[list[str]] = SetOption,
     progress: bool = ProgressOption,
 ) -> None:
@@ -881,47 +965,57 @@ def train_dreamer(
         std = None if decoder_std is None else dcfg.parse_decoder_std(decoder_std)
     except ValueError as exc:
         fail(str(exc))
-    options = {
-        "--decoder-std": ("model.decoder_std", std),
-        "--num-envs": ("num_envs", num_envs),
-        "--prefill": ("prefill", prefill),
-        "--train-every": ("train_every", train_every),
-        "--train-ratio": ("train_ratio", train_ratio),
-        "--eval-n": ("eval_n", eval_n),
-        "--milestone-every": ("milestone_every", milestone_every),
-        "--milestone-n": ("milestone_n", milestone_n),
-        "--dataset": ("dataset", dataset),
-        "--dataset-root": ("dataset_root", None if dataset_root is None else str(dataset_root)),
+    values = {
+        "--decoder-std": std,
+        "--num-envs": num_envs,
+        "--prefill": prefill,
+        "--train-every": train_every,
+        "--train-ratio": train_ratio,
+        "--eval-n": eval_n,
+        "--milestone-every": milestone_every,
+        "--milestone-n": milestone_n,
+        "--dataset": dataset,
+        "--dataset-root": None if dataset_root is None else str(dataset_root),
     }
-    _train_command("train-dreamer", "dreamer", dcfg.default_config, options=options, **shared)
+    _train_command("train-dreamer", "dreamer", options=_own_options(DREAMER_OPTION_KEYS, values), **shared)
+
+
+SB3_NETWORK = "SB3's 256,256"
 
 
 @app.command("train-sac")
 def train_sac(
     filter_name: Optional[str] = FilterOption,
     spec_file: Optional[Path] = SpecOption,
-    steps: Optional[int] = steps_option({"6p2z": 100_000, "8p4z": 1_000_000}),
-    seed: Optional[int] = SeedOption,
+    presets: Optional[list[str]] = preset_option("sac"),
+    steps: Optional[int] = steps_option("sac"),
+    seed: Optional[int] = seed_option("sac"),
     seeds: Optional[str] = SeedsOption,
     parallel: Optional[str] = ParallelOption,
     ray_address: Optional[str] = RayAddressOption,
-    num_envs: Optional[int] = NumEnvsOption,
-    eval_every: Optional[int] = eval_every_option({"6p2z": 5_000, "8p4z": 25_000}),
-    eval_n: Optional[int] = eval_n_option(500),
-    milestone_every: Optional[int] = MilestoneEveryOption,
-    milestone_n: Optional[int] = MilestoneNOption,
+    num_envs: Optional[int] = num_envs_option("sac"),
+    eval_every: Optional[int] = eval_every_option("sac"),
+    eval_n: Optional[int] = eval_n_option("sac"),
+    milestone_every: Optional[int] = milestone_every_option("sac"),
+    milestone_n: Optional[int] = milestone_n_option("sac"),
     tracking_uri: Optional[str] = TrackingUriOption,
     resume: Optional[str] = ResumeOption,
     net_arch: Optional[str] = typer.Option(
-        None, "--net-arch", help="Hidden layers of actor and critics, e.g. 64,64 (default: SB3's 256,256)."
+        None,
+        "--net-arch",
+        help="Hidden layers of actor and critics, e.g. 64,64 "
+        f"({_default('sac', 'sac.net_arch', SB3_NETWORK)}).",
     ),
     learning_starts: Optional[int] = typer.Option(
-        None, "--learning-starts", min=0, help="Random steps before learning starts (default: SB3's 100)."
+        None,
+        "--learning-starts",
+        min=0,
+        help=f"Random steps before learning starts ({_default('sac', 'sac.learning_starts')}, SB3's).",
     ),
     buffer_size: Optional[int] = typer.Option(
-        None, "--buffer-size", min=1, help="Replay buffer size (default: SB3's 1000000)."
+        None, "--buffer-size", min=1, help=f"Replay buffer size ({_default('sac', 'sac.buffer_size')}, SB3's)."
     ),
-    threads: Optional[int] = ThreadsOption,
+    threads: Optional[int] = threads_option("sac"),
     settings: Optional[list[str]] = typer.Option(
         None,
         "--set",
@@ -940,16 +1034,16 @@ def train_sac(
         arch = sac.parse_net_arch(net_arch)
     except ValueError as exc:
         fail(str(exc))
-    options = {
-        "--num-envs": ("num_envs", num_envs),
-        "--eval-n": ("eval_n", eval_n),
-        "--milestone-every": ("milestone_every", milestone_every),
-        "--milestone-n": ("milestone_n", milestone_n),
-        "--net-arch": ("sac.net_arch", arch),
-        "--learning-starts": ("sac.learning_starts", learning_starts),
-        "--buffer-size": ("sac.buffer_size", buffer_size),
+    values = {
+        "--num-envs": num_envs,
+        "--eval-n": eval_n,
+        "--milestone-every": milestone_every,
+        "--milestone-n": milestone_n,
+        "--net-arch": arch,
+        "--learning-starts": learning_starts,
+        "--buffer-size": buffer_size,
     }
-    _train_command("train-sac", "sac", sac.default_config, options=options, **shared)
+    _train_command("train-sac", "sac", options=_own_options(SAC_OPTION_KEYS, values), **shared)
 
 
 @app.command()

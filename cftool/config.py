@@ -21,7 +21,7 @@ import math
 import types
 import typing
 from pathlib import PurePath
-from typing import Any, Mapping, TypeVar
+from typing import Any, Callable, Mapping, TypeVar
 
 T = TypeVar("T")
 
@@ -177,33 +177,40 @@ def apply_overrides(config: Any, assignments: list[str] | tuple[str, ...]) -> li
         key = key.strip()
         if not sep or not key:
             raise ValueError(f"--set {text!r}: expected KEY=VALUE, e.g. model.discount=0.9")
-        *parents, leaf = key.split(".")
-        node = config
-        for part in parents:
-            fields = {f.name for f in dataclasses.fields(node)} if dataclasses.is_dataclass(node) else set()
-            if part not in fields or not dataclasses.is_dataclass(getattr(node, part)):
-                raise ValueError(f"--set {key}: {type(node).__name__} has no section {part!r}")
-            node = getattr(node, part)
-        fields = {f.name: f for f in dataclasses.fields(node)}
-        if leaf not in fields or dataclasses.is_dataclass(getattr(node, leaf)):
-            known = ", ".join(sorted(n for n in fields if not dataclasses.is_dataclass(getattr(node, n))))
-            raise ValueError(f"--set {key}: unknown field {leaf!r} of {type(node).__name__} (fields: {known})")
         try:
             value = yaml.safe_load(raw) if raw.strip() else ""
         except yaml.YAMLError:
             value = raw
-        tp = typing.get_type_hints(type(node)).get(leaf, Any)
-        if isinstance(value, str):  # YAML 1.1 reads 1e-3 as text
-            try:
-                value = float(value) if _accepts_float(tp) else value
-            except ValueError:
-                pass
-        converted = _convert(tp, value)
-        if converted is not None and not _fits_annotation(tp, converted):
-            raise ValueError(f"--set {key}={raw}: expected {_type_text(tp)}")
-        setattr(node, leaf, converted)
+        set_field(config, key, value, where="--set", shown=raw)
         done.append(key)
     return done
+
+
+def set_field(config: Any, key: str, value: Any, where: str = "--set", shown: str | None = None) -> None:
+    """Set the field at dotted path ``key`` of a (nested) dataclass to ``value``, converted to the
+    field's annotated type, in place: the one setter of ``--set``, command-line options and the
+    config files' layers (:mod:`cftool.configs`). ``where`` names the source in errors (one line)."""
+    *parents, leaf = key.split(".")
+    node = config
+    for part in parents:
+        fields = {f.name for f in dataclasses.fields(node)} if dataclasses.is_dataclass(node) else set()
+        if part not in fields or not dataclasses.is_dataclass(getattr(node, part)):
+            raise ValueError(f"{where} {key}: {type(node).__name__} has no section {part!r}")
+        node = getattr(node, part)
+    fields = {f.name: f for f in dataclasses.fields(node)}
+    if leaf not in fields or dataclasses.is_dataclass(getattr(node, leaf)):
+        known = ", ".join(sorted(n for n in fields if not dataclasses.is_dataclass(getattr(node, n))))
+        raise ValueError(f"{where} {key}: unknown field {leaf!r} of {type(node).__name__} (fields: {known})")
+    tp = typing.get_type_hints(type(node)).get(leaf, Any)
+    if isinstance(value, str) and _accepts_float(tp):  # YAML 1.1 reads 1e-3 as text
+        try:
+            value = float(value)
+        except ValueError:
+            pass
+    converted = _convert(tp, value)
+    if converted is not None and not _fits_annotation(tp, converted):
+        raise ValueError(f"{where} {key}={value if shown is None else shown}: expected {_type_text(tp)}")
+    setattr(node, leaf, converted)
 
 
 def _fits_annotation(tp: Any, value: Any) -> bool:
@@ -227,3 +234,68 @@ def _type_text(tp: Any) -> str:
     if isinstance(tp, type):
         return tp.__name__
     return str(tp).replace("typing.", "")
+
+
+# --- declarative validation -------------------------------------------------------------------------
+# Config dataclasses state their bounds in their annotations (``Annotated[int, at_least(1)]``) and
+# their cross-field rules as pydantic ``model_validator``s; :func:`check_config` validates a config
+# with pydantic (as :mod:`cftool.spec` validates spec files) and raises one readable line.
+
+
+def _rule(ok: Callable[[Any], bool], message: str | Callable[[Any], str]):
+    """A pydantic ``AfterValidator`` that passes None and values for which ``ok`` holds."""
+    from pydantic import AfterValidator
+
+    def check(value):
+        if value is not None and not ok(value):
+            raise ValueError(message(value) if callable(message) else message)
+        return value
+
+    return AfterValidator(check)
+
+
+def at_least(n: int):
+    return _rule(lambda v: v >= n, f"must be at least {n}")
+
+
+def non_negative(note: str = ""):
+    return _rule(lambda v: v >= 0, f"must be >= 0{note}")
+
+
+def positive(note: str = ""):
+    return _rule(lambda v: v > 0, f"must be positive{note}")
+
+
+def in_unit_interval():
+    return _rule(lambda v: 0.0 <= v <= 1.0, "must be in [0, 1]")
+
+
+def one_of(*values: Any, note: str = ""):
+    allowed = " or ".join(repr(v) for v in values)
+    return _rule(lambda v: v in values, lambda v: f"must be {allowed}{note}, not {v!r}")
+
+
+_ADAPTERS: dict[type, Any] = {}
+
+
+def check_config(config: Any) -> None:
+    """Validate a config dataclass against its annotated bounds and rules (pydantic); raise
+    ``ValueError`` with one line, ``field.path message`` for each problem, on the first failure."""
+    from pydantic import TypeAdapter, ValidationError
+
+    cls = type(config)
+    if cls not in _ADAPTERS:
+        _ADAPTERS[cls] = TypeAdapter(cls)
+    try:
+        _ADAPTERS[cls].validate_python(config_to_dict(config))
+    except ValidationError as exc:
+        raise ValueError("; ".join(_error_text(err) for err in exc.errors())) from None
+
+
+def _error_text(err: Mapping[str, Any]) -> str:
+    """One problem as text: ``model.kl_balance must be in [0, 1]``; a rule's own sentence as it is."""
+    loc = ".".join(str(p) for p in err["loc"])
+    msg = err["msg"].removeprefix("Value error, ")
+    if err["type"] == "value_error":  # ours: a field's bound ("must …") or a rule's own sentence
+        return f"{loc} {msg}" if loc and msg.startswith("must") else msg
+    return f"{loc}: {msg[0].lower()}{msg[1:]}" if loc else msg

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from cftool.config import at_least, check_config
 
 #: Fields that say how a run is evaluated, logged or computed, not what is trained: ``--set`` on them
 #: needs no variant name of its own, and ``--threads`` may change on ``--resume``.
@@ -20,6 +23,7 @@ RUN_ONLY_FIELDS = frozenset(
         "threads",
         "seed",
         "variant_suffix",
+        "presets",  # what the presets set is in the other fields
     }
 )
 
@@ -32,20 +36,22 @@ class RunConfig:
     """
 
     filter: str
-    total_steps: int
-    eval_every: int  # evaluate (and checkpoint, unless checkpoint_every) every E env steps
+    total_steps: Annotated[int, at_least(1)]
+    eval_every: Annotated[int, at_least(1)]  # evaluate (and checkpoint, unless checkpoint_every) every E env steps
     spec_file: str | None = None
     seed: int = 0  # networks, exploration and the training filters (cftool.evaluation.training_seeds)
-    num_envs: int = 1
-    eval_n: int = 250
+    num_envs: Annotated[int, at_least(1)] = 1
+    eval_n: Annotated[int, at_least(1)] = 250
     eval_seed: int = 0  # the same evaluation filters for every run and agent
-    eval_num_envs: int = 256
-    milestone_every: int | None = None  # evaluate on max(eval_n, milestone_n) filters at these multiples and at the end
-    milestone_n: int = 1000
-    checkpoint_every: int | None = None  # None: at every evaluation
-    log_every: int = 1000  # training metrics and throughput
-    threads: int | None = None  # torch threads (None: cftool.training.auto_threads)
+    eval_num_envs: Annotated[int, at_least(1)] = 256
+    # evaluate on max(eval_n, milestone_n) filters at these multiples and at the end
+    milestone_every: Annotated[int | None, at_least(1)] = None
+    milestone_n: Annotated[int, at_least(1)] = 1000
+    checkpoint_every: Annotated[int | None, at_least(1)] = None  # None: at every evaluation
+    log_every: Annotated[int, at_least(1)] = 1000  # training metrics and throughput
+    threads: Annotated[int | None, at_least(1)] = None  # torch threads (None: cftool.training.auto_threads)
     variant_suffix: str | None = None  # appended to the variant tag and run name, for ablations
+    presets: tuple[str, ...] = ()  # the named presets of the config file the run was resolved with (cftool.configs)
 
     @property
     def checkpoint_interval(self) -> int:
@@ -57,14 +63,8 @@ class RunConfig:
         return max(self.eval_n, self.milestone_n) if self.milestone_every else self.eval_n
 
     def validate(self) -> None:
-        """Raise ValueError (one line) for a setting no run can have."""
+        """Raise ValueError (one line) for a setting no run can have (the annotated bounds, the seed range)."""
         from cftool.evaluation import training_seeds
 
-        for name in ("total_steps", "eval_every", "eval_n", "num_envs", "eval_num_envs", "log_every", "milestone_n"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1")
-        for name in ("checkpoint_every", "milestone_every", "threads"):
-            value = getattr(self, name)
-            if value is not None and value < 1:
-                raise ValueError(f"{name} must be at least 1")
+        check_config(self)
         training_seeds(self.seed, self.num_envs)  # raises for seeds outside the training range

@@ -165,6 +165,7 @@ def start_run(
             "total_steps": config.total_steps,
             "torch_threads": threads,
             "env_seed": env_seed(config.seed, config.num_envs, 0),
+            **({"presets": ",".join(config.presets)} if getattr(config, "presets", ()) else {}),
             **kind.run_tags(config),
             **(extra_tags or {}),
         },
@@ -199,15 +200,18 @@ def resume_run(
     options: Mapping[str, tuple[str, Any]] | None = None,
     settings: Sequence[str] | None = None,
     threads: int | None = None,
+    presets: Sequence[str] = (),
 ) -> RunSession:
     """Open run ``run_ref`` (id or name) of ``kind`` at its newest checkpoint, with its own config.
 
-    ``options``: ``{"--eval-n": ("eval_n", 8), …}`` and ``settings`` (``--set KEY=VALUE`` texts) the
-    user gave; each must equal the run's own value (a resumed run keeps its settings: ValueError
+    ``options``: ``{"--eval-n": ("eval_n", 8), …}``, ``presets`` and ``settings`` (``--set KEY=VALUE``
+    texts) the user gave, laid over the run's config by :func:`cftool.configs.resolve`; each must equal
+    the run's own value (a resumed run keeps its settings: ValueError
     otherwise). ``total_steps`` (default: the run's own) must lie beyond the checkpoint; ``threads``
     may differ from the run's (it is about this machine, not the run)."""
     from cftool import tracking
-    from cftool.config import apply_overrides, config_from_dict, flatten_config
+    from cftool.config import config_from_dict, flatten_config
+    from cftool.configs import resolve
     from cftool.spec import load_spec
 
     console = make_console(console)
@@ -222,18 +226,12 @@ def resume_run(
     if not folder:
         raise tracking.TrackingError(f"{who} has no checkpoint to resume from")
     config = config_from_dict(kind.config_class, json.loads(run.fetch("config.json").read_text()))
-    wanted = copy.deepcopy(config)
-    for option, (attribute, value) in (options or {}).items():
-        *parents, leaf = attribute.split(".")
-        node = wanted
-        for part in parents:
-            node = getattr(node, part)
-        setattr(node, leaf, value)
-    apply_overrides(wanted, list(settings or []))
+    values = {attribute: value for attribute, value in (options or {}).values()}
+    wanted = resolve(kind, base=config, presets=presets, options=values, sets=settings or (), validate=False)
     own, asked = flatten_config(config), flatten_config(wanted)
     differ = [key for key in asked if asked[key] != own.get(key) and key not in ("total_steps", "threads")]
     if differ:
-        names = {attribute: option for option, (attribute, _) in (options or {}).items()}
+        names = {"presets": "--preset", **{attribute: option for option, (attribute, _) in (options or {}).items()}}
         shown = ", ".join(f"{names.get(key, '--set ' + key)} {own.get(key)}" for key in differ)
         raise ValueError(f"{who} has {shown}: a resumed run keeps its settings (only --steps and --threads may change)")
     state = CheckpointStore(run).read_json(f"{folder}/{STATE_FILE}")
@@ -402,10 +400,11 @@ class EntryPoints:
         options: Mapping[str, tuple[str, Any]] | None = None,
         settings: Sequence[str] | None = None,
         threads: int | None = None,
+        presets: Sequence[str] = (),
     ) -> TrainResult:
         """Continue run ``run_ref`` from its newest checkpoint up to ``total_steps`` (default: the run's
         own), in the same MLflow run with the same counters (:func:`resume_run` for the rules)."""
         session = resume_run(
-            self._kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads
+            self._kind(), run_ref, total_steps, filter_name, tracking_uri, console, options, settings, threads, presets
         )
         return execute(session, self.resumed_trainer(progress), progress)

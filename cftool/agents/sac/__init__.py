@@ -1,6 +1,6 @@
 """The stable-baselines3 SAC baseline, with SB3's defaults, on the shared training layer.
 
-* :mod:`.config`   :class:`SACConfig` (SB3's hyperparameters, per-filter run defaults)
+* :mod:`.config`   :class:`SACConfig` (SB3's hyperparameters; values of new runs: cftool/configs/sac.yaml)
 * :mod:`.trainer`  training and resume (:func:`train_sac`, :func:`resume_sac`), SAC's checkpoint files
 
 Registers the ``sac`` agent kind (:mod:`cftool.agents.registry`). Importing this package imports
@@ -14,9 +14,6 @@ from pathlib import Path
 
 from cftool.agents import registry
 from cftool.agents.sac.config import (
-    DEFAULT_EVAL_EVERY,
-    DEFAULT_EVAL_N,
-    DEFAULT_STEPS,
     VARIANT,
     SACConfig,
     SACHyperparams,
@@ -101,9 +98,6 @@ __all__ = [
     "Checkpointer",
     "SACTrainer",
     "make_env",
-    "DEFAULT_EVAL_EVERY",
-    "DEFAULT_EVAL_N",
-    "DEFAULT_STEPS",
     "KIND",
     "VARIANT",
     "SACConfig",

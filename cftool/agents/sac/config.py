@@ -4,16 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
+from cftool.config import at_least, one_of
 from cftool.training.config import RunConfig
 
-#: Per-filter defaults that fit the paper (SAC: 99.93 % on 6p2z at 100k steps, 98.95 % on 8p4z at 1M).
-DEFAULT_STEPS = {"6p2z": 100_000, "8p4z": 1_000_000}
-DEFAULT_EVAL_EVERY = {"6p2z": 5_000, "8p4z": 25_000}
-DEFAULT_EVAL_N = 500
-#: For filters without a per-filter default (user spec files).
-FALLBACK_STEPS = 100_000
 #: The ``variant`` tag of every SAC run (SB3's defaults).
 VARIANT = "sb3-default"
 #: ``compute_dtype`` values (the same names as :data:`cftool.agents.sac.fast.COMPUTE_DTYPES`, which imports torch).
@@ -53,25 +48,27 @@ class SACHyperparams:
 class SACConfig(RunConfig):
     """One SAC training run (logged as the run's params; ``config.json`` rebuilds it on resume)."""
 
-    eval_n: int = DEFAULT_EVAL_N
+    config_file = "sac"  # cftool/configs/sac.yaml: the values of new runs (not a field)
+
+    eval_n: Annotated[int, at_least(1)] = 500
     log_every: int = 1000  # training losses, episode statistics and steps/s
     sac: SACHyperparams = field(default_factory=SACHyperparams)
     #: The hidden layers' products in the training step: "float32" (SB3's arithmetic) or "bfloat16"
     #: (about 2.5x the update speed on a CPU with native bfloat16; its own variant, ``sb3-default-bf16``).
-    compute_dtype: str = "float32"
-
-    def validate(self) -> None:
-        super().validate()
-        if self.compute_dtype not in COMPUTE_DTYPES:
-            raise ValueError(f"compute_dtype must be 'float32' or 'bfloat16', not {self.compute_dtype!r}")
+    compute_dtype: Annotated[str, one_of(*COMPUTE_DTYPES)] = "float32"
 
 
-def default_config(filter_name: str, **overrides: Any) -> SACConfig:
-    """The paper-sized defaults for a filter (6p2z: 100k steps, eval every 5k; 8p4z: 1M, 25k)."""
-    steps = overrides.pop("total_steps", None) or DEFAULT_STEPS.get(filter_name, FALLBACK_STEPS)
-    eval_every = overrides.pop("eval_every", None) or DEFAULT_EVAL_EVERY.get(filter_name, max(1, steps // 20))
-    sac = overrides.pop("sac", None) or SACHyperparams()
-    return SACConfig(filter=filter_name, total_steps=steps, eval_every=eval_every, sac=sac, **overrides)
+def default_config(filter_name: Any, **overrides: Any) -> SACConfig:
+    """The default run for a filter (a built-in name, a spec file or a FilterSpec), as ``cftool
+    train-sac`` resolves it (:func:`cftool.configs.resolve`); ``overrides`` are fields (None: not
+    given), ``sac=SACHyperparams(...)`` is taken as it is."""
+    from cftool.configs import resolve
+
+    hyper = overrides.pop("sac", None)
+    config = resolve(SACConfig, filter_name, options=overrides, validate=False)
+    if hyper is not None:
+        config.sac = hyper
+    return config
 
 
 def parse_net_arch(text: str | None) -> tuple[int, ...] | None:
@@ -88,29 +85,23 @@ def parse_net_arch(text: str | None) -> tuple[int, ...] | None:
 
 
 def config_from_options(
-    filter_name: str,
+    filter_name: Any,
     steps: int | None = None,
-    spec_file: str | None = None,
-    seed: int | None = None,
-    num_envs: int | None = None,
-    eval_every: int | None = None,
-    eval_n: int | None = None,
     net_arch: str | None = None,
     learning_starts: int | None = None,
     buffer_size: int | None = None,
-    **overrides: Any,
+    presets: tuple[str, ...] = (),
+    **fields: Any,
 ) -> SACConfig:
-    """The config of ``cftool train-sac``: options left out (None) take the defaults; ``overrides``
-    are further RunConfig fields (``milestone_every``, ``threads``, …)."""
-    hyper = SACHyperparams(net_arch=parse_net_arch(net_arch))
-    if learning_starts is not None:
-        hyper.learning_starts = learning_starts
-    if buffer_size is not None:
-        hyper.buffer_size = buffer_size
-    given = {"spec_file": spec_file, "sac": hyper}
-    for name, value in (("seed", seed), ("num_envs", num_envs), ("eval_n", eval_n), *overrides.items()):
-        if value is not None:
-            given[name] = value
-    config = default_config(filter_name, total_steps=steps, eval_every=eval_every, **given)
-    config.validate()
-    return config
+    """The config of ``cftool train-sac`` with these options (None: not given; ``fields`` are further
+    config fields such as ``seed``, ``eval_every``, ``milestone_every``), validated."""
+    from cftool.configs import resolve
+
+    options = {
+        "total_steps": steps,
+        "sac.net_arch": parse_net_arch(net_arch),
+        "sac.learning_starts": learning_starts,
+        "sac.buffer_size": buffer_size,
+        **fields,
+    }
+    return resolve(SACConfig, filter_name, presets=presets, options=options)
