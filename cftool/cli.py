@@ -748,7 +748,9 @@ def eval_every_option(kind: str):
 
 def eval_n_option(kind: str):
     """``--eval-n`` of a training command with its default."""
-    return typer.Option(None, "--eval-n", min=1, help=f"Evaluation filters per evaluation ({_default(kind, 'eval_n')}).")
+    return typer.Option(
+        None, "--eval-n", min=1, help=f"Evaluation filters per evaluation ({_default(kind, 'eval_n')})."
+    )
 
 
 def seed_option(kind: str):
@@ -1003,17 +1005,16 @@ def train_sac(
     net_arch: Optional[str] = typer.Option(
         None,
         "--net-arch",
-        help="Hidden layers of actor and critics, e.g. 64,64 "
-        f"({_default('sac', 'sac.net_arch', SB3_NETWORK)}).",
+        help=f"Hidden layers of actor and critics, e.g. 64,64 ({_default('sac', 'sac.net_arch', SB3_NETWORK)}).",
     ),
     learning_starts: Optional[int] = typer.Option(
         None,
         "--learning-starts",
         min=0,
-        help=f"Random steps before learning starts ({_default('sac', 'sac.learning_starts')}, SB3's).",
+        help=f"Random steps before learning starts, SB3's ({_default('sac', 'sac.learning_starts')}).",
     ),
     buffer_size: Optional[int] = typer.Option(
-        None, "--buffer-size", min=1, help=f"Replay buffer size ({_default('sac', 'sac.buffer_size')}, SB3's)."
+        None, "--buffer-size", min=1, help=f"Replay buffer size, SB3's ({_default('sac', 'sac.buffer_size')})."
     ),
     threads: Optional[int] = threads_option("sac"),
     settings: Optional[list[str]] = typer.Option(

@@ -254,8 +254,8 @@ def _rule(ok: Callable[[Any], bool], message: str | Callable[[Any], str]):
     return AfterValidator(check)
 
 
-def at_least(n: int):
-    return _rule(lambda v: v >= n, f"must be at least {n}")
+def at_least(n: int, note: str = ""):
+    return _rule(lambda v: v >= n, f"must be at least {n}{note}")
 
 
 def non_negative(note: str = ""):

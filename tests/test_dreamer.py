@@ -225,26 +225,36 @@ def test_parse_decoder_std_and_defaults():
     assert default_config("6p2z", model=None).variant == "learned"
 
 
-def test_filter_presets_set_the_measured_defaults_and_yield_to_explicit_settings():
-    """6p2z: margins with a 1 dB margin, imagination ending at tuned states, one update every step
-    (ratio 512), evaluation planning with 16 candidates, bfloat16 products; 8p4z and spec files: the
-    reward head, ending at tuned states, one update every 5, the actor's mode, float32."""
+def test_one_default_for_every_filter_and_explicit_settings_win():
+    """Every filter gets the 6p2z recipe (margins with a 1 dB margin, imagination ending at tuned states,
+    one update every step — ratio 512 —, evaluation planning with 16 candidates, bfloat16 products);
+    only the schedule follows the screw count (cftool/configs/dreamer.yaml's spec_rules)."""
     from cftool.agents.dreamer.config import ModelConfig
 
-    six = default_config("6p2z")
-    assert (six.replay_ratio, six.train_every, six.train_ratio, six.plan_candidates) == (512.0, 1, None, 16)
-    assert (six.model.reward_source, six.model.mask_margin_db, six.model.success_terminates) == ("margins", 1.0, True)
-    assert six.model.compute_dtype == "bfloat16"
-    for name in ("8p4z", "my-filter"):
-        other = default_config(name)
-        assert other.replay_ratio == 102.4 and other.model.reward_source == "head" and other.model.success_terminates
-        assert other.plan_candidates == 1 and other.model.compute_dtype == "float32"
+    for name in ("6p2z", "8p4z", "examples/custom_filter.yaml"):
+        config = default_config(name)
+        assert (config.replay_ratio, config.train_every, config.train_ratio, config.plan_candidates) == (
+            512.0,
+            1,
+            None,
+            16,
+        )
+        m = config.model
+        assert (m.reward_source, m.mask_margin_db, m.success_terminates, m.compute_dtype) == (
+            "margins",
+            1.0,
+            True,
+            "bfloat16",
+        )
+        config.validate()
+    assert (
+        default_config("8p4z").total_steps == 100_000
+        and default_config("examples/custom_filter.yaml").total_steps == 32_000
+    )
     assert default_config("6p2z", train_every=5).replay_ratio == 102.4  # an explicit value wins
     given = ModelConfig()
     assert default_config("6p2z", model=given).model is given and given.reward_source == "head"
-    for name in ("6p2z", "8p4z"):
-        default_config(name).validate()
-    assert ModelConfig().reward_source == "head" and not ModelConfig().success_terminates  # the dataclass is unchanged
+    assert ModelConfig().reward_source == "head" and not ModelConfig().success_terminates  # old config.json's meaning
 
 
 def test_replay_rows_windows_and_chunks():

@@ -21,6 +21,8 @@ from cftool.spec import SPEC_DIR, resolve_spec
 
 runner = CliRunner()
 SPEC = resolve_spec("6p2z")
+#: The tiny preset (cftool/configs/dreamer.yaml) for 40 steps, evaluations at 20 and 40.
+TINY_DREAMER = ["--preset", "tiny", "--steps", "40", "--eval-every", "20"]
 TINY_SAC = [
     "--filter",
     "6p2z",
@@ -413,15 +415,10 @@ def test_evaluate_a_dreamer_run_and_checkpoint(uri):
 
 def test_seeds_on_train_dreamer(uri, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer import config as dcfg
 
-    def tiny_default(filter_name, total_steps=None, eval_every=None, **overrides):
-        overrides.pop("milestone_every", None)
-        return dcfg.tiny_config(filter_name, total_steps=total_steps or 40, eval_every=eval_every or 20, **overrides)
-
-    monkeypatch.setattr(dcfg, "default_config", tiny_default)
     result = runner.invoke(
-        app, ["train-dreamer", "--filter", "6p2z", "--seeds", "5,7", "--no-progress", "--tracking-uri", uri]
+        app,
+        ["train-dreamer", "--filter", "6p2z", *TINY_DREAMER, "--seeds", "5,7", "--no-progress", "--tracking-uri", uri],
     )
     assert result.exit_code == 0, result.output
     parent = tracking.find_run("dreamer-learned-seeds5,7", "6p2z", uri)
@@ -555,14 +552,8 @@ def test_parse_and_format_seeds():
 
 def test_train_dreamer_set_changes_config_fields_and_logs_them(uri, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer import config as dcfg
 
-    def tiny_default(filter_name, total_steps=None, eval_every=None, **overrides):
-        overrides.pop("milestone_every", None)
-        return dcfg.tiny_config(filter_name, total_steps=total_steps or 40, eval_every=eval_every or 20, **overrides)
-
-    monkeypatch.setattr(dcfg, "default_config", tiny_default)
-    args = ["train-dreamer", "--filter", "6p2z", "--no-progress", "--tracking-uri", uri]
+    args = ["train-dreamer", "--filter", "6p2z", *TINY_DREAMER, "--no-progress", "--tracking-uri", uri]
     result = runner.invoke(
         app, [*args, "--set", "model.discount=0.5", "--set", "batch_length=6", "--set", "variant_suffix=g05"]
     )

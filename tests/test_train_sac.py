@@ -46,8 +46,8 @@ def test_per_filter_defaults_fit_the_paper():
     assert c6.sac == sac.SACHyperparams()
     c8 = sac.config_from_options("8p4z")
     assert (c8.total_steps, c8.eval_every) == (1_000_000, 25_000)
-    custom = sac.config_from_options("custom", steps=2000)
-    assert (custom.total_steps, custom.eval_every) == (2000, 100)
+    custom = sac.config_from_options("examples/custom_filter.yaml", steps=2000)  # 7 screws: 6p2z's schedule
+    assert (custom.total_steps, custom.eval_every) == (2000, 5000)
     assert sac.config_from_options("6p2z", net_arch="64, 32").sac.net_arch == (64, 32)
     with pytest.raises(ValueError, match="--net-arch"):
         sac.parse_net_arch("64,x")

@@ -10,7 +10,6 @@ every ending run gets its learning-curve plot and summary metrics.
 
 from __future__ import annotations
 
-import copy
 import json
 import signal
 import threading

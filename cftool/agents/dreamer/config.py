@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, model_validator
 
-from cftool.config import at_least, check_config, in_unit_interval, non_negative, one_of, positive
+from cftool.config import at_least, in_unit_interval, non_negative, one_of, positive
 from cftool.training.config import RunConfig
 
 _DTYPES = one_of("float32", "bfloat16")
@@ -48,7 +48,8 @@ class ModelConfig:
     # the hidden layers' products of every network, the fused recurrent loops' included: "float32" or
     # "bfloat16" (DreamerV3's compute dtype; parameters, LayerNorms, output layers and losses stay float32)
     compute_dtype: Annotated[str, _DTYPES] = "float32"
-    decoder_std: Annotated[str | float, AfterValidator(lambda v: parse_decoder_std(v))] = "learned"  # "learned" or a fixed σ (1.0: original Dreamer)
+    # "learned" or a fixed σ (1.0: original Dreamer)
+    decoder_std: Annotated[str | float, AfterValidator(lambda v: parse_decoder_std(v))] = "learned"
     decoder_min_std: Annotated[float, positive()] = 1e-3
     decoder_max_std: float = 1.0
     decoder_init_std: float = 0.3
@@ -57,11 +58,14 @@ class ModelConfig:
     symlog_obs: bool = False  # symlog on encoder inputs (the observation lies in [-1, 1] already)
     reward_symlog: bool = True  # reward head regresses symlog(r) (the +100 bonus vs −1…−30 steps)
     reward_loss_scale: float = 1.0
-    reward_log_scale: Annotated[float, non_negative(" (0: the reward itself)")] = 0.0  # k > 0: learn and maximise symlog(k·r), the log-domain reward (RewardHead)
+    # k > 0: learn and maximise symlog(k·r), the log-domain reward (RewardHead)
+    reward_log_scale: Annotated[float, non_negative(" (0: the reward itself)")] = 0.0
     # imagined rewards: "head" (the reward head), "margins" or "masks" (read through the filter's masks, mask_reward.py)
     reward_source: Annotated[str, _SOURCES] = "head"
-    excess_loss_scale: Annotated[float, non_negative()] = 1.0  # weight of the mask-point excess head's loss (reward_source "margins")
-    excess_floor_db: Annotated[float, positive()] = 3.0  # excess targets stop at −floor dB: points far inside their masks need no precision
+    # weight of the mask-point excess head's loss (reward_source "margins")
+    excess_loss_scale: Annotated[float, non_negative()] = 1.0
+    # excess targets stop at −floor dB: points far inside their masks need no precision
+    excess_floor_db: Annotated[float, positive()] = 3.0
     # imagination reads the masks this many dB tighter ("margins" / "masks"): the bonus and the tuned reading need
     # every predicted excess ≤ −margin, so a model error below the margin cannot grant them (the env's masks unchanged)
     mask_margin_db: Annotated[float, non_negative(" (dB the imagined masks are tighter than the spec's)")] = 0.0
@@ -84,13 +88,17 @@ class ModelConfig:
     critic_lr: float = 3e-4
     ac_eps: float = 1e-5
     ac_clip: float = 100.0
-    actor_grad: Annotated[str, one_of("dynamics", "reinforce")] = "dynamics"  # "dynamics" (backprop through the model) or "reinforce"
+    # "dynamics" (backprop through the model) or "reinforce"
+    actor_grad: Annotated[str, one_of("dynamics", "reinforce")] = "dynamics"
     actor_entropy: float = 3e-3  # used only with actor_target_entropy = None (DreamerV2: 1e-4)
     actor_target_entropy: float | None = -1.0  # per action dim: SAC's automatic α (None: the fixed actor_entropy)
     actor_alpha_init: Annotated[float, positive()] = 1.0
-    alpha_lr: Annotated[float, positive()] = 5e-4  # α's Adam lr: SAC's schedule (1.5e-3 here) let α fall too fast; see the module docstring
-    actor_action_cost: Annotated[float, non_negative()] = 0.01  # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
-    actor_mean_reg: Annotated[float, non_negative()] = 1.0  # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
+    # α's Adam lr: SAC's schedule (1.5e-3 here) let α fall too fast; see the module docstring
+    alpha_lr: Annotated[float, positive()] = 5e-4
+    # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
+    actor_action_cost: Annotated[float, non_negative()] = 0.01
+    # penalty on pre-tanh means beyond actor_mean_bound (behavior.mean_penalty)
+    actor_mean_reg: Annotated[float, non_negative()] = 1.0
     actor_mean_bound: Annotated[float, positive()] = 1.5  # tanh(1.5) = 0.905: full-size turns stay reachable
     actor_init_std: float = 1.0  # pre-tanh std at initialisation
     actor_min_std: float = 0.05
@@ -142,15 +150,18 @@ class DreamerConfig(RunConfig):
     prefill: Annotated[int, non_negative()] = 1000  # random-policy env steps before the first update
     pretrain: Annotated[int, non_negative()] = 100  # updates right after the prefill
     train_every: Annotated[int, at_least(1)] = 5  # env steps per update (used when train_ratio is None)
-    train_ratio: Annotated[float | None, positive(" (replayed env steps per env step)")] = None  # replayed env steps per env step, DreamerV3's meaning (None: from train_every)
+    # replayed env steps per env step, DreamerV3's meaning (None: from train_every)
+    train_ratio: Annotated[float | None, positive(" (replayed env steps per env step)")] = None
     batch_size: Annotated[int, at_least(1)] = 16
     batch_length: Annotated[int, at_least(1)] = 32
     expl_noise: float = 0.0  # extra Gaussian noise on the collected actions
-    collect_mode_fraction: Annotated[float, in_unit_interval()] = 0.0  # share of collected episodes that act with the policy's mode (no sampling)
+    # share of collected episodes that act with the policy's mode (no sampling)
+    collect_mode_fraction: Annotated[float, in_unit_interval()] = 0.0
     # deterministic acting (evaluation): the best of this many candidate actions by one imagined step of the world
     # model (the actor's mode and tanh(μ + plan_noise·σ·ε) draws; ActorCritic.plan); 1: the actor's mode alone
-    plan_candidates: Annotated[int, at_least(1)] = 1
-    plan_noise: Annotated[float, positive()] = 0.3  # the candidates' spread around the actor's mean, in units of its pre-tanh σ
+    plan_candidates: Annotated[int, at_least(1, " (1: the actor's mode)")] = 1
+    # the candidates' spread around the actor's mean, in units of its pre-tanh σ
+    plan_noise: Annotated[float, positive(" (the plan_candidates' spread)")] = 0.3
     # with two or more torch threads, each update's actor-critic half runs on a second thread beside the
     # next update's world-model half, one torch thread each (DreamerAgent.update): the same updates in the
     # same order, the collecting policy one actor update behind; 1.7x faster than two threads sequentially
@@ -195,20 +206,27 @@ def parse_decoder_std(value: Any) -> str | float:
     return value
 
 
-def _options(overrides: dict[str, Any]) -> dict[str, Any]:
-    """Keyword overrides as dotted keys: ModelConfig's field names go to the ``model`` section."""
+def _with(config: DreamerConfig, overrides: dict[str, Any]) -> DreamerConfig:
+    """``config`` with keyword overrides set (None included; ModelConfig's field names go to ``model``)."""
+    from cftool.config import set_field
+
     model_fields = set(ModelConfig.__dataclass_fields__)
-    return {(f"model.{k}" if k in model_fields else k): v for k, v in overrides.items()}
+    for key, value in overrides.items():
+        set_field(config, f"model.{key}" if key in model_fields else key, value, where="keyword")
+    return config
 
 
 def default_config(filter_name: Any, **overrides: Any) -> DreamerConfig:
     """The default run for a filter (a built-in name, a spec file or a FilterSpec), as ``cftool
-    train-dreamer`` resolves it (:func:`cftool.configs.resolve`); ``overrides`` are fields (None: not
-    given; ModelConfig names go to the model), ``model=ModelConfig(...)`` is taken as it is."""
+    train-dreamer`` resolves it (:func:`cftool.configs.resolve`); ``overrides`` are fields
+    (``total_steps`` / ``eval_every`` None: the default), ``model=ModelConfig(...)`` is taken as it is."""
     from cftool.configs import resolve
 
     model = overrides.pop("model", None)
-    config = resolve(DreamerConfig, filter_name, options=_options(overrides), validate=False)
+    for key in ("total_steps", "eval_every"):
+        if overrides.get(key, 0) is None:
+            del overrides[key]
+    config = _with(resolve(DreamerConfig, filter_name, validate=False), overrides)
     if model is not None:
         config.model = model
     return config
@@ -218,4 +236,4 @@ def tiny_config(filter_name: Any = "6p2z", **overrides: Any) -> DreamerConfig:
     """The ``tiny`` preset: the paper's Dreamer small enough for tests (a few milliseconds per update)."""
     from cftool.configs import resolve
 
-    return resolve(DreamerConfig, filter_name, presets=("tiny",), options=_options(overrides), validate=False)
+    return _with(resolve(DreamerConfig, filter_name, presets=("tiny",), validate=False), overrides)

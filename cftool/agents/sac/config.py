@@ -65,7 +65,7 @@ def default_config(filter_name: Any, **overrides: Any) -> SACConfig:
     from cftool.configs import resolve
 
     hyper = overrides.pop("sac", None)
-    config = resolve(SACConfig, filter_name, options=overrides, validate=False)
+    config = resolve(SACConfig, filter_name, options=overrides, validate=False)  # None: the default
     if hyper is not None:
         config.sac = hyper
     return config
