@@ -7,6 +7,7 @@ and are logged; the experimental knobs each change training when switched on.
 
 from __future__ import annotations
 
+import ast
 import json
 import re
 from pathlib import Path
@@ -54,7 +55,8 @@ def test_default_configs_equal_those_before_the_config_files_key_by_key():
 def _renamed(tmp_path: Path, source: Path, name: str) -> Path:
     data = yaml.safe_load(source.read_text())
     data["name"] = name
-    path = tmp_path / f"{name}.yaml"
+    path = tmp_path / source.stem / f"{name}.yaml"
+    path.parent.mkdir()
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -72,8 +74,15 @@ def test_no_setting_is_chosen_by_a_filters_name(tmp_path, cls):
     for original, renamed in pairs:
         a, b = flatten_config(configs.resolve(cls, original)), flatten_config(configs.resolve(cls, renamed))
         assert a.pop("filter") != b.pop("filter") and a == b, (original, renamed)
-    for module in ("configs/__init__.py", "agents/dreamer/config.py", "agents/sac/config.py", "training/config.py"):
-        assert not re.search(r"6p2z|8p4z", (ROOT / "cftool" / module).read_text()), module
+    modules = ("configs/__init__.py", "agents/dreamer/config.py", "agents/sac/config.py", "training/", "cli.py")
+    for module in modules:  # no comparison with, and no table keyed by, a built-in filter's name
+        for path in [ROOT / "cftool" / module] if module.endswith(".py") else (ROOT / "cftool" / module).glob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                named = [*(node.comparators + [node.left] if isinstance(node, ast.Compare) else [])]
+                named += node.keys if isinstance(node, ast.Dict) else []
+                named += [node.slice] if isinstance(node, ast.Subscript) else []
+                for part in named:
+                    assert not (isinstance(part, ast.Constant) and part.value in ("6p2z", "8p4z")), (path, node.lineno)
     for name in ("dreamer", "sac"):  # the files name no filter in their values (comments may)
         data = configs.config_data(name)
         assert not re.search(r"6p2z|8p4z", json.dumps(data)), name

@@ -71,7 +71,6 @@ defaults:
     critic_lr: 3.0e-4  # as the actor
     ac_eps: 1.0e-5  # Adam ε
     ac_clip: 100.0  # gradient norm clip
-    actor_grad: dynamics  # backpropagation through the model (DreamerV2 continuous control)
     actor_target_entropy: -1.0  # SAC's automatic α, −1 a screw (docs/dreamer-6p2z.md: screws pinned at their stops without it)
     actor_alpha_init: 1.0  # α at initialisation
     alpha_lr: 5.0e-4  # α's learning rate (SAC's 1.5e-3 let α fall too fast, docs/dreamer-6p2z.md)
@@ -99,6 +98,7 @@ experimental:
     reward_log_scale: 0.0  # k > 0: learn and maximise symlog(k·r) (reward head only)
     termination_head: false  # the paper drops it: terminal states are goals
     weight_decay: 0.0  # AdamW weight decay of the world model
+    actor_grad: dynamics  # backpropagation through the model (DreamerV2); reinforce: score-function gradients
     actor_entropy: 3.0e-3  # fixed entropy bonus, used with actor_target_entropy null
     slow_target_fraction: 1.0  # Polyak fraction of each slow-critic copy
 

@@ -2,7 +2,7 @@
 
 Modules, composed by :class:`~cftool.agents.dreamer.agent.DreamerAgent`:
 
-* :mod:`.config`   :class:`DreamerConfig` (per-filter defaults, a tiny test config)
+* :mod:`.config`   :class:`DreamerConfig` (the values of new runs: cftool/configs/dreamer.yaml; a tiny test config)
 * :mod:`.networks` MLP encoder, Gaussian decoder (``decoder_std`` learned or fixed), reward and
   optional termination heads
 * :mod:`.rssm`     the recurrent state-space model (GRU deterministic state; discrete or Gaussian

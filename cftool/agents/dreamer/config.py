@@ -19,8 +19,6 @@ from cftool.config import at_least, in_unit_interval, non_negative, one_of, posi
 from cftool.training.config import RunConfig
 
 _DTYPES = one_of("float32", "bfloat16")
-
-
 _SOURCES = one_of(
     "head",
     "masks",
@@ -31,7 +29,10 @@ _SOURCES = one_of(
 
 @dataclass
 class ModelConfig:
-    """World model and behaviour networks and their optimisation."""
+    """World model and behaviour networks and their optimisation. The config file's ``experimental``
+    block holds the knobs no preset uses (``discrete``, ``unimix``, ``symlog_obs``, ``reward_log_scale``,
+    ``termination_head``, ``weight_decay``, ``actor_grad = "reinforce"``, ``actor_entropy``,
+    ``slow_target_fraction``; DreamerConfig's ``expl_noise``, ``collect_mode_fraction``), off there."""
 
     # world model
     units: int = 256  # encoder / decoder / heads hidden width
@@ -41,7 +42,7 @@ class ModelConfig:
     deter: int = 200  # GRU state
     rssm_hidden: int = 200
     stoch: int = 32  # latent variables
-    discrete: int = 0  # classes per latent; 0 = Gaussian latents of size ``stoch`` (measured better, see above)
+    discrete: int = 0  # classes per latent; 0 = Gaussian latents of size ``stoch`` (docs/dreamer-6p2z.md)
     unimix: float = 0.01  # uniform mix of the discrete latents' probabilities
     gaussian_min_std: float = 0.1
     layer_norm: bool = True
@@ -84,7 +85,7 @@ class ModelConfig:
     actor_layers: int = 2
     critic_layers: int = 2
     actor_units: int = 256
-    actor_lr: float = 3e-4  # DreamerV2: 8e-5, measured slower on 6p2z (see the module docstring)
+    actor_lr: float = 3e-4  # DreamerV2: 8e-5, measured slower on 6p2z (docs/dreamer-6p2z.md)
     critic_lr: float = 3e-4
     ac_eps: float = 1e-5
     ac_clip: float = 100.0
@@ -93,7 +94,7 @@ class ModelConfig:
     actor_entropy: float = 3e-3  # used only with actor_target_entropy = None (DreamerV2: 1e-4)
     actor_target_entropy: float | None = -1.0  # per action dim: SAC's automatic α (None: the fixed actor_entropy)
     actor_alpha_init: Annotated[float, positive()] = 1.0
-    # α's Adam lr: SAC's schedule (1.5e-3 here) let α fall too fast; see the module docstring
+    # α's Adam lr: SAC's schedule (1.5e-3 here) let α fall too fast (docs/dreamer-6p2z.md)
     alpha_lr: Annotated[float, positive()] = 5e-4
     # control cost c·‖a‖² per imagined step, in reward units (behavior.py)
     actor_action_cost: Annotated[float, non_negative()] = 0.01
@@ -107,7 +108,7 @@ class ModelConfig:
     slow_target_every: int = 100
     slow_target_fraction: float = 1.0
     horizon: int = 12
-    discount: float = 0.9  # DreamerV2: 0.99 (see the module docstring)
+    discount: float = 0.9  # DreamerV2: 0.99 (docs/dreamer-6p2z.md)
     lambda_: float = 0.95
     imag_starts: int | None = 128  # posterior states the imagination starts from (None: all B·L)
 
