@@ -604,6 +604,32 @@ def _names_a_variant(kind, config, key: str, settings: list[str]) -> bool:
     return kind.variant_of(alone) != kind.variant_of(config)
 
 
+def _new_run_config(kind, filter_name, spec_file, presets, given, steps, threads, settings):
+    """(config, spec path) of a new run: :func:`cftool.configs.resolve` with the command's presets,
+    options and ``--set``, validated; a note on stderr when ``--set`` mixes a run into a variant's runs."""
+    from cftool.configs import resolve
+    from cftool.spec import SPEC_DIR
+    from cftool.training.config import RUN_ONLY_FIELDS
+
+    spec = load_filter_spec(filter_name, spec_file)
+    spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
+    values = {key: value for key, value in given.values()}
+    values.update(total_steps=steps, threads=threads, spec_file=None if spec_file is None else str(spec_file))
+    before = resolve(kind, spec, presets, values, validate=False)
+    config = resolve(kind, base=before, sets=settings, validate=False)
+    changed = dict.fromkeys(text.partition("=")[0].strip() for text in settings)
+    mixed = [key for key in changed if key not in RUN_ONLY_FIELDS and not _names_a_variant(kind, before, key, settings)]
+    if config.variant_suffix is None and mixed:
+        typer.echo(
+            f"Note: --set changed {', '.join(mixed)} without --set variant_suffix=NAME: "
+            f"this run joins the '{kind.variant_of(config)}' runs, and 'cftool compare' compares "
+            "only those trained with the settings of the variant's newest run.",
+            err=True,
+        )
+    config.validate()
+    return config, spec_path
+
+
 def _train_command(
     command: str,
     kind_name: str,
@@ -630,8 +656,6 @@ def _train_command(
 
     ``options``: ``{"--option": (config attribute path, value or None)}`` of the command's own options."""
     from cftool.agents import registry
-    from cftool.configs import resolve
-    from cftool.training.config import RUN_ONLY_FIELDS
     from cftool.tracking import RunNotFound, TrackingError
 
     kind = registry.get(kind_name)
@@ -656,28 +680,7 @@ def _train_command(
                 presets=presets,
             )
         else:
-            spec = load_filter_spec(filter_name, spec_file)
-            from cftool.spec import SPEC_DIR
-
-            spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"
-            values = {key: value for key, value in given.values()}
-            values.update(total_steps=steps, threads=threads, spec_file=None if spec_file is None else str(spec_file))
-            before = resolve(kind, spec, presets, values, validate=False)
-            config = resolve(kind, base=before, sets=settings, validate=False)
-            changed = [text.partition("=")[0].strip() for text in settings]
-            mixed = [
-                key
-                for key in dict.fromkeys(changed)
-                if key not in RUN_ONLY_FIELDS and not _names_a_variant(kind, before, key, settings)
-            ]
-            if config.variant_suffix is None and mixed:
-                typer.echo(
-                    f"Note: --set changed {', '.join(mixed)} without --set variant_suffix=NAME: "
-                    f"this run joins the '{kind.variant_of(config)}' runs, and 'cftool compare' compares "
-                    "only those trained with the settings of the variant's newest run.",
-                    err=True,
-                )
-            config.validate()
+            config, spec_path = _new_run_config(kind, filter_name, spec_file, presets, given, steps, threads, settings)
             if seeds is not None:
                 _train_seeds(
                     command,
