@@ -606,7 +606,7 @@ def _names_a_variant(kind, config, key: str, settings: list[str]) -> bool:
 
 def _new_run_config(kind, filter_name, spec_file, presets, given, steps, threads, settings):
     """(config, spec path) of a new run: :func:`cftool.configs.resolve` with the command's presets,
-    options and ``--set``, validated; a note on stderr when ``--set`` mixes a run into a variant's runs."""
+    options and ``--set``, validated; then a note on stderr when ``--set`` mixes a run into a variant's runs."""
     from cftool.configs import resolve
     from cftool.spec import SPEC_DIR
     from cftool.training.config import RUN_ONLY_FIELDS
@@ -616,7 +616,7 @@ def _new_run_config(kind, filter_name, spec_file, presets, given, steps, threads
     values = {key: value for key, value in given.values()}
     values.update(total_steps=steps, threads=threads, spec_file=None if spec_file is None else str(spec_file))
     before = resolve(kind, spec, presets, values, validate=False)
-    config = resolve(kind, base=before, sets=settings, validate=False)
+    config = resolve(kind, base=before, sets=settings)  # validated: a bad value fails before the note below
     changed = dict.fromkeys(text.partition("=")[0].strip() for text in settings)
     mixed = [key for key in changed if key not in RUN_ONLY_FIELDS and not _names_a_variant(kind, before, key, settings)]
     if config.variant_suffix is None and mixed:
@@ -626,7 +626,6 @@ def _new_run_config(kind, filter_name, spec_file, presets, given, steps, threads
             "only those trained with the settings of the variant's newest run.",
             err=True,
         )
-    config.validate()
     return config, spec_path
 
 
