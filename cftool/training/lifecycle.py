@@ -11,7 +11,6 @@ every ending run gets its learning-curve plot and summary metrics.
 
 from __future__ import annotations
 
-import copy
 import json
 import signal
 import threading
@@ -171,6 +170,7 @@ def start_run(
             "total_steps": config.total_steps,
             "torch_threads": threads,
             "env_seed": env_seed(config.seed, config.num_envs, 0),
+            **({"presets": ",".join(config.presets)} if getattr(config, "presets", ()) else {}),
             **kind.run_tags(config),
             **(extra_tags or {}),
         },
@@ -206,15 +206,17 @@ def resume_run(
     settings: Sequence[str] | None = None,
     threads: int | None = None,
     spec_file: str | Path | None = None,
+    presets: Sequence[str] = (),
 ) -> RunSession:
     """Open run ``run_ref`` (id or name) of ``kind`` at its newest checkpoint, with its own config.
 
-    ``options``: ``{"--eval-n": ("eval_n", 8), …}`` and ``settings`` (``--set KEY=VALUE`` texts) the
-    user gave; each must equal the run's own value (a resumed run keeps its settings: ValueError
-    otherwise), and so must ``filter_name`` (``--filter``, which also narrows a name lookup) and
-    ``spec_file`` (``--spec``: the same content as the run's spec snapshot). ``total_steps``
-    (default: the run's own) must lie beyond the checkpoint; :data:`RESUME_MAY_CHANGE` may differ
-    from the run's (they are about this machine and its disk, not the run)."""
+    ``options``: ``{"--eval-n": ("eval_n", 8), …}``, ``presets`` and ``settings`` (``--set KEY=VALUE``
+    texts) the user gave, laid over the run's config by :func:`cftool.configs.resolve`; each must equal
+    the run's own value (a resumed run keeps its settings: ValueError otherwise), and so must
+    ``filter_name`` (``--filter``, which also narrows a name lookup) and ``spec_file`` (``--spec``: the
+    same content as the run's spec snapshot). ``total_steps`` (default: the run's own) must lie beyond
+    the checkpoint; :data:`RESUME_MAY_CHANGE` may differ from the run's (they are about this machine
+    and its disk, not the run)."""
     from cftool import tracking
     from cftool.config import config_from_dict
     from cftool.spec import load_spec
@@ -241,7 +243,7 @@ def resume_run(
         raise ValueError(
             f"{who} trains on filter {config.filter}, not {given}: a resumed run keeps its filter (drop {option})"
         )
-    _keep_settings(who, config, options, settings)
+    _keep_settings(who, kind, config, options, presets, settings)
     state = CheckpointStore(run).read_json(f"{folder}/{STATE_FILE}")
     step = int(state["step"])
     if total_steps is not None:
@@ -299,24 +301,20 @@ def _take_over_if_running(run, who: str, console) -> None:
     console.print(f"[yellow]Warning: {who} is marked RUNNING ({why}).[/yellow]")
 
 
-def _keep_settings(who: str, config, options, settings) -> None:
-    """The options (``{"--eval-n": ("eval_n", 8), …}``) and ``--set`` texts given on ``--resume`` must
-    equal the run's ``config`` (ValueError naming the first that differ), except
-    :data:`RESUME_MAY_CHANGE`; a ``keep_checkpoints`` given is taken into ``config``."""
-    from cftool.config import apply_overrides, flatten_config
+def _keep_settings(who: str, kind, config, options, presets, settings) -> None:
+    """The options (``{"--eval-n": ("eval_n", 8), …}``), presets and ``--set`` texts given on
+    ``--resume``, laid over the run's ``config`` by :func:`cftool.configs.resolve`, must equal it
+    (ValueError naming those that differ), except :data:`RESUME_MAY_CHANGE`; a ``keep_checkpoints``
+    given is taken into ``config``."""
+    from cftool.config import flatten_config
+    from cftool.configs import resolve
 
-    wanted = copy.deepcopy(config)
-    for option, (attribute, value) in (options or {}).items():
-        *parents, leaf = attribute.split(".")
-        node = wanted
-        for part in parents:
-            node = getattr(node, part)
-        setattr(node, leaf, value)
-    apply_overrides(wanted, list(settings or []))
+    values = {attribute: value for attribute, value in (options or {}).values()}
+    wanted = resolve(kind, base=config, presets=presets, options=values, sets=settings or (), validate=False)
     own, asked = flatten_config(config), flatten_config(wanted)
     differ = [key for key in asked if asked[key] != own.get(key) and key not in RESUME_MAY_CHANGE]
     if differ:
-        names = {attribute: option for option, (attribute, _) in (options or {}).items()}
+        names = {"presets": "--preset", **{attribute: option for option, (attribute, _) in (options or {}).items()}}
         shown = ", ".join(f"{names.get(key, '--set ' + key)} {own.get(key)}" for key in differ)
         raise ValueError(
             f"{who} has {shown}: a resumed run keeps its settings "
@@ -452,6 +450,7 @@ class EntryPoints:
         settings: Sequence[str] | None = None,
         threads: int | None = None,
         spec_file: str | Path | None = None,
+        presets: Sequence[str] = (),
     ) -> TrainResult:
         """Continue run ``run_ref`` from its newest checkpoint up to ``total_steps`` (default: the run's
         own), in the same MLflow run with the same counters (:func:`resume_run` for the rules)."""
@@ -466,5 +465,6 @@ class EntryPoints:
             settings,
             threads,
             spec_file=spec_file,
+            presets=presets,
         )
         return execute(session, self.resumed_trainer(progress), progress)
