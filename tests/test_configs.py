@@ -36,9 +36,17 @@ RECIPE = {
 runner = CliRunner()
 
 
+#: Params added since the golden record (0558fa5), with their default: checkpoint retention (issue 37) and
+#: Dreamer's backend switch (issue 35); every other param must equal the record.
+NEW_PARAMS = {"keep_checkpoints": "40", "model.backend": "fused"}
+
+
 def _params(config) -> dict[str, str]:
     params = flatten_config(config)
-    assert params.pop("presets") == json.dumps(list(config.presets))  # the one new param
+    assert params.pop("presets") == json.dumps(list(config.presets))  # the config files' own new param
+    for key, value in NEW_PARAMS.items():
+        if key in params:
+            assert params.pop(key) == value, key
     return params
 
 
