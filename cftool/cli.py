@@ -412,46 +412,24 @@ def _kept(path: Path) -> str:
 
 
 class _CollectProgress:
-    """Rich progress bar on stderr: episodes, steps/s, success so far."""
+    """The collect bar on stderr (:class:`cftool.progress.ProgressBar`): episodes, steps/s, success so far."""
 
     def __init__(self):
-        self._progress = None
-        self._task = None
+        from cftool.progress import ProgressBar
+
+        text = "episodes · {task.fields[rate]} steps/s · success {task.fields[success]}"
+        self.bar = ProgressBar("collect", 0, (text,), bold=False)
+        self.stop = self.bar.stop
 
     def __enter__(self):
         return self
 
     def update(self, state) -> None:
-        if self._progress is None:
-            from rich.console import Console
-            from rich.progress import (
-                BarColumn,
-                MofNCompleteColumn,
-                Progress,
-                TextColumn,
-                TimeElapsedColumn,
-                TimeRemainingColumn,
-            )
-
-            self._progress = Progress(
-                TextColumn("collect"),
-                BarColumn(),
-                MofNCompleteColumn(),
-                TextColumn("episodes · {task.fields[rate]} steps/s · success {task.fields[success]}"),
-                TimeElapsedColumn(),
-                TimeRemainingColumn(),
-                console=Console(stderr=True),
-                transient=False,
-            )
-            self._progress.start()
-            self._task = self._progress.add_task("collect", total=state.total, rate="0", success="-")
+        if not self.bar.started:  # the total is known with the first report
+            self.bar.total = state.total
+            self.bar.start(rate="0", success="-")
         success = f"{state.successes / state.done:.1%}" if state.done else "-"
-        self._progress.update(self._task, completed=state.done, rate=f"{state.steps_per_s:,.0f}", success=success)
-
-    def stop(self) -> None:
-        if self._progress is not None:
-            self._progress.stop()
-            self._progress = None
+        self.bar.update(state.done, rate=f"{state.steps_per_s:,.0f}", success=success)
 
     def __exit__(self, *exc) -> None:
         self.stop()

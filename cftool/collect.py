@@ -288,17 +288,7 @@ def collect(
     state = CollectProgress(done=0, total=len(todo), steps=0, successes=0, elapsed_s=0.0, already=already)
 
     def on_episode(record) -> None:
-        terminated = bool(record.terminations[-1])
-        writer.append(
-            observations=record.observations,
-            actions=record.actions,
-            rewards=record.rewards,
-            terminations=record.terminations,
-            truncations=record.truncations,
-            infos={"success": record.success, "violation_db": record.violation_db},
-            seed=record.seed,
-            attrs={**attrs, "success": terminated, "return": float(np.sum(record.rewards))},
-        )
+        writer.append_episode(record, attrs)
 
     def on_summary(summary) -> None:
         state.done += 1

@@ -42,6 +42,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cftool.messages import one_line as _one_line
 from cftool.agents.loading import Target, TargetError, from_checkpoint, from_run, newest_training_run, resolve_spec_file
 from cftool.spec import FilterSpec
 
@@ -165,11 +166,6 @@ def _policy_target(name: str, filter_name: str | None, spec_file: str | Path | N
     )
 
 
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text[:300] + ("..." if len(text) > 300 else "")
-
-
 # --- the evaluation ------------------------------------------------------------------------------
 
 
@@ -240,21 +236,7 @@ def evaluate(
 
     def on_episode(record) -> None:
         if writer is not None:
-            writer.append(
-                observations=record.observations,
-                actions=record.actions,
-                rewards=record.rewards,
-                terminations=record.terminations,
-                truncations=record.truncations,
-                infos={"success": record.success, "violation_db": record.violation_db},
-                seed=record.seed,
-                attrs={
-                    "filter": target.spec.name,
-                    "policy": target.policy_name,
-                    "success": bool(record.terminations[-1]),
-                    "return": float(np.sum(record.rewards)),
-                },
-            )
+            writer.append_episode(record, {"filter": target.spec.name, "policy": target.policy_name})
         if record.seed in shown:
             records[record.seed] = record
 
@@ -439,28 +421,20 @@ def _seeds(result) -> np.ndarray:
 # --- the figure ----------------------------------------------------------------------------------
 
 
-def observation_sparams(spec: FilterSpec, observation: np.ndarray):
-    """The measured response an observation holds (``[8·F]`` → :class:`SParameters` of batch 1)."""
-    from cftool.sim.network import SParameters
-
-    o = np.asarray(observation, dtype=np.float64).reshape(spec.grid.points, 4, 2)
-    s = o[..., 0] + 1j * o[..., 1]  # [F, 4]: S11, S12, S21, S22
-    return SParameters(spec.freq_hz(), s[None, :, 0], s[None, :, 1], s[None, :, 2], s[None, :, 3])
-
-
 def figure_steps(length: int) -> list[int]:
     """The steps drawn for an episode of ``length`` steps: :data:`FIGURE_STEPS` and the last one."""
     return sorted({t for t in FIGURE_STEPS if t <= length} | {length})
 
 
 def episode_figure(spec: FilterSpec, records: list, labels: list[str] | None = None, title: str | None = None):
-    """The paper's Figure 3 for a few episodes: one row per episode (``records``: EpisodeRecords,
-    ``labels``: a name per row), one panel per drawn step (:func:`figure_steps`) showing |S11| and
-    |S21| in dB of the measured response against MHz, with the masks and its failed masks marked
-    (:mod:`cftool.plotting`). Returns a matplotlib figure."""
+    """The paper's Figure 3 for a few episodes: one row per episode (``records``:
+    :class:`~cftool.data.Episode` objects, ``labels``: a name per row), one panel per drawn step
+    (:func:`figure_steps`) showing |S11| and |S21| in dB of the measured response against MHz, with
+    the masks and its failed masks marked (:mod:`cftool.plotting`). Returns a matplotlib figure."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
+    from cftool.envs.observation import observation_sparams
     from cftool.plotting import FAILED_PANEL_LABEL, add_legend, plot_response
     from cftool.sim.masks import MaskEvaluator
 
@@ -519,56 +493,31 @@ def write_episode_figure(
 
 
 class EvaluationProgress:
-    """A Rich progress bar on stderr: episodes done, success so far, elapsed and remaining time."""
+    """A progress bar on stderr (:class:`cftool.progress.ProgressBar`): episodes done, success so
+    far, elapsed and remaining time."""
 
     def __init__(self, total: int, description: str = "evaluate"):
+        from cftool.progress import ProgressBar
+
         self.total = total
         self.description = description
         self.done = 0
         self.successes = 0
-        self._progress = None
-        self._task = None
-        self._last = 0.0
+        self._bar = ProgressBar(description, total, ("episodes · success {task.fields[success]}",), every_s=0.1)
 
     def __enter__(self) -> "EvaluationProgress":
-        from rich.console import Console
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
-
-        self._progress = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("episodes · success {task.fields[success]}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=Console(stderr=True),
-            transient=False,
-        )
-        self._task = self._progress.add_task(self.description, total=self.total, success="–")
-        self._progress.start()
+        self._bar.start(success="–")
         return self
 
     def update(self, summary) -> None:
         """Count one finished episode (an :class:`~cftool.evaluation.EpisodeSummary`)."""
         self.done += 1
         self.successes += int(summary.success)
-        now = time.perf_counter()
-        if self._progress is not None and (now - self._last > 0.1 or self.done == self.total):
-            self._last = now
-            self._progress.update(self._task, completed=self.done, success=f"{self.successes / self.done:.1%}")
+        self._bar.update(self.done, force=self.done == self.total, success=f"{self.successes / self.done:.1%}")
 
     def stop(self) -> None:
-        if self._progress is not None:
-            self._progress.update(self._task, completed=self.done)
-            self._progress.stop()
-            self._progress = None
+        self._bar.draw(self.done)
+        self._bar.stop()
 
     def __exit__(self, *exc) -> None:
         self.stop()

@@ -18,6 +18,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
+from cftool.data.episode import Episode
 from cftool.envs.core import TuningCore
 from cftool.spec import FilterSpec
 
@@ -51,20 +52,6 @@ class EpisodeSummary:
     length: int  # steps taken
     episode_return: float
     final_violation_db: np.ndarray  # [n_masks] at the last step
-
-
-@dataclass
-class EpisodeRecord:
-    """A full trajectory, passed to ``on_episode`` when ``record=True``."""
-
-    seed: int
-    observations: np.ndarray  # (T+1, obs_dim) float32
-    actions: np.ndarray  # (T, m) float32
-    rewards: np.ndarray  # (T,) float64
-    terminations: np.ndarray  # (T,) bool
-    truncations: np.ndarray  # (T,) bool
-    success: np.ndarray  # (T,) bool
-    violation_db: np.ndarray  # (T, n_masks)
 
 
 class _EpisodeBuffers:
@@ -108,17 +95,16 @@ class _EpisodeBuffers:
         self.viol[slots, t] = violation[slots]
         self.length[slots] = t + 1
 
-    def record(self, i: int, seed: int) -> EpisodeRecord:
+    def record(self, i: int, seed: int) -> Episode:
         n = int(self.length[i])
-        return EpisodeRecord(
-            seed=seed,
+        return Episode(
             observations=self.obs[i, : n + 1].copy(),
             actions=self.act[i, :n].copy(),
             rewards=self.rew[i, :n].copy(),
             terminations=self.term[i, :n].copy(),
             truncations=self.trunc[i, :n].copy(),
-            success=self.succ[i, :n].copy(),
-            violation_db=self.viol[i, :n].copy(),
+            infos={"success": self.succ[i, :n].copy(), "violation_db": self.viol[i, :n].copy()},
+            seed=int(seed),
         )
 
 
@@ -128,7 +114,7 @@ def run_episodes(
     seeds: Sequence[int],
     num_envs: int = 256,
     record: bool = False,
-    on_episode: Callable[[EpisodeRecord], None] | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
     progress: Callable[[EpisodeSummary], None] | None = None,
     deterministic: bool = True,
 ) -> list[EpisodeSummary]:
@@ -323,7 +309,7 @@ def evaluate_policy(
     num_envs: int = 256,
     progress: Callable[[EpisodeSummary], None] | None = None,
     record: bool = False,
-    on_episode: Callable[[EpisodeRecord], None] | None = None,
+    on_episode: Callable[[Episode], None] | None = None,
 ) -> EvaluationResult:
     """Success rate (95 % Wilson interval) of ``policy`` on ``n`` i.i.d. detuned evaluation filters."""
     summaries = run_episodes(

@@ -46,6 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from cftool.messages import one_line
 from cftool.multiseed import PARENT_RUN_TAG, MultiSeedResult, SeedOutcome, close_parent, format_seeds, open_parent
 
 #: Resubmissions of a seed after its worker died.
@@ -427,10 +428,10 @@ class ClusterError(RuntimeError):
     """The Ray cluster cannot be reached (the CLI exits 1 with this line)."""
 
 
-def _one_line(exc: BaseException) -> str:
+def _failure_line(exc: BaseException) -> str:
+    """A failed seed's error: the exception type and message (of the task's cause), on one line."""
     cause = getattr(exc, "cause", None) or exc
-    text = " ".join(str(cause).split())
-    return f"{type(cause).__name__}: {text[:300]}"
+    return f"{type(cause).__name__}: {one_line(cause)}"
 
 
 def train_seeds_parallel(
@@ -614,7 +615,7 @@ class _Driver:
                     if stop.level:
                         self.lost(seed)
                     else:
-                        out.failed[seed] = _one_line(exc)
+                        out.failed[seed] = _failure_line(exc)
                         console.print(f"[red]Seed {seed} failed: {out.failed[seed]}[/red]", highlight=False)
                     continue
                 except RayError as exc:  # the worker died (killed, out of memory, node lost)

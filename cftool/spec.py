@@ -296,7 +296,7 @@ def load_spec(path: str | Path) -> FilterSpec:
     try:
         return FilterSpec.model_validate(_tuples(raw))
     except ValidationError as exc:
-        raise SpecError(f"{path}: {_one_line(exc)}") from None
+        raise SpecError(f"{path}: {_validation_message(exc)}") from None
 
 
 def _tuples(value):
@@ -308,7 +308,8 @@ def _tuples(value):
     return value
 
 
-def _one_line(exc: ValidationError) -> str:
+def _validation_message(exc: ValidationError) -> str:
+    """The first error of a spec file's validation, as ``field 'loc': message (and N more)``."""
     err = exc.errors()[0]
     loc = ".".join(str(p) for p in err["loc"])
     msg = err["msg"]

@@ -59,6 +59,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, TypeVar
 from urllib.parse import unquote, urlparse
 
+from cftool.messages import one_line as _one_line
+
 if TYPE_CHECKING:  # pragma: no cover
     from mlflow import MlflowClient
     from mlflow.entities import Run
@@ -501,11 +503,6 @@ def ui_url(experiment_id: str, server: str = "http://127.0.0.1:5000") -> str:
     columns of :func:`view_state`."""
     query = f"viewStateShareKey={VIEW_KEY}&workflowType=machine_learning"
     return f"{server.rstrip('/')}/#/experiments/{experiment_id}/runs?{query}"
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text[:300] + ("..." if len(text) > 300 else "")
 
 
 def local_path_of(uri: str) -> Path | None:

@@ -216,8 +216,9 @@ def test_save_dataset_and_figure(uri, tmp_path):
 
 
 def test_figure_steps_and_observation_response():
-    from cftool.evaluate import figure_steps, observation_sparams
+    from cftool.envs.observation import observation_sparams
     from cftool.envs.single import CavityFilterEnv
+    from cftool.evaluate import figure_steps
 
     assert (
         figure_steps(100) == [0, 1, 2, 3, 100] and figure_steps(2) == [0, 1, 2] and figure_steps(4) == [0, 1, 2, 3, 4]

@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from cftool.agents.base import make_policy
-from cftool.agents.extract import ExtractionModel, ExtractionPolicy, observation_to_s
+from cftool.agents.extract import ExtractionModel, ExtractionPolicy
 from cftool.envs.core import TuningCore
+from cftool.envs.observation import observation_to_s
 from cftool.evaluation import evaluate_policy
 from cftool.sim.filter import FilterModel, NonTunables
 from cftool.spec import resolve_spec

@@ -48,19 +48,10 @@ from typing import Any, Literal
 import numpy as np
 from scipy.optimize import least_squares
 
+from cftool.envs.observation import observation_to_s
 from cftool.sim.circuit import s_parameters
 from cftool.sim.filter import FilterModel
 from cftool.spec import FilterSpec
-
-
-def observation_to_s(observation: np.ndarray, n_freq: int) -> np.ndarray:
-    """Complex S-parameters ``[K, 4, F]`` (S11, S12, S21, S22) from observations ``[K, 8·F]``.
-
-    The layout is the environment's (:mod:`cftool.envs.core`): point-major ``[Re, Im]`` × (S11, S12,
-    S21, S22), i.e. ``obs.reshape(K, F, 4, 2)``.
-    """
-    o = np.asarray(observation, dtype=float).reshape(-1, n_freq, 4, 2)
-    return (o[..., 0] + 1j * o[..., 1]).transpose(0, 2, 1)
 
 
 class ExtractionModel:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from cftool.agents import registry
+from cftool.messages import one_line
 from cftool.spec import FilterSpec
 
 _STEP_DIR = re.compile(r"^step-(\d+)$")
@@ -73,11 +74,6 @@ class Target:
         if self.checkpoint:
             return f"eval-{self.algorithm}-{Path(self.checkpoint).name}"
         return f"eval-{self.policy_name}"
-
-
-def one_line(exc: BaseException, limit: int = 300) -> str:
-    text = " ".join(str(exc).split())
-    return text[:limit] + ("..." if len(text) > limit else "")
 
 
 def _int_or_none(value: Any) -> int | None:

@@ -24,7 +24,8 @@ from cftool.data.minari_format import (
     read_metadata,
     serialize_space,
 )
-from cftool.data.reader import Dataset, Episode, open_dataset
+from cftool.data.episode import Episode
+from cftool.data.reader import Dataset, open_dataset
 from cftool.data.replay import SequenceReplay, fill_replay_buffer, make_replay_buffer, sample_sequences
 from cftool.data.writer import DatasetWriter
 

@@ -10,12 +10,12 @@ writer left behind are ignored (see :mod:`cftool.data.writer`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Iterator
 
 import numpy as np
 
+from cftool.data.episode import Episode
 from cftool.data.journal import FileLockedError, recover
 from cftool.data.minari_format import (
     MAIN_DATA_FILE,
@@ -27,29 +27,6 @@ from cftool.data.minari_format import (
     deserialize_space,
     read_metadata,
 )
-
-
-@dataclass(frozen=True)
-class Episode:
-    """One stored episode of T steps (arrays as documented in :mod:`cftool.data.writer`)."""
-
-    id: int
-    observations: np.ndarray  # (T+1, obs_dim) float32
-    actions: np.ndarray  # (T, m) float32
-    rewards: np.ndarray  # (T,) float64
-    terminations: np.ndarray  # (T,) bool
-    truncations: np.ndarray  # (T,) bool
-    infos: dict[str, np.ndarray] = field(default_factory=dict)
-    seed: int | None = None
-    attrs: dict[str, Any] = field(default_factory=dict)
-
-    def __len__(self) -> int:
-        return int(self.rewards.shape[0])
-
-    @property
-    def success(self) -> bool:
-        """The episode ended by termination (for cftool: the filter met every mask)."""
-        return bool(self.terminations[-1]) if len(self) else False
 
 
 class Dataset:

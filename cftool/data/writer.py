@@ -410,6 +410,22 @@ class DatasetWriter:
         if idle:
             self._reap(block=True)
 
+    def append_episode(self, episode, attrs: Mapping[str, Any] | None = None) -> None:
+        """:meth:`append` for an episode just played (a :class:`~cftool.data.Episode`): its arrays,
+        infos and seed, with ``attrs`` and the per-episode summary cftool stores, ``success``
+        (terminated) and ``return`` (the summed reward)."""
+        summary = {"success": episode.success, "return": float(np.sum(episode.rewards))}
+        self.append(
+            episode.observations,
+            episode.actions,
+            episode.rewards,
+            episode.terminations,
+            episode.truncations,
+            infos=episode.infos,
+            seed=episode.seed,
+            attrs={**(attrs or {}), **summary},
+        )
+
     def flush(self) -> None:
         """Write and list every queued episode."""
         self._reap(block=True)

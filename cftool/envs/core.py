@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from cftool.envs.observation import observation_sparams
 from cftool.sim import measurement, random_normals
 from cftool.sim.circuit import EIG_CONDITION_LIMIT, direct_from_prepared, lowpass_frequency
 from cftool.sim.filter import FilterModel, NonTunables
@@ -155,8 +156,7 @@ class TuningCore:
             measurement.measure_rows(clean, bad, keys, counters, sigma, tables, obs, measured, worst, violation)
         sparams = None
         if keep_measured:
-            s = measured.view(complex).reshape(k, self.n_freq, 4)
-            sparams = SParameters(self.model.freq_hz, s[..., 0], s[..., 1], s[..., 2], s[..., 3])
+            sparams = observation_sparams(self.spec, measured, self.model.freq_hz)
         return obs, worst, violation, sparams
 
     def reset(self, indices=None) -> tuple[np.ndarray, MaskReport]:

@@ -89,7 +89,6 @@ class Trainer:
         self.eval_schedule = Every(c.eval_every, step)
         self.milestone_schedule = Every(c.milestone_every, step)
         self.checkpoint_schedule = Every(c.checkpoint_interval, step)
-        self._last_ui = 0.0
 
     def periodic(self, step: int) -> None:
         """The work due at ``step``: log, evaluate (a milestone's size when one is due), checkpoint."""
@@ -240,51 +239,23 @@ class Trainer:
     def _start_progress(self) -> None:
         if not self.show_progress:
             return
-        from rich.progress import (
-            BarColumn,
-            MofNCompleteColumn,
-            Progress,
-            TextColumn,
-            TimeElapsedColumn,
-            TimeRemainingColumn,
-        )
+        from cftool.progress import ProgressBar
 
         speed = "{task.fields[sps]} steps/s" + (" · {task.fields[ups]} updates/s" if self.updates is not None else "")
-        self._progress = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn(speed),
-            TextColumn("success {task.fields[success]}"),
-            TimeElapsedColumn(),
-            TimeRemainingColumn(),
-            console=self.console,
-            transient=False,
-        )
-        self._task = self._progress.add_task(
-            self.run.name,
-            total=self.config.total_steps,
-            completed=self.step_at_start,
-            sps="–",
-            ups="–",
-            success=self._success_text(),
-        )
-        self._progress.start()
+        texts = (speed, "success {task.fields[success]}")
+        self._progress = ProgressBar(self.run.name, self.config.total_steps, texts, console=self.console, every_s=0.25)
+        self._progress.start(self.step_at_start, sps="–", ups="–", success=self._success_text())
 
     def _tick(self, step: int, force: bool = False) -> None:
-        if self._progress is None:
+        if self._progress is None or not self._progress.due(force):
             return
-        now = time.perf_counter()
-        if force or now - self._last_ui > 0.25:
-            self._last_ui = now
-            ups = self._last_metrics.get("time/updates_per_second")
-            self._progress.update(
-                self._task,
-                completed=step,
-                sps=f"{self.training_speed(step):,.0f}",
-                ups="–" if ups is None else f"{ups:.2f}",
-                success=self._success_text(),
-            )
+        ups = self._last_metrics.get("time/updates_per_second")
+        self._progress.draw(
+            step,
+            sps=f"{self.training_speed(step):,.0f}",
+            ups="–" if ups is None else f"{ups:.2f}",
+            success=self._success_text(),
+        )
 
     def _stop_progress(self) -> None:
         if self._progress is not None:
