@@ -105,7 +105,7 @@ def test_recorded_trajectories_replay_on_a_single_env():
                 and terminated == r.terminations[t]
                 and truncated == r.truncations[t]
             )
-            assert info["is_success"] == r.success[t]
+            assert info["is_success"] == r.infos["success"][t]
 
 
 def test_metrics_keys():
