@@ -463,6 +463,72 @@ def test_sequences_within_episodes(tmp_path):
     assert (replay.sample(16, 14, rng=2, cross_episodes=False)["obs"][..., 0] // 1000 == 9).all()
 
 
+def test_played_episodes_are_the_stored_type_and_round_trip(tmp_path):
+    """``run_episodes`` records the same :class:`Episode` the reader returns; ``append_episode``
+    stores it with its infos, seed and the success/return summary, and reads back equal."""
+    from cftool.agents.base import make_policy
+    from cftool.data import Episode
+    from cftool.envs.single import make_spaces
+    from cftool.evaluation import evaluation_seeds, run_episodes
+    from cftool.spec import resolve_spec
+
+    spec = resolve_spec("6p2z")
+    played: list[Episode] = []
+    run_episodes(
+        make_policy("random", spec), spec, evaluation_seeds(0, 3), num_envs=2, record=True, on_episode=played.append
+    )
+    assert all(type(ep) is Episode and ep.id is None for ep in played)
+    obs_space, act_space = make_spaces(spec)
+    path = tmp_path / "data"
+    with DatasetWriter.create(
+        path, dataset_id="test/played-v0", observation_space=obs_space, action_space=act_space, algorithm_name="unit"
+    ) as writer:
+        for ep in played:
+            writer.append_episode(ep, {"policy": "random"})
+    with Dataset(path) as ds:
+        stored = list(ds)
+    for i, (ep, back) in enumerate(zip(played, stored)):
+        assert back.id == i and back.seed == ep.seed and back.success == ep.success and len(back) == len(ep)
+        for name in ("observations", "actions", "rewards", "terminations", "truncations"):
+            np.testing.assert_array_equal(getattr(back, name), getattr(ep, name))
+        assert set(back.infos) == {"success", "violation_db"}
+        np.testing.assert_array_equal(back.violation_db, ep.violation_db)
+        np.testing.assert_array_equal(back.infos["success"], ep.infos["success"])
+        assert back.attrs["policy"] == "random" and back.attrs["success"] == ep.success
+        assert back.attrs["return"] == pytest.approx(float(ep.rewards.sum()))
+
+
+def test_replay_streams_sample_windows_inside_one_stream_with_one_draw():
+    """Online streams and stored episodes in one replay: a window never spans two streams, and a
+    batch costs exactly one ``rng.integers(0, valid starts, B)`` draw (Dreamer's golden runs rely on it)."""
+    replay = SequenceReplay(OBS_DIM, ACT_DIM, num_envs=2)
+    replay.add_first(np.full((2, OBS_DIM), 7000.0) + np.c_[[0.0, 100.0]])  # stream 1: rows 7100, 7101, ...
+    for t in range(5):  # stream 0 and 1: rows 7000.. of a running episode, none done
+        replay.add_step(
+            np.full((2, OBS_DIM), 7001.0 + t) + np.c_[[0.0, 100.0]],
+            np.zeros((2, ACT_DIM)),
+            np.zeros(2),
+            np.zeros(2, bool),
+            np.zeros(2, bool),
+        )
+    for index, steps in ((2, 4), (3, 9)):
+        replay.add_episode(**{k: v for k, v in make_episode(index, steps, True).items() if k != "infos"})
+    assert replay.sizes() == [6, 6, 5 + 10] and replay.episodes == 4 and replay.rows == 27
+    rng = np.random.default_rng(5)
+    batch = replay.sample(200, 6, rng)
+    reference = np.random.default_rng(5)
+    reference.integers(0, 1 + 1 + 10, size=200)
+    assert rng.bit_generator.state == reference.bit_generator.state
+    first = batch["obs"][:, 0, 0]
+    assert set(np.unique(first // 1000)) == {2, 3, 7}
+    steps = np.diff(batch["obs"][..., 0], axis=1)
+    assert ((steps == 1) | batch["is_first"][:, 1:]).all()  # consecutive rows, or a new episode of the stream
+    inside = replay.sample(50, 6, np.random.default_rng(1), cross_episodes=False)
+    assert not inside["is_first"][:, 1:].any()
+    with pytest.raises(ValueError, match="no sequence of 11 rows in one episode"):
+        replay.sample(4, 11, 0, cross_episodes=False)
+
+
 # --- stable-baselines3 ---------------------------------------------------------------------------
 def _sequential_buffer(episodes, size, n_envs, handle_timeout_termination=True, optimize=False):
     """What SB3's own add() stores for the same steps (the reference)."""

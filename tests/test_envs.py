@@ -247,6 +247,24 @@ def test_measured_response_is_what_the_agent_sees(name):
     assert core.last_measured is not None and np.array_equal(core.last_measured.s11, m.s11)
 
 
+def test_observation_decoder_inverts_the_packing():
+    """``cftool.envs.observation`` is the one decoder: ``[K, 8·F]`` (or one ``[8·F]``) back to the
+    S-parameters, without a copy for the float64 buffer the core decodes its measured response from."""
+    from cftool.envs.observation import observation_sparams, observation_to_s
+
+    spec = resolve_spec("6p2z")
+    f = spec.grid.points
+    s = np.random.default_rng(0).uniform(-1, 1, (3, 4, f, 2)) @ np.array([1.0, 1j])  # [K, 4, F] complex
+    packed = np.stack([s.real, s.imag], axis=-1).transpose(0, 2, 1, 3).reshape(3, 8 * f)  # point-major
+    decoded = observation_to_s(packed, f)
+    np.testing.assert_array_equal(decoded, s)
+    assert np.shares_memory(decoded, packed)
+    np.testing.assert_array_equal(observation_to_s(packed[1].astype(np.float32), f)[0], s[1].astype(np.complex64))
+    one = observation_sparams(spec, packed[2])
+    assert one.batch_size == 1 and np.array_equal(one.freq_hz, spec.freq_hz())
+    np.testing.assert_array_equal(np.stack([one.s11[0], one.s12[0], one.s21[0], one.s22[0]]), s[2])
+
+
 @pytest.mark.parametrize("name", ["6p2z", "8p4z"])
 def test_measurement_is_the_simulated_response_plus_unbiased_noise(name):
     """Without noise the measured response is the simulator's (the direct solve of the assembled
