@@ -48,6 +48,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
+from cftool.messages import one_line
 from cftool.multiseed import PARENT_RUN_TAG, MultiSeedResult, SeedOutcome, close_parent, format_seeds, open_parent
 
 #: Resubmissions of a seed after its worker died.
@@ -432,10 +433,10 @@ class ClusterError(RuntimeError):
     """The Ray cluster cannot be reached (the CLI exits 1 with this line)."""
 
 
-def _one_line(exc: BaseException) -> str:
+def _failure_line(exc: BaseException) -> str:
+    """A failed seed's error: the exception type and message (of the task's cause), on one line."""
     cause = getattr(exc, "cause", None) or exc
-    text = " ".join(str(cause).split())
-    return f"{type(cause).__name__}: {text[:300]}"
+    return f"{type(cause).__name__}: {one_line(cause)}"
 
 
 def train_seeds_parallel(
@@ -624,13 +625,13 @@ class _Driver:
                         out.retries[seed] = out.retries.get(seed, 0) + 1
                         self.end_children(seed, "FAILED")  # the error may have kept it from ending its run
                         console.print(
-                            f"[yellow]Seed {seed} raised {_one_line(exc)}; retrying it once from its last"
+                            f"[yellow]Seed {seed} raised {_failure_line(exc)}; retrying it once from its last"
                             " checkpoint[/yellow]",
                             highlight=False,
                         )
                         self.queue.appendleft(seed)
                     else:
-                        out.failed[seed] = _one_line(exc)
+                        out.failed[seed] = _failure_line(exc)
                         console.print(f"[red]Seed {seed} failed: {out.failed[seed]}[/red]", highlight=False)
                         self.end_children(seed, "FAILED")
                     continue

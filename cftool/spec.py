@@ -298,7 +298,7 @@ def load_spec(path: str | Path) -> FilterSpec:
     try:
         return FilterSpec.model_validate(_tuples(raw))
     except ValidationError as exc:
-        raise SpecError(f"{path}: {_one_line(exc)}") from None
+        raise SpecError(f"{path}: {_validation_message(exc)}") from None
 
 
 def _tuples(value):
@@ -310,7 +310,9 @@ def _tuples(value):
     return value
 
 
-def _one_line(exc: ValidationError) -> str:
+def _validation_message(exc: ValidationError) -> str:
+    """The first error of a spec file's validation, as ``field 'loc': message (and N more)``; a
+    misspelt key is named with its close match (:func:`_unknown_key`)."""
     errors = exc.errors()
     unknown = next((e for e in errors if e["type"] == "extra_forbidden"), None)
     if unknown is not None:  # a misspelt key also makes its right spelling "missing": name the typo

@@ -61,6 +61,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, TypeVar
 from urllib.parse import unquote, urlparse
 
+from cftool.messages import one_line as _one_line
+
 if TYPE_CHECKING:  # pragma: no cover
     from mlflow import MlflowClient
     from mlflow.entities import Run
@@ -576,11 +578,6 @@ def ui_url(experiment_id: str, server: str, key: str = VIEW_KEY) -> str:
     with one of the cftool views (:data:`VIEW_KEYS`; the training runs by default) on the model-training
     side of the UI (MLflow 3.18 opens on the GenAI side unless told)."""
     return f"{server.rstrip('/')}/{view_link(experiment_id, key)}"
-
-
-def _one_line(exc: BaseException) -> str:
-    text = " ".join(str(exc).split())
-    return text[:300] + ("..." if len(text) > 300 else "")
 
 
 def local_path_of(uri: str) -> Path | None:

@@ -1,7 +1,12 @@
-"""One stored episode of a Minari-layout HDF5 dataset, read from its group ``episode_{i}``.
+"""The one trajectory type: an episode as played (:func:`cftool.evaluation.run_episodes` with
+``record=True``) and as stored and read back (:class:`cftool.data.Dataset`).
 
-Shared by the reader (:mod:`cftool.data.reader`) and by the writer, which reads every listed
-episode back before it resumes a dataset (:meth:`cftool.data.writer.DatasetWriter.resume`).
+:func:`read_episode` reads one stored episode in full; the reader and the writer (which reads every
+listed episode back before it resumes a dataset) share it.
+
+Arrays follow the dataset layout (:mod:`cftool.data.writer`): T+1 observations, T of the rest.
+cftool's episodes carry ``infos["success"]`` ``(T,)`` bool (the masks met after step t) and
+``infos["violation_db"]`` ``(T, n_masks)`` (summed dB by which each mask is missed after step t).
 """
 
 from __future__ import annotations
@@ -17,9 +22,8 @@ from cftool.data.minari_format import DatasetError, _reason
 
 @dataclass(frozen=True)
 class Episode:
-    """One stored episode of T steps (arrays as documented in :mod:`cftool.data.writer`)."""
+    """One episode of T steps; ``id`` is its index in a dataset (None for one just played)."""
 
-    id: int
     observations: np.ndarray  # (T+1, obs_dim) float32
     actions: np.ndarray  # (T, m) float32
     rewards: np.ndarray  # (T,) float64
@@ -28,6 +32,7 @@ class Episode:
     infos: dict[str, np.ndarray] = field(default_factory=dict)
     seed: int | None = None
     attrs: dict[str, Any] = field(default_factory=dict)
+    id: int | None = None
 
     def __len__(self) -> int:
         return int(self.rewards.shape[0])
@@ -36,6 +41,11 @@ class Episode:
     def success(self) -> bool:
         """The episode ended by termination (for cftool: the filter met every mask)."""
         return bool(self.terminations[-1]) if len(self) else False
+
+    @property
+    def violation_db(self) -> np.ndarray:
+        """``infos["violation_db"]``: ``(T, n_masks)`` dB by which each mask is missed after each step."""
+        return self.infos["violation_db"]
 
 
 def read_episode(group, index: int, file_path: Path) -> Episode:
