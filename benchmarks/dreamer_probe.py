@@ -43,7 +43,7 @@ def main() -> None:
     import torch
     from scipy.stats import spearmanr
 
-    from cftool.agents.dreamer.train import load_dreamer_policy
+    from cftool.training.dreamer import load_dreamer_policy
     from cftool.agents.oracle import OraclePolicy
     from cftool.envs.vector import CavityFilterVectorEnv
     from cftool.evaluation import evaluation_seeds

@@ -47,7 +47,7 @@ import time
 
 def _make_env(spec, seed: int):
     """The training env of ``cftool train-sac`` (one filter)."""
-    from cftool.agents.sac import make_env
+    from cftool.training.sac import make_env
 
     return make_env(spec, 1, seed)
 

@@ -252,7 +252,7 @@ class Tuner:
     def from_run(cls, run: str, tracking_uri: str | None = None) -> "Tuner":
         """The newest checkpoint of training run ``run`` (id or name); :class:`BenchError` if not loadable."""
         from cftool import tracking
-        from cftool.agents.loading import TargetError, from_run
+        from cftool.loading import TargetError, from_run
 
         uri = tracking.resolve_tracking_uri(tracking_uri)
         store = tracking.sqlite_store_path(uri)
@@ -268,7 +268,7 @@ class Tuner:
     @classmethod
     def from_checkpoint(cls, path, filter_name=None, spec_file=None, tracking_uri=None) -> "Tuner":
         """A checkpoint file or folder (its filter: the spec stored with it, else ``filter_name``/``spec_file``)."""
-        from cftool.agents.loading import TargetError, from_checkpoint
+        from cftool.loading import TargetError, from_checkpoint
 
         try:
             return cls(from_checkpoint(Path(path), filter_name, spec_file, tracking_uri))

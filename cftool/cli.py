@@ -729,7 +729,7 @@ def _train_command(
     ``options``: ``{"--option": (config attribute path, value or None)}`` of the command's own options;
     ``default_config(filter, total_steps=, eval_every=)`` builds the kind's config."""
     from cftool.agents import registry
-    from cftool.training.config import RUN_ONLY_FIELDS
+    from cftool.runconfig import RUN_ONLY_FIELDS
     from cftool.tracking import RunNotFound, TrackingError
 
     kind = registry.get(kind_name)

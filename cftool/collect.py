@@ -225,7 +225,7 @@ def collect(
         if policy in POLICY_NAMES:
             policy_obj = make_policy(policy, spec, seed=_session_seed(seed, already))
         else:  # a trained agent: a checkpoint file or folder, or an MLflow run id or name
-            from cftool.agents.loading import TargetError, load_agent
+            from cftool.loading import TargetError, load_agent
 
             try:
                 policy_obj = load_agent(policy, spec, tracking_uri)

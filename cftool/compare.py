@@ -281,9 +281,9 @@ def select_training_runs(runs: "pd.DataFrame", evaluated: set[str] | None = None
 
 def training_settings(params: dict[str, str]) -> tuple[tuple[str, str], ...]:
     """The params that say what a run trains, sorted: all but those of how it is evaluated, logged,
-    computed or named (:data:`cftool.training.config.RUN_ONLY_FIELDS`) and where its filter and
+    computed or named (:data:`cftool.runconfig.RUN_ONLY_FIELDS`) and where its filter and
     data come from (the spec file is checked by its hash instead)."""
-    from cftool.training.config import RUN_ONLY_FIELDS
+    from cftool.runconfig import RUN_ONLY_FIELDS
 
     ignored = RUN_ONLY_FIELDS | {"filter", "spec_file", "dataset_root"}
     return tuple(sorted((k, str(v)) for k, v in params.items() if k not in ignored))

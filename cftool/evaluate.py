@@ -43,7 +43,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from cftool.agents.loading import Target, TargetError, from_checkpoint, from_run, newest_training_run, resolve_spec_file
+from cftool.loading import Target, TargetError, from_checkpoint, from_run, newest_training_run, resolve_spec_file
 from cftool.spec import FilterSpec
 
 #: Episodes drawn by ``--figure`` (the first ones by evaluation seed) and panels per episode.
@@ -51,7 +51,7 @@ FIGURE_EPISODES = 3
 FIGURE_STEPS = (0, 1, 2, 3)  # as the paper's Figure 3 (initial, after 1, 2 and 3 steps); the last step is added
 #: Image formats ``--figure`` writes.
 FIGURE_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")
-# The error every part of an evaluation raises, and what it plays: shared with `collect` (cftool.agents.loading).
+# The error every part of an evaluation raises, and what it plays: shared with `collect` (cftool.loading).
 EvaluateError = TargetError
 
 

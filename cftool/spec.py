@@ -23,10 +23,10 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 def _spec_dir() -> Path:
     """The built-in spec folder: the repository's ``specs/``, installed as package ``cftool.specs``."""
-    try:
-        import cftool.specs as specs_package
+    from importlib.resources import files
 
-        return Path(next(iter(specs_package.__path__)))
+    try:  # by name: a data folder, not a module cftool depends on (and not a layer of the import contract)
+        return Path(str(files("cftool.specs")))
     except ImportError:  # running from a source tree without installing
         return Path(__file__).resolve().parent.parent / "specs"
 

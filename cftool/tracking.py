@@ -59,6 +59,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Mapping, TypeVar
 from urllib.parse import unquote, urlparse
 
+from cftool import hardware
+
 if TYPE_CHECKING:  # pragma: no cover
     from mlflow import MlflowClient
     from mlflow.entities import Run
@@ -284,18 +286,8 @@ def machine_description() -> str:
             parts.append(f"kernels={torch.backends.cpu.get_cpu_capability()}")
         with contextlib.suppress(Exception):
             parts.append(f"blas={'mkl' if torch.backends.mkl.is_available() else 'other'}")
-        parts.append(f"bf16={'native' if native_bfloat16() else 'emulated'}")  # model.compute_dtype's speed
+        parts.append(f"bf16={'native' if hardware.native_bfloat16() else 'emulated'}")  # model.compute_dtype's speed
     return "; ".join(parts)
-
-
-def native_bfloat16() -> bool:
-    """Whether this CPU multiplies bfloat16 natively (oneDNN's check: AVX-512 BF16 or AMX); imports torch."""
-    import torch
-
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):
-        return False
 
 
 def _process_start(pid: int) -> str | None:

@@ -33,7 +33,7 @@ def store(tmp_path_factory):
     session must carry the planning draws too): {"uri", "sac", "dreamer", "root"}."""
     from cftool import tracking
     from cftool.agents.dreamer.config import tiny_config
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     root = tmp_path_factory.mktemp("bench")
     uri = f"sqlite:///{root}/mlflow.db"
@@ -128,7 +128,7 @@ def test_closed_loop_stops_where_the_environment_is_tuned(tmp_path):
     """An agent that tunes (the classical extraction tuner, which sees only the observation): the loop
     through files says "tuned" after the environment's number of steps, with the environment's actions."""
     from cftool.agents.base import make_policy
-    from cftool.agents.loading import Target
+    from cftool.loading import Target
     from cftool.bench import Tuner
 
     policy = make_policy("extract", SPEC)

@@ -191,7 +191,7 @@ def test_training_validation_and_test_filters_are_pairwise_disjoint():
 def test_training_stores_each_evaluations_per_filter_successes(tmp_path, monkeypatch):
     from cftool import tracking
     from cftool.agents.dreamer.config import tiny_config
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
     from cftool.spec import SPEC_DIR
 
     monkeypatch.chdir(tmp_path)

@@ -307,7 +307,7 @@ EVERY_METRIC = [
 
 def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_path, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer.train import CHECKPOINT_STEP_TAG, resume_dreamer, train_dreamer
+    from cftool.training.dreamer import CHECKPOINT_STEP_TAG, resume_dreamer, train_dreamer
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -347,7 +347,7 @@ def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_p
     with pytest.raises(ValueError, match="already at step"):
         resume_dreamer(run.run_id, tracking_uri=uri, progress=False)
 
-    from cftool.agents.dreamer.train import load_dreamer_policy
+    from cftool.training.dreamer import load_dreamer_policy
     from cftool.evaluation import evaluate_policy
 
     policy = load_dreamer_policy(run.run_id, tracking_uri=uri)
@@ -362,7 +362,7 @@ def test_tiny_run_logs_every_metric_and_resumes_with_the_same_step_counter(tmp_p
 
 def test_ctrl_c_checkpoints_and_resume_continues(tmp_path, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer import train as dtrain
+    from cftool.training import dreamer as dtrain
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -413,19 +413,19 @@ def test_cli_rejects_bad_options():
 
 
 def test_a_bfloat16_run_says_so_and_warns_where_the_cpu_emulates_it(tmp_path, monkeypatch, capsys):
-    from cftool import tracking
-    from cftool.agents.dreamer import train as dtrain
+    from cftool import hardware, tracking
+    from cftool.training import dreamer as dtrain
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
-    monkeypatch.setattr(tracking, "native_bfloat16", lambda: False)
+    monkeypatch.setattr(hardware, "native_bfloat16", lambda: False)
     cfg = tiny_config("6p2z", compute_dtype="bfloat16", total_steps=30, eval_every=30)
     result = dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     out = " ".join(capsys.readouterr().err.split())  # the run's console is stderr
     assert "bfloat16 products" in out and "no native bfloat16 products" in out
     assert "--set model.compute_dtype=float32" in out
     assert tracking.find_run(result.run_id, tracking_uri=uri).params["model.compute_dtype"] == "bfloat16"
-    monkeypatch.setattr(tracking, "native_bfloat16", lambda: True)
+    monkeypatch.setattr(hardware, "native_bfloat16", lambda: True)
     dtrain.train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     assert "no native bfloat16" not in capsys.readouterr().err
 
@@ -463,7 +463,7 @@ def test_per_filter_mode_actions_for_collection():
 
 def test_collect_mode_fraction_acts_with_the_mode_in_that_share_of_episodes(tmp_path, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     monkeypatch.chdir(tmp_path)
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
@@ -582,7 +582,7 @@ def test_overlapped_training_repeats_itself_logs_both_halves_and_resumes(tmp_pat
     """``overlap_updates``: the same seed gives the same run (nothing random is drawn on the second
     thread), the actor-critic metrics are logged, and a resume carries the counters on."""
     from cftool import tracking
-    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+    from cftool.training.dreamer import resume_dreamer, train_dreamer
 
     import threading
 

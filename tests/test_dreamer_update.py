@@ -389,7 +389,7 @@ def test_runs_log_the_backend_that_ran(tmp_path, monkeypatch):
     which one ran: the tiny config's discrete latents fall back to the reference backend."""
     from cftool import tracking
     from cftool.agents.dreamer import BACKEND_TAG
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
     from cftool.spec import SPEC_DIR
 
     monkeypatch.chdir(tmp_path)

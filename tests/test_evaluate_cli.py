@@ -261,7 +261,7 @@ def test_seeds_make_a_parent_run_with_one_child_per_seed(seeds_run, uri):
 
 def test_evaluate_run_loads_the_checkpoint_and_links_the_training_run(seeds_run, uri):
     from cftool import tracking
-    from cftool.agents.sac import load_sac_policy
+    from cftool.training.sac import load_sac_policy
 
     training = tracking.find_run("sac-seed1", "6p2z", uri)
     payload = evaluate_json("--run", "sac-seed1", "--filter", "6p2z", "--n", "10", uri=uri)
@@ -297,7 +297,7 @@ def test_evaluate_run_loads_the_checkpoint_and_links_the_training_run(seeds_run,
 def test_collect_plays_a_trained_agent_from_a_run_or_a_checkpoint(seeds_run, uri, tmp_path, monkeypatch):
     """``collect --policy <run or checkpoint>``: the stored actions are the agent's own (deterministic SAC)."""
     from cftool import tracking
-    from cftool.agents.sac import load_sac_policy
+    from cftool.training.sac import load_sac_policy
     from cftool.data import open_dataset
 
     monkeypatch.setenv("MLFLOW_TRACKING_URI", uri)
@@ -369,7 +369,7 @@ def test_collect_plays_a_trained_agent_from_a_run_or_a_checkpoint(seeds_run, uri
 
 def test_evaluate_a_dreamer_run_and_checkpoint(uri):
     from cftool.agents.dreamer.config import tiny_config
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     trained = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     payload = evaluate_json("--run", trained.run_id, "--n", "4", "--num-envs", "4", uri=uri)

@@ -171,7 +171,7 @@ def test_margins_head_learns_the_excesses_and_gives_the_reward():
 @pytest.mark.parametrize("source, terminates", [("masks", False), ("margins", False), ("head", True)])
 def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, terminates, tmp_path, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+    from cftool.training.dreamer import resume_dreamer, train_dreamer
     from cftool.spec import SPEC_DIR
 
     monkeypatch.chdir(tmp_path)
@@ -181,7 +181,7 @@ def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, terminates, 
     run = tracking.find_run(result.run_id, tracking_uri=uri)
     assert run.params["model.reward_source"] == source
     assert run.params["model.success_terminates"] == str(terminates).lower()
-    from cftool.agents.dreamer.train import ENTRY_POINTS
+    from cftool.training.dreamer import ENTRY_POINTS
 
     description = ENTRY_POINTS.describe(cfg)[0]
     assert {"masks": "masks", "margins": "mask margins", "head": "Dreamer (decoder σ learned,"}[source] in description
@@ -195,11 +195,11 @@ def test_tiny_run_with_mask_rewards_trains_logs_and_resumes(source, terminates, 
     assert all(np.isfinite([v for _, v in run.metric_history("train/imag_return")]))
     resumed = resume_dreamer(run.run_id, total_steps=80, tracking_uri=uri, progress=False)
     assert resumed.steps == 80 and resumed.updates == 2 + (80 - 20) // 5
-    from cftool.agents.dreamer.train import load_dreamer_policy
+    from cftool.training.dreamer import load_dreamer_policy
 
     policy = load_dreamer_policy(run.run_id, tracking_uri=uri)  # an evaluation load: the masks of the run's spec
     assert policy.wm.mask_reward is not None and policy.updates == resumed.updates
-    from cftool.agents.dreamer.train import CHECKPOINT_TAG, load_agent_file
+    from cftool.training.dreamer import CHECKPOINT_TAG, load_agent_file
 
     checkpoint = run.fetch(f"{run.tags[CHECKPOINT_TAG]}/agent.pt")  # a bare agent.pt: the spec beside its config
     from_file = load_agent_file(checkpoint)
@@ -287,7 +287,7 @@ def test_mask_margin_tightens_the_imagined_masks():
     with pytest.raises(ValueError, match="below excess_floor_db"):
         tiny_config("6p2z", reward_source="margins", mask_margin_db=3.0).validate()
     tiny_config("6p2z", reward_source="masks", mask_margin_db=3.0).validate()  # no floor on the decoded reading
-    from cftool.agents.dreamer.train import ENTRY_POINTS
+    from cftool.training.dreamer import ENTRY_POINTS
 
     described = ENTRY_POINTS.describe(tiny_config("6p2z", reward_source="margins", mask_margin_db=1.5))[0]
     assert "rewards from learned mask margins 1.5 dB inside their levels" in described

@@ -18,7 +18,8 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 
-from cftool.agents.sac import SACHyperparams, make_env
+from cftool.agents.sac import SACHyperparams
+from cftool.training.sac import make_env
 from cftool.agents.sac.fast import FastSAC
 from cftool.spec import resolve_spec
 

@@ -20,6 +20,7 @@ import pytest
 from typer.testing import CliRunner
 
 from cftool.agents import sac
+from cftool.training import sac as sac_training
 from cftool.cli import app
 
 runner = CliRunner()
@@ -93,12 +94,12 @@ def test_incremental_replay_checkpoints_restore_the_buffer_exactly(tmp_path, num
     from cftool.training import setup_torch, step_dir
 
     setup_torch(1)
-    env = sac.make_env(resolve_spec("6p2z"), num_envs, base_seed=0)
+    env = sac_training.make_env(resolve_spec("6p2z"), num_envs, base_seed=0)
     model = SAC(
         "MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=0, device="cpu"
     )
     run = FolderRun(tmp_path)
-    ckpt = sac.Checkpointer(run)
+    ckpt = sac_training.Checkpointer(run)
     for total in (30, 75, 200, 231):  # the buffer (60 // num_envs rows) wraps, once between two checkpoints
         model.learn(total - model.num_timesteps, reset_num_timesteps=False)
         state = {"step": model.num_timesteps, **ckpt.save(model, step_dir(model.num_timesteps), model.num_timesteps)}
@@ -107,7 +108,7 @@ def test_incremental_replay_checkpoints_restore_the_buffer_exactly(tmp_path, num
     fresh = SAC(
         "MlpPolicy", env, buffer_size=60, learning_starts=1000, policy_kwargs={"net_arch": [8]}, seed=1, device="cpu"
     )
-    restored = sac.Checkpointer.restore_buffer(run, fresh, state)
+    restored = sac_training.Checkpointer.restore_buffer(run, fresh, state)
     a, b = model.replay_buffer, fresh.replay_buffer
     assert (b.pos, b.full) == (a.pos, a.full) and a.full
     for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
@@ -161,7 +162,7 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
         assert run.metric_history(key), key
     tags = run.tags
     assert (tags["algorithm"], tags["filter"], tags["seed"], tags["variant"]) == ("sac", "6p2z", "0", "sb3-default")
-    assert tags[sac.CHECKPOINT_TAG] == "checkpoints/step-000000300"
+    assert tags[sac_training.CHECKPOINT_TAG] == "checkpoints/step-000000300"
     params = run.params
     assert (
         params["total_steps"] == "300"
@@ -180,7 +181,7 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
 
     # The checkpoint loads back into a policy that the evaluation engine runs.
     spec = resolve_spec("6p2z")
-    policy = sac.load_sac_policy(run.run_id, tracking_uri=uri)
+    policy = sac_training.load_sac_policy(run.run_id, tracking_uri=uri)
     assert policy.num_timesteps == 300
     first = evaluate_policy(policy, spec, n=4, seed=0)
     assert first.n == 4 and first.successes == int(first.success.sum()) == round(4 * first.success_rate)
@@ -196,9 +197,13 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
             obs, reward, terminated, truncated, _ = env.step(action[0])
             rewards.append(reward)
         assert (len(rewards), terminated) == (length, success) and sum(rewards) == pytest.approx(ret, rel=1e-5)
-    again = evaluate_policy(sac.load_sac_policy(artifacts / "checkpoints/step-000000300/model.zip"), spec, n=4, seed=0)
+    again = evaluate_policy(
+        sac_training.load_sac_policy(artifacts / "checkpoints/step-000000300/model.zip"), spec, n=4, seed=0
+    )
     np.testing.assert_array_equal(first.returns, again.returns)
-    assert sac.load_sac_policy("sac-seed0", step=100, tracking_uri=uri, filter_name="6p2z").num_timesteps == 100
+    assert (
+        sac_training.load_sac_policy("sac-seed0", step=100, tracking_uri=uri, filter_name="6p2z").num_timesteps == 100
+    )
 
     # --resume continues the same run from step 300 to the new total; metrics continue at 400, 500.
     result = _train(
@@ -220,13 +225,13 @@ def test_tiny_run_logs_evaluations_checkpoints_and_resumes(in_store):
     assert "at step 300 of 500" in result.output
     run = tracking.find_run(run.run_id, tracking_uri=uri)
     assert _eval_steps(run) == [100, 200, 300, 400, 500]
-    assert run.tags[sac.CHECKPOINT_TAG] == "checkpoints/step-000000500"
+    assert run.tags[sac_training.CHECKPOINT_TAG] == "checkpoints/step-000000500"
     assert run.tags["total_steps"] == "500" and run.params["total_steps"] == "300"  # MLflow params are immutable
     assert json.loads(run.fetch("config.json").read_text())["total_steps"] == 500
     state = json.loads(run.fetch("checkpoints/step-000000500/state.json").read_text())
     assert state["rows_total"] == 500 and state["segment"] == 1
     assert [c["end"] for c in state["chunks"]] == [100, 200, 300, 400, 500]
-    assert sac.load_sac_policy(run.run_id, tracking_uri=uri).num_timesteps == 500
+    assert sac_training.load_sac_policy(run.run_id, tracking_uri=uri).num_timesteps == 500
     assert len(tracking.list_runs("6p2z", tracking_uri=uri, filter_string="attributes.run_name = 'sac-seed0'")) == 1
 
     # A resumed run keeps its settings, and --steps must go beyond the checkpoint.
@@ -273,7 +278,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues(in_store, monkeypatch, h
 
     run = tracking.find_run(f"sac-seed{seed}", "6p2z", uri)
     assert run.get().info.status == "KILLED"
-    step = int(run.tags[sac.CHECKPOINT_STEP_TAG])
+    step = int(run.tags[sac_training.CHECKPOINT_STEP_TAG])
     # Either way the checkpoint is at step 200 and holds exactly 200 transitions.
     if how != "keyboardinterrupt":  # the signal stops training at the next step: the evaluation at 200 completes
         assert _eval_steps(run) == [100, 200] and step == 200
@@ -287,7 +292,7 @@ def test_ctrl_c_saves_a_checkpoint_and_resume_continues(in_store, monkeypatch, h
     result = _train("--resume", run.run_id, "--tracking-uri", uri, "--no-progress", "--torch-threads", "1")
     assert result.exit_code == 0, result.output
     assert _eval_steps(tracking.find_run(run.run_id, tracking_uri=uri))[-2:] == [300, 400]
-    assert sac.load_sac_policy(run.run_id, tracking_uri=uri).num_timesteps == 400
+    assert sac_training.load_sac_policy(run.run_id, tracking_uri=uri).num_timesteps == 400
 
 
 def test_usage_errors_exit_2(in_store):

@@ -42,19 +42,20 @@ def store(tmp_path, monkeypatch):
 def _sac_run(uri: str):
     from cftool import tracking
     from cftool.agents import sac
+    from cftool.training import sac as sac_training
     from cftool.spec import SPEC_DIR
 
     config = sac.config_from_options(
         "6p2z", steps=300, seed=0, eval_every=100, eval_n=8, net_arch="32,32", buffer_size=5000, threads=1
     )
-    result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
+    result = sac_training.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False)
     return tracking.find_run(result.run_id, tracking_uri=uri)
 
 
 def _dreamer_run(uri: str):
     from cftool import tracking
     from cftool.agents.dreamer.config import tiny_config
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
     from cftool.spec import SPEC_DIR
 
     result = train_dreamer(
@@ -79,7 +80,7 @@ def test_dreamer_reproduces_the_golden_run(store):
 def test_the_same_run_twice_gives_identical_histories(tmp_path, monkeypatch):
     from cftool.evaluation import evaluate_policy
     from cftool.spec import resolve_spec
-    from cftool.agents.sac import load_sac_policy
+    from cftool.training.sac import load_sac_policy
 
     histories = []
     for name in ("a", "b"):

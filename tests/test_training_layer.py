@@ -49,7 +49,7 @@ def test_every_keeps_the_grid_across_a_resume_and_jumps():
 
 
 def test_train_ratio_gives_the_updates_it_promises():
-    from cftool.agents.dreamer.train import target_updates
+    from cftool.training.dreamer import target_updates
 
     c = tiny_config("6p2z", prefill=20, pretrain=2, batch_size=2, batch_length=8)  # 16 replayed steps per update
     c.train_ratio = 8.0  # one update every 2 env steps
@@ -60,7 +60,7 @@ def test_train_ratio_gives_the_updates_it_promises():
 
 
 def test_train_ratio_run_does_that_many_updates(store):
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     c = tiny_config("6p2z", total_steps=40, eval_every=40)
     c.train_ratio = 16.0  # one update per env step with 2 × 8 sequences
@@ -102,7 +102,7 @@ def _assert_equal(a, b, path="state"):
 
 def test_dreamer_resume_restores_weights_optimisers_replay_and_generators(store, monkeypatch):
     from cftool.agents import registry
-    from cftool.agents.dreamer import train as dtrain
+    from cftool.training import dreamer as dtrain
     from cftool.training import resume_run
 
     saved = {}
@@ -134,7 +134,8 @@ def test_dreamer_resume_restores_weights_optimisers_replay_and_generators(store,
 
 def test_sac_resume_restores_weights_optimisers_replay_and_generators(store, monkeypatch):
     from cftool.agents import registry
-    from cftool.agents.sac import config_from_options, trainer as strainer
+    from cftool.agents.sac import config_from_options
+    from cftool.training import sac as strainer
     from cftool.training import resume_run
 
     saved = {}
@@ -169,7 +170,7 @@ def test_sac_resume_restores_weights_optimisers_replay_and_generators(store, mon
 
 
 def test_resume_keeps_the_runs_settings(store):
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
     from cftool.cli import app
 
     result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
@@ -212,7 +213,7 @@ def test_resume_keeps_the_runs_settings(store):
 
 def test_training_draws_only_training_filters_and_tags_them(store, monkeypatch):
     from cftool import tracking
-    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+    from cftool.training.dreamer import resume_dreamer, train_dreamer
     from cftool.envs.core import TuningCore
     from cftool.evaluation import evaluation_seeds, is_evaluation_seed
 
@@ -239,7 +240,7 @@ def test_training_draws_only_training_filters_and_tags_them(store, monkeypatch):
 def test_runs_record_the_machine_of_each_segment(store, monkeypatch):
     """The CPU and torch's kernel set are tagged at the start and again at each resume, under its segment."""
     from cftool import tracking
-    from cftool.agents.dreamer.train import resume_dreamer, train_dreamer
+    from cftool.training.dreamer import resume_dreamer, train_dreamer
 
     here = tracking.machine_description()
     assert f"torch={torch.__version__}" in here and f"kernels={torch.backends.cpu.get_cpu_capability()}" in here
@@ -633,7 +634,7 @@ def test_resume_refuses_a_run_its_live_process_still_trains_and_takes_over_a_gon
     """A run left RUNNING: resuming it beside the process that still trains it would make two writers
     of one run (refused, exit 1, the run untouched); once that process is gone, resume goes on."""
     from cftool import tracking
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
     from cftool.cli import app
 
     result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
@@ -659,7 +660,7 @@ def test_resume_refuses_a_run_its_live_process_still_trains_and_takes_over_a_gon
 
 def test_milestones_evaluate_on_more_filters_and_at_the_end(store):
     from cftool import tracking
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     cfg = tiny_config("6p2z", total_steps=70, eval_every=20, milestone_every=40, milestone_n=6, eval_n=3)
     result = train_dreamer(cfg, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
@@ -671,12 +672,13 @@ def test_milestones_evaluate_on_more_filters_and_at_the_end(store):
 
 def test_train_dreamer_refuses_to_resume_a_sac_run(store):
     from cftool.agents import sac
+    from cftool.training import sac as sac_training
     from cftool.cli import app
 
     config = sac.config_from_options(
         "6p2z", steps=60, eval_every=60, eval_n=2, net_arch="8", buffer_size=200, threads=1
     )
-    result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
+    result = sac_training.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
     line = _one_error_line(
         runner.invoke(app, ["train-dreamer", "--resume", result.run_id, "--steps", "90", "--tracking-uri", store]),
         code=1,

@@ -46,9 +46,9 @@ def bfloat16_note(compute_dtype: str, setting: str) -> str | None:
     (slower than float32 there), naming the ``--set`` that turns it off; None otherwise. Imports torch."""
     if compute_dtype != "bfloat16":
         return None
-    from cftool.tracking import native_bfloat16
+    from cftool import hardware
 
-    if native_bfloat16():
+    if hardware.native_bfloat16():
         return None
     return (
         "Note: this CPU has no native bfloat16 products (AVX-512 BF16 or AMX), so "

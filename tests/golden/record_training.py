@@ -51,19 +51,20 @@ def histories(run, keys) -> dict[str, list[list[float]]]:
 def sac_run(uri: str):
     from cftool import tracking
     from cftool.agents import sac
+    from cftool.training import sac as sac_training
     from cftool.spec import SPEC_DIR
 
     config = sac.config_from_options(
         "6p2z", steps=300, seed=0, eval_every=100, eval_n=8, net_arch="32,32", buffer_size=5000
     )
-    result = sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False, torch_threads=1)
+    result = sac_training.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=uri, progress=False, torch_threads=1)
     return tracking.find_run(result.run_id, tracking_uri=uri)
 
 
 def dreamer_run(uri: str):
     from cftool import tracking
     from cftool.agents.dreamer.config import tiny_config
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
     from cftool.spec import SPEC_DIR
 
     result = train_dreamer(

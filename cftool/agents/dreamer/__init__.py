@@ -13,7 +13,9 @@ Modules, composed by :class:`~cftool.agents.dreamer.agent.DreamerAgent`:
   HDF5 dataset
 * :mod:`.accel`    how the update runs faster (``model.backend = "fused"``): hand-written backward
   passes, overlapped updates, allocator tuning; the same maths
-* :mod:`.train`    the training loop on the batched environment (tracking, evaluation, checkpoints)
+* :mod:`.checkpoint` a trained agent from its ``agent.pt`` (the run's config and spec beside it)
+
+Its training loop (tracking, evaluation, checkpoints) is :mod:`cftool.training.dreamer`, a layer above.
 
 Torch is imported by the submodules, not here.
 """
@@ -43,7 +45,7 @@ def _is_model_file(path: Path) -> bool:
 
 
 def _load(model_file: Path, config: dict | None):
-    from cftool.agents.dreamer.train import load_agent_file
+    from cftool.agents.dreamer.checkpoint import load_agent_file
 
     return load_agent_file(model_file, config)
 
@@ -68,7 +70,7 @@ KIND = registry.register(
         variant_of=_variant,
         config_class=DreamerConfig,
         train_command="train-dreamer",
-        train_module="cftool.agents.dreamer.train",
+        train_module="cftool.training.dreamer",
         run_tags=lambda config: {"decoder_std": config.model.decoder_std, BACKEND_TAG: backend_used(config.model)},
     )
 )

@@ -85,7 +85,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from cftool.training.config import RunConfig
+from cftool.runconfig import RunConfig
 
 #: Per-filter defaults that fit the paper (Dreamer: 99.72 % on 6p2z at 32k steps, 93.69 % on 8p4z at 70k).
 DEFAULT_STEPS = {"6p2z": 32_000, "8p4z": 100_000}

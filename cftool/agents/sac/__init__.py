@@ -1,7 +1,10 @@
 """The stable-baselines3 SAC baseline, with SB3's defaults, on the shared training layer.
 
 * :mod:`.config`   :class:`SACConfig` (SB3's hyperparameters, per-filter run defaults)
-* :mod:`.trainer`  training and resume (:func:`train_sac`, :func:`resume_sac`), SAC's checkpoint files
+* :mod:`.fast`     :class:`FastSAC`, SB3's SAC with a cheaper CPU step
+
+Its training and resume (``train_sac``, ``resume_sac``, SAC's checkpoint files, ``load_sac_policy``) are
+:mod:`cftool.training.sac`, a layer above.
 
 Registers the ``sac`` agent kind (:mod:`cftool.agents.registry`). Importing this package imports
 neither torch nor stable-baselines3.
@@ -24,8 +27,6 @@ from cftool.agents.sac.config import (
     default_config,
     parse_net_arch,
 )
-from cftool.agents.sac.trainer import Checkpointer, SACTrainer, make_env, resume_sac, train_sac
-from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG
 
 MODEL_FILE = "model.zip"
 
@@ -66,41 +67,13 @@ KIND = registry.register(
         variant_of=_variant,
         config_class=SACConfig,
         train_command="train-sac",
-        train_module="cftool.agents.sac.trainer",
+        train_module="cftool.training.sac",
         default_variant=VARIANT,
     )
 )
 
 
-def load_sac_policy(
-    ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None
-):
-    """A trained SAC model (it has SB3's ``predict``, so it *is* a :class:`cftool.agents.base.Policy`).
-
-    ``ref``: a ``model.zip``, a checkpoint folder, or a run id / run name (its newest checkpoint,
-    or the checkpoint at ``step``)."""
-    from cftool.training.checkpoints import step_dir
-
-    path = Path(ref)
-    if path.is_file():
-        return _load(path)
-    if path.is_dir() and (path / MODEL_FILE).is_file():
-        return _load(path / MODEL_FILE)
-    from cftool import tracking
-
-    run = tracking.find_run(str(ref), filter_name, tracking_uri)
-    folder = step_dir(step) if step is not None else run.tags.get(CHECKPOINT_TAG)
-    if not folder:
-        raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
-    return _load(run.fetch(f"{folder}/{MODEL_FILE}"))
-
-
 __all__ = [
-    "CHECKPOINT_STEP_TAG",
-    "CHECKPOINT_TAG",
-    "Checkpointer",
-    "SACTrainer",
-    "make_env",
     "DEFAULT_EVAL_EVERY",
     "DEFAULT_EVAL_N",
     "DEFAULT_STEPS",
@@ -110,8 +83,5 @@ __all__ = [
     "SACHyperparams",
     "config_from_options",
     "default_config",
-    "load_sac_policy",
     "parse_net_arch",
-    "resume_sac",
-    "train_sac",
 ]

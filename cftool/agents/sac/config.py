@@ -6,7 +6,7 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any
 
-from cftool.training.config import RunConfig
+from cftool.runconfig import RunConfig
 
 #: Per-filter defaults that fit the paper (SAC: 99.93 % on 6p2z at 100k steps, 98.95 % on 8p4z at 1M).
 DEFAULT_STEPS = {"6p2z": 100_000, "8p4z": 1_000_000}

@@ -1,5 +1,8 @@
 """SAC training: SB3's ``learn()`` with the shared training layer as one SB3 callback.
 
+The agent itself (config, FastSAC, loading ``model.zip``) is :mod:`cftool.agents.sac`; this module is the
+part that needs the training layer and the tracking store (:func:`load_sac_policy` finds a run's checkpoint).
+
 SAC runs with SB3's own defaults (``MlpPolicy``; :class:`~.config.SACHyperparams` mirrors them) as
 :class:`cftool.agents.sac.fast.FastSAC` (SB3's SAC with a cheaper CPU step: the same updates up to
 float rounding, about 1.6× the steps/s on 8p4z, plain SB3 ``model.zip`` checkpoints) on the
@@ -28,15 +31,17 @@ import io
 import pickle
 import random
 import warnings
+from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
 
+from cftool.agents.sac import KIND, MODEL_FILE
 from cftool.spec import FilterSpec
 from cftool.training import CheckpointStore, EntryPoints, RunSession, Trainer, bfloat16_note
+from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG  # noqa: F401 - re-exported
 
 _BUFFER_FIELDS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
-MODEL_FILE = "model.zip"
 
 
 class Checkpointer:
@@ -271,3 +276,26 @@ def _details(config) -> str:
 ENTRY_POINTS = EntryPoints("sac", _new_trainer, _resumed_trainer, describe=lambda config: ("SAC", _details(config)))
 train = train_sac = ENTRY_POINTS.train
 resume = resume_sac = ENTRY_POINTS.resume
+
+
+def load_sac_policy(
+    ref: str | Path, step: int | None = None, tracking_uri: str | None = None, filter_name: str | None = None
+):
+    """A trained SAC model (it has SB3's ``predict``, so it *is* a :class:`cftool.agents.base.Policy`).
+
+    ``ref``: a ``model.zip``, a checkpoint folder, or a run id / run name (its newest checkpoint,
+    or the checkpoint at ``step``)."""
+    from cftool.training.checkpoints import step_dir
+
+    path = Path(ref)
+    if path.is_file():
+        return KIND.load(path, None)
+    if path.is_dir() and (path / MODEL_FILE).is_file():
+        return KIND.load(path / MODEL_FILE, None)
+    from cftool import tracking
+
+    run = tracking.find_run(str(ref), filter_name, tracking_uri)
+    folder = step_dir(step) if step is not None else run.tags.get(CHECKPOINT_TAG)
+    if not folder:
+        raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
+    return KIND.load(run.fetch(f"{folder}/{MODEL_FILE}"), None)

@@ -1,5 +1,8 @@
 """Dreamer training on the batched environment, on the shared training layer (:mod:`cftool.training`).
 
+The agent itself (networks, losses, replay, loading ``agent.pt``) is :mod:`cftool.agents.dreamer`; this
+module is the part that needs the training layer and the tracking store.
+
 The loop (:meth:`DreamerTrainer.loop`): K filters (:class:`~cftool.envs.vector.CavityFilterVectorEnv`)
 step together; each vector step counts K environment steps. The first ``prefill`` steps act
 uniformly at random; then ``pretrain`` updates run once, and updates (world model, actor, critic)
@@ -30,11 +33,11 @@ from typing import Any, Callable
 
 import numpy as np
 
+from cftool.agents.dreamer import AGENT_FILE
+from cftool.agents.dreamer.checkpoint import load_agent_file, needs_masks
 from cftool.agents.dreamer.config import DreamerConfig
 from cftool.training import EntryPoints, RunSession, Trainer, bfloat16_note
 from cftool.training.checkpoints import CHECKPOINT_STEP_TAG, CHECKPOINT_TAG  # noqa: F401 - re-exported
-
-AGENT_FILE = "agent.pt"
 
 
 def target_updates(config: DreamerConfig, step: int) -> int:
@@ -287,48 +290,8 @@ def load_dreamer_policy(
             raise tracking.TrackingError(f"run {run.name} ({run.run_id}) has no checkpoint")
         config = json.loads(run.fetch("config.json").read_text())
         path = run.fetch(f"{folder}/{AGENT_FILE}")
-        if _needs_masks(config):
+        if needs_masks(config):
             from cftool.training.lifecycle import run_spec_file
 
             spec_file = run_spec_file(run, config["filter"])
     return load_agent_file(Path(path), config, spec_file)
-
-
-def _needs_masks(config: dict) -> bool:
-    """Whether a run's ``config.json`` needs the filter's masks (``ModelConfig.needs_masks``: its agent
-    is built with the spec)."""
-    from cftool.config import config_from_dict
-
-    return config_from_dict(DreamerConfig, config).model.needs_masks
-
-
-def load_agent_file(path: Path, config: dict | None = None, spec_file: Path | None = None):
-    """A :class:`DreamerAgent` from an ``agent.pt``; ``config``: the run's ``config.json`` as a dict
-    (default: the one of the run whose artifact folder holds the checkpoint); ``spec_file``: the run's
-    spec snapshot, which rewards read through the masks are built from (default: the one in that
-    artifact folder, else the spec the config names)."""
-    import json
-
-    import torch
-
-    from cftool.agents.dreamer.agent import DreamerAgent
-    from cftool.config import config_from_dict
-    from cftool.spec import load_spec
-
-    artifacts = path.parent.parent.parent
-    if config is None:
-        cfg_file = artifacts / "config.json"
-        if not cfg_file.is_file():
-            raise ValueError(f"{path}: cannot find the run's config.json next to the checkpoint")
-        config = json.loads(cfg_file.read_text())
-    if spec_file is None and _needs_masks(config):  # only mask rewards and success_terminates need the spec
-        snapshots = sorted((artifacts / "spec").glob("*.yaml"))
-        spec_file = snapshots[0] if len(snapshots) == 1 else None
-    spec = load_spec(spec_file) if spec_file is not None else None
-    saved = torch.load(path, map_location="cpu", weights_only=False)
-    state = saved["agent"]
-    agent = DreamerAgent(
-        config_from_dict(DreamerConfig, config), state["obs_dim"], state["action_dim"], num_envs=1, spec=spec
-    )
-    agent.load_state_dict(state)
-    return agent
