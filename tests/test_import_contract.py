@@ -28,9 +28,7 @@ def _lint(root: Path) -> subprocess.CompletedProcess:
     (import-linter finds ``cftool`` on the path, so the copy must come first)."""
     env = {**os.environ, "PYTHONPATH": str(root)}
     code = "import sys; from importlinter.cli import lint_imports; sys.exit(lint_imports(no_cache=True))"
-    return subprocess.run(
-        [sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120
-    )
+    return subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True, timeout=120)
 
 
 def test_the_layers_contract_holds_on_the_tree_and_names_every_module():
