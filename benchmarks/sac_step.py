@@ -1,7 +1,7 @@
 """SAC training step on 8p4z: cftool's :class:`~cftool.agents.sac.fast.FastSAC` against plain SB3.
 
 Both train on cftool's 8p4z environment built as ``cftool train-sac`` builds it
-(:func:`cftool.agents.sac.make_env`: SB3's ``VecMonitor`` over the batched core, one filter):
+(:func:`cftool.training.sac.make_env`: SB3's ``VecMonitor`` over the batched core, one filter):
 
 * **cftool**: ``FastSAC("MlpPolicy", env, seed=..., device="cpu", **SACHyperparams().sb3_kwargs())``
   — SB3's defaults, as :mod:`cftool.agents.sac` passes them;
@@ -47,7 +47,7 @@ import time
 
 def _make_env(spec, seed: int):
     """The training env of ``cftool train-sac`` (one filter)."""
-    from cftool.agents.sac import make_env
+    from cftool.training.sac import make_env
 
     return make_env(spec, 1, seed)
 

@@ -686,7 +686,7 @@ def _new_run_config(kind, filter_name, spec_file, presets, given, steps, threads
     options and ``--set``, validated; then a note on stderr when ``--set`` mixes a run into a variant's runs."""
     from cftool.configs import resolve
     from cftool.spec import SPEC_DIR
-    from cftool.training.config import RUN_ONLY_FIELDS
+    from cftool.runconfig import RUN_ONLY_FIELDS
 
     spec = load_filter_spec(filter_name, spec_file)
     spec_path = spec_file if spec_file is not None else SPEC_DIR / f"{filter_name}.yaml"

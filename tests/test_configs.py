@@ -280,7 +280,7 @@ def test_symlog_obs_changes_the_encoders_input():
 
 def test_expl_noise_perturbs_the_collected_actions(uri, monkeypatch):
     from cftool.agents.dreamer.agent import DreamerAgent
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     obs = np.random.default_rng(0).uniform(-1, 1, (3, 24)).astype(np.float32)
     agent = DreamerAgent(tiny_config(), 24, 3, seed=0)

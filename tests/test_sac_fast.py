@@ -4,7 +4,7 @@ Every comparison is against plain ``stable_baselines3.SAC`` built the same way i
 SB3's own signature defaults, the gradients of the first update (same weights, same batch, same
 noise: they must agree to float rounding), the weights and optimiser state after 20 updates of a
 seeded run, bit-identical actions, and checkpoints that plain ``SAC.load`` reads. The env is
-cftool's 8p4z (``cftool.agents.sac.make_env``), with small replay buffers (the buffer size does
+cftool's 8p4z (``cftool.training.sac.make_env``), with small replay buffers (the buffer size does
 not change the first updates: rows are drawn below the fill level).
 """
 
@@ -18,7 +18,8 @@ import torch
 from stable_baselines3 import SAC
 from stable_baselines3.common.logger import Logger
 
-from cftool.agents.sac import SACHyperparams, make_env
+from cftool.agents.sac import SACHyperparams
+from cftool.training.sac import make_env
 from cftool.agents.sac.fast import FastSAC
 from cftool.spec import resolve_spec
 

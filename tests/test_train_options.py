@@ -53,12 +53,13 @@ def _step_folders(run) -> list[int]:
 
 def _tiny_sac(store, steps=300, eval_every=300, use_sde=False, **overrides):
     from cftool.agents import sac
+    from cftool.training.sac import train_sac
 
     config = sac.config_from_options(
         "6p2z", steps=steps, eval_every=eval_every, eval_n=2, net_arch="8", buffer_size=500, threads=1, **overrides
     )
     config.sac.use_sde = use_sde
-    return sac.train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
+    return train_sac(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
 
 
 # --- 1. train-dreamer --dataset: a real warm start ----------------------------------------------
@@ -70,7 +71,7 @@ def test_train_dreamer_warm_starts_its_replay_from_a_collected_dataset(
     """``cftool collect`` writes a dataset; ``train-dreamer --dataset`` puts every one of its
     episodes into the replay before the first env step (it crashed on every dataset before)."""
     from cftool import tracking
-    from cftool.agents.dreamer.train import DreamerTrainer
+    from cftool.training.dreamer import DreamerTrainer
     from cftool.data import open_dataset
 
     root = tmp_path / "data"
@@ -125,7 +126,7 @@ def _snapshot(run) -> dict:
 @pytest.mark.parametrize("command", ["train-dreamer", "train-sac"])
 def test_resume_refuses_another_filter_or_spec(store, tmp_path, command):
     from cftool import tracking
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     if command == "train-dreamer":
         result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
@@ -170,7 +171,7 @@ def test_steps_over_the_limit_are_refused_before_anything_exists(store, tmp_path
 
 
 def test_resume_to_steps_over_the_limit_is_refused(store):
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     result = train_dreamer(tiny_config("6p2z"), SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
     out = runner.invoke(
@@ -195,7 +196,7 @@ def test_dreamer_keeps_the_newest_k_and_the_milestones_also_when_resumed_from_an
     the field) resumed with ``--keep-checkpoints 2``: the newest 2 and the milestone steps stay; the
     newest one resumes again."""
     from cftool import tracking
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     config = tiny_config("6p2z", total_steps=70, eval_every=10, milestone_every=40, milestone_n=4, keep_checkpoints=2)
     result = train_dreamer(config, SPEC_DIR / "6p2z.yaml", tracking_uri=store, progress=False)
@@ -237,9 +238,9 @@ def test_sac_keeps_the_newest_checkpoint_and_every_replay_chunk(store):
     out = runner.invoke(app, ["train-sac", "--resume", run.run_id, "--steps", "400", "--tracking-uri", store])
     assert out.exit_code == 0, out.output
     assert _step_folders(run) == [400]
-    from cftool.agents import sac
+    from cftool.training.sac import load_sac_policy
 
-    assert sac.load_sac_policy(run.run_id, tracking_uri=store).num_timesteps == 400
+    assert load_sac_policy(run.run_id, tracking_uri=store).num_timesteps == 400
 
 
 def test_keep_checkpoints_must_not_be_negative(store, tmp_path):
@@ -269,7 +270,7 @@ def test_retention_on_a_store_whose_artifacts_are_uploaded(store, tmp_path, monk
     ``./checkpoints/<run id>/`` and uploaded; pruning lists and deletes them through MLflow's artifact
     repository and removes the upload copy (here MLflow's file repository stands in for a server's)."""
     from cftool import tracking
-    from cftool.agents.dreamer.train import train_dreamer
+    from cftool.training.dreamer import train_dreamer
 
     monkeypatch.setattr(tracking.TrackedRun, "local_artifact_dir", property(lambda self: None))
     config = tiny_config("6p2z", total_steps=40, eval_every=10, keep_checkpoints=1)

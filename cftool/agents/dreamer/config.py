@@ -16,7 +16,7 @@ from typing import Annotated, Any
 from pydantic import AfterValidator, model_validator
 
 from cftool.config import at_least, in_unit_interval, non_negative, one_of, positive
-from cftool.training.config import RunConfig
+from cftool.runconfig import RunConfig
 
 _DTYPES = one_of("float32", "bfloat16")
 _SOURCES = one_of(

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 from cftool.config import at_least, one_of
-from cftool.training.config import RunConfig
+from cftool.runconfig import RunConfig
 
 #: The ``variant`` tag of every SAC run (SB3's defaults).
 VARIANT = "sb3-default"
