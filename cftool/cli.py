@@ -888,8 +888,8 @@ def keep_checkpoints_option(kind: str):
         "--keep-checkpoints",
         metavar="K",
         min=0,
-        help="Keep the newest K checkpoints and those at milestones, delete older ones "
-        f"({_default(kind, 'keep_checkpoints')}; 0: keep all; may change on --resume).",
+        help="Keep the newest K checkpoints and those at milestones, delete older ones; 0 keeps all, and K may"
+        f" change on --resume ({_default(kind, 'keep_checkpoints')}).",
     )
 
 

@@ -303,3 +303,13 @@ def test_expl_noise_perturbs_the_collected_actions(uri, monkeypatch):
     collected = [noise for deterministic, noise in noises if deterministic is False]
     assert collected and set(collected) == {0.3}  # collection adds the noise; evaluation (deterministic) does not
     assert {noise for deterministic, noise in noises if deterministic is True} == {0.0}
+
+
+def test_preset_reward_head_is_the_former_8p4z_default_behind_its_results():
+    """The 8p4z results (docs/results-8p4z.md) were measured with the former 8p4z default: the preset
+    ``reward-head`` gives exactly that config (under a variant of its own), so the table stays reproducible."""
+    params = _params(configs.resolve(DreamerConfig, "8p4z", presets=["reward-head"]))
+    assert params.pop("variant_suffix") == "reward-head"
+    golden = dict(GOLDEN["dreamer-8p4z"])
+    golden.pop("variant_suffix")
+    assert params == golden

@@ -107,7 +107,7 @@ experimental:
 # Settings that follow the filter's size, never its name: every rule whose bounds hold applies, in order.
 # Bounds (min / max, inclusive) on screws (the action size), observation (its size) and mask_points.
 spec_rules:
-  - when: {screws: {min: 14}}  # 8p4z (19 screws) and larger: the paper's 8p4z budget (docs/dreamer-8p4z.md)
+  - when: {screws: {min: 14}}  # 8p4z (19 screws) and larger: the paper's 8p4z budget (docs/results-8p4z.md)
     set: {total_steps: 100000, eval_every: 10000, milestone_every: 50000}
 
 # Named variants, applied in the order given (--preset NAME, repeatable).
@@ -116,6 +116,11 @@ presets:
     variant_suffix: paper
     plan_candidates: 1
     model: {reward_source: head, mask_margin_db: 0.0, success_terminates: false, decoder_std: learned}
+  reward-head:  # the former default of 8p4z and spec files, behind the 8p4z results (docs/results-8p4z.md)
+    variant_suffix: reward-head
+    train_every: 5
+    plan_candidates: 1
+    model: {reward_source: head, mask_margin_db: 0.0, success_terminates: true, compute_dtype: float32}
   sigma1:  # the original Dreamer's fixed decoder σ = 1 (the paper's ablation)
     model: {decoder_std: 1.0}
   sigma001:  # a fixed decoder σ = 0.01 (the paper's ablation)
