@@ -12,7 +12,8 @@ follow the replay ratio: after ``s ≥ prefill`` steps the agent has done
 ``train_every`` steps — counted across a resume. The training layer logs the means of the update
 metrics since the previous log (``train/*``: recon_nll, reward_loss, kl, actor_loss, critic_loss,
 decoder_std_mean/min/max, imagined return, …), the episodes finished meanwhile (``rollout/*``), the
-throughput, and the shared evaluation (``eval/*``).
+throughput, and the shared evaluation (``eval/*``); a run that plans (``plan_candidates`` > 1) also
+logs the actor's mode alone at its milestones and at the end (``eval_actor/*``).
 
 Checkpoint files (besides the shared ``state.json``: step, updates, replay stream sizes, chunk list)::
 
@@ -98,6 +99,35 @@ class DreamerTrainer(Trainer):
     def policy(self):
         self.agent.flush()  # overlap_updates: evaluate the actor every update so far has trained
         return self.agent
+
+    def evaluate(self, step: int, n: int | None = None, milestone: bool = False):
+        """The shared evaluation; with ``plan_candidates`` > 1, at milestones and at the end, also the
+        actor's mode alone on the same filters (``eval_actor/*``), so a reader sees what the planner adds."""
+        result = super().evaluate(step, n, milestone)
+        if milestone and self.config.plan_candidates > 1:
+            self._evaluate_actor_alone(step, result.n)
+        return result
+
+    def _evaluate_actor_alone(self, step: int, n: int) -> None:
+        """``eval_actor/*`` at ``step``: the policy with ``plan_candidates`` 1 (the planner's generator
+        is left untouched; no random draws, so training goes on exactly as without it)."""
+        import dataclasses
+        import time
+
+        from cftool import evaluation
+
+        c, agent = self.config, self.agent
+        t = time.perf_counter()
+        planning = agent.config
+        agent.config = dataclasses.replace(planning, plan_candidates=1)
+        try:
+            result = evaluation.evaluate_policy(agent, self.spec, n=n, seed=c.eval_seed, num_envs=c.eval_num_envs)
+        finally:
+            agent.config = planning
+        self.run.log_metrics({**result.metrics("eval_actor/"), "eval_actor/n": result.n}, step)
+        seconds = time.perf_counter() - t
+        self._exclude(seconds)
+        self.print_evaluation(step, result, f"actor alone, without the planner; eval {seconds:.1f} s")
 
     def loop(self) -> bool:
         c, agent, env = self.config, self.agent, self.env

@@ -6,7 +6,8 @@ evaluation plays (:meth:`Trainer.policy`), its training metrics (:meth:`Trainer.
 and its checkpoint files (:meth:`Trainer.write_checkpoint`). The base class does the rest, keyed by
 environment steps: training metrics every ``log_every``, the shared evaluation
 (:func:`cftool.evaluation.evaluate_policy`, ``eval/*`` with ``eval/n``) every ``eval_every`` — on
-``max(eval_n, milestone_n)`` filters at multiples of ``milestone_every`` and at the end —,
+``max(eval_n, milestone_n)`` filters at multiples of ``milestone_every`` and at the end (where an agent
+may add its own, :meth:`Trainer.evaluate`'s ``milestone``) —,
 checkpoints every ``checkpoint_interval`` (the newest ``keep_checkpoints`` and the milestones kept),
 throughput with evaluation and checkpoint time left out, the progress bar, and a clean stop on
 SIGINT/SIGTERM (a checkpoint at the step reached).
@@ -98,7 +99,8 @@ class Trainer:
             self.log_training(step)
         if self.eval_schedule.due(step):
             milestone = self.milestone_schedule.due(step)
-            self.evaluate(step, self.config.final_eval_n if milestone else self.config.eval_n)
+            n = self.config.final_eval_n if milestone else self.config.eval_n
+            self.evaluate(step, n, milestone=milestone or step >= self.config.total_steps)
         if self.checkpoint_schedule.due(step):
             self.checkpoint(step)
         self._tick(step)
@@ -122,7 +124,7 @@ class Trainer:
             else:
                 self.periodic(step)
                 if not self.evaluations or self.evaluations[-1][0] != step:
-                    self.evaluate(step, self.config.final_eval_n)
+                    self.evaluate(step, self.config.final_eval_n, milestone=True)
                 if self._logged_step != step:
                     self.log_training(step)
             if self.last_ckpt_step != step:
@@ -185,8 +187,9 @@ class Trainer:
         self.excluded = 0.0
         self._logged_step = step
 
-    def evaluate(self, step: int, n: int | None = None):
-        """The shared evaluation on ``n`` (default ``eval_n``) filters of the evaluation seed."""
+    def evaluate(self, step: int, n: int | None = None, milestone: bool = False):
+        """The shared evaluation on ``n`` (default ``eval_n``) filters of the evaluation seed;
+        ``milestone``: a milestone's or the run's last one (where an agent may add its own)."""
         from cftool import evaluation
 
         c = self.config
@@ -200,17 +203,21 @@ class Trainer:
         self._exclude(time.perf_counter() - t)
         self.evaluations.append((step, result.success_rate))
         self.last_eval, self.last_success = result, result.success_rate
-        steps_text = "–" if result.mean_steps != result.mean_steps else f"{result.mean_steps:.1f}"  # NaN: no success
         ups = self._last_metrics.get("time/updates_per_second")
         speed = f"{self.training_speed(step):,.0f} steps/s" + ("" if ups is None else f", {ups:.2f} updates/s")
+        self.print_evaluation(step, result, f"{speed}; eval {seconds:.1f} s")
+        self._tick(step, force=True)
+        return result
+
+    def print_evaluation(self, step: int, result, note: str) -> None:
+        """One line of an evaluation: success rate [95 % interval] on n, mean return and steps, ``(note)``."""
+        steps_text = "–" if result.mean_steps != result.mean_steps else f"{result.mean_steps:.1f}"  # NaN: no success
         self.console.print(
             f"step {step:>9,d}  success {100 * result.success_rate:5.1f} % "
             f"[{100 * result.ci_low:.1f}, {100 * result.ci_high:.1f}] on {result.n}  "
-            f"return {result.mean_return:8.2f}  steps {steps_text}  ({speed}; eval {seconds:.1f} s)",
+            f"return {result.mean_return:8.2f}  steps {steps_text}  ({note})",
             highlight=False,
         )
-        self._tick(step, force=True)
-        return result
 
     def _save_successes(self, step: int, result) -> None:
         """The evaluation's per-filter successes as an artifact (:func:`cftool.evaluation.successes_artifact`,
