@@ -28,18 +28,6 @@ def store(tmp_path, monkeypatch):
     return f"sqlite:///{tmp_path / 'mlflow.db'}"
 
 
-@pytest.fixture
-def tiny_dreamer_defaults(monkeypatch):
-    """``train-dreamer`` builds tiny configs (the CLI path unchanged otherwise)."""
-    from cftool.agents.dreamer import config as dcfg
-
-    def tiny_default(filter_name, total_steps=None, eval_every=None, **overrides):
-        overrides.pop("milestone_every", None)
-        return dcfg.tiny_config(filter_name, total_steps=total_steps or 40, eval_every=eval_every or 20, **overrides)
-
-    monkeypatch.setattr(dcfg, "default_config", tiny_default)
-
-
 def _one_error_line(out, code: int = 2) -> str:
     assert out.exit_code == code, out.output
     lines = out.stderr.strip().splitlines()
@@ -65,9 +53,7 @@ def _tiny_sac(store, steps=300, eval_every=300, use_sde=False, **overrides):
 # --- 1. train-dreamer --dataset: a real warm start ----------------------------------------------
 
 
-def test_train_dreamer_warm_starts_its_replay_from_a_collected_dataset(
-    store, tmp_path, monkeypatch, tiny_dreamer_defaults
-):
+def test_train_dreamer_warm_starts_its_replay_from_a_collected_dataset(store, tmp_path, monkeypatch):
     """``cftool collect`` writes a dataset; ``train-dreamer --dataset`` puts every one of its
     episodes into the replay before the first env step (it crashed on every dataset before)."""
     from cftool import tracking
@@ -93,7 +79,8 @@ def test_train_dreamer_warm_starts_its_replay_from_a_collected_dataset(
     monkeypatch.setattr(DreamerTrainer, "loop", loop)
     out = runner.invoke(
         app,
-        ["train-dreamer", "--filter", "6p2z", "--dataset", "cftool/warm-v0", "--dataset-root", str(root)]
+        ["train-dreamer", "--filter", "6p2z", "--preset", "tiny", "--steps", "40", "--eval-every", "20"]
+        + ["--dataset", "cftool/warm-v0", "--dataset-root", str(root)]
         + ["--no-progress", "--threads", "1", "--tracking-uri", store],
     )
     assert out.exit_code == 0, out.output
