@@ -141,7 +141,7 @@ def test_presets_resolve_in_order_and_options_and_sets_come_after():
     last = configs.resolve(DreamerConfig, "6p2z", ["sigma1"], {"model.decoder_std": 0.5}, ["model.decoder_std=2.0"])
     assert last.model.decoder_std == 2.0
     assert configs.resolve(SACConfig, "6p2z", presets=["bf16"]).compute_dtype == "bfloat16"
-    with pytest.raises(ValueError, match="no such dreamer preset.*paper, sigma1, sigma001, tiny"):
+    with pytest.raises(ValueError, match="no such dreamer preset.*paper, reward-head, sigma1, sigma001, tiny"):
         configs.resolve(DreamerConfig, "6p2z", presets=["papper"])
 
 
@@ -313,3 +313,51 @@ def test_preset_reward_head_is_the_former_8p4z_default_behind_its_results():
     golden = dict(GOLDEN["dreamer-8p4z"])
     golden.pop("variant_suffix")
     assert params == golden
+
+
+def test_actor_entropy_is_the_fixed_bonus_without_the_automatic_coefficient():
+    """``model.actor_entropy`` (experimental: DreamerV2's fixed entropy bonus η·H) enters the actor's loss
+    only with ``actor_target_entropy = None``, as ``−mean(weights · η · H)``."""
+    import torch
+
+    from cftool.agents.dreamer.agent import DreamerAgent
+
+    def loss(eta):
+        agent = DreamerAgent(tiny_config(actor_target_entropy=None, actor_entropy=eta), 24, 3, seed=0)
+        n = agent.config.model.imag_starts
+        g = torch.Generator().manual_seed(1)
+        start = {"deter": torch.randn(n, agent.wm.rssm.deter_dim, generator=g)}
+        start["stoch"] = torch.randn(n, agent.wm.rssm.stoch_dim, generator=g)
+        torch.manual_seed(5)
+        value, returns = agent.ac.actor_loss(agent.wm, start)
+        return float(value), returns
+
+    without, returns = loss(0.0)
+    with_bonus, _ = loss(0.5)
+    entropies = returns.rollout[2]
+    bonus = float((returns.weights * 0.5 * entropies).mean())
+    assert bonus != 0.0
+    assert with_bonus == pytest.approx(without - bonus, rel=1e-5, abs=1e-6)
+
+
+@pytest.mark.parametrize("frac", [1.0, 0.25])
+def test_slow_target_fraction_mixes_the_critic_into_its_slow_copy(frac):
+    """``model.slow_target_fraction`` (experimental): every ``slow_target_every`` updates the slow critic
+    becomes ``frac · critic + (1 − frac) · slow`` (1: a copy, DreamerV2's hard update)."""
+    import torch
+
+    from cftool.agents.dreamer.agent import DreamerAgent
+
+    agent = DreamerAgent(tiny_config(slow_target_every=1, slow_target_fraction=frac), 24, 3, seed=0)
+    ac = agent.ac
+    with torch.no_grad():
+        for p in ac.slow_critic.parameters():
+            p.add_(1.0)  # the slow copy apart from the critic before the update
+    slow_before = [p.detach().clone() for p in ac.slow_critic.parameters()]
+    n = agent.config.model.imag_starts
+    g = torch.Generator().manual_seed(1)
+    start = {"deter": torch.randn(n, agent.wm.rssm.deter_dim, generator=g)}
+    start["stoch"] = torch.randn(n, agent.wm.rssm.stoch_dim, generator=g)
+    ac.update(agent.wm, start)
+    for before, slow, critic in zip(slow_before, ac.slow_critic.parameters(), ac.critic.parameters()):
+        torch.testing.assert_close(slow, frac * critic + (1 - frac) * before, rtol=1e-6, atol=1e-6)
